@@ -1,0 +1,78 @@
+// CPU kernels of pack_tokens and scatter_merge: row gathers and scatters of
+// (B, N, D) tensors, any float dtype, int32 or int64 indices. Indices are
+// range-checked before any row is touched.
+#include <ATen/core/Tensor.h>
+#include <ATen/Dispatch.h>
+#include <ATen/ops/empty.h>
+#include <ATen/Parallel.h>
+
+#include <cstring>
+
+#include "checks.h"
+#include "ops.h"
+
+namespace sparse_wam_rt {
+namespace {
+
+template <typename index_t>
+void check_rows_in_range(const at::Tensor& index, int64_t rows) {
+  const index_t* ip = index.data_ptr<index_t>();
+  for (int64_t i = 0; i < index.numel(); ++i)
+    TORCH_CHECK(ip[i] >= 0 && ip[i] < rows, "index[", i / index.size(1), ", ", i % index.size(1),
+                "] = ", static_cast<int64_t>(ip[i]), " is outside [0, ", rows, ")");
+}
+
+// Copies rows src[b, from(b, m)] -> dst[b, to(b, m)] for every (b, m); src and
+// dst are contiguous (B, *, D) buffers of `row_bytes` per row.
+template <typename index_t, typename From, typename To>
+void copy_rows(const char* src, int64_t src_rows, char* dst, int64_t dst_rows, int64_t B, int64_t M,
+               int64_t row_bytes, From from, To to) {
+  at::parallel_for(0, B * M, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      const int64_t b = i / M, m = i % M;
+      std::memcpy(dst + (b * dst_rows + to(b, m)) * row_bytes,
+                  src + (b * src_rows + from(b, m)) * row_bytes, row_bytes);
+    }
+  });
+}
+
+}  // namespace
+
+at::Tensor pack_tokens_cpu(const at::Tensor& x, const at::Tensor& index) {
+  check_pack_args(x, index);
+  const at::Tensor src = x.contiguous();
+  const at::Tensor idx = index.contiguous();
+  const int64_t B = x.size(0), N = x.size(1), D = x.size(2), M = index.size(1);
+  at::Tensor out = at::empty({B, M, D}, x.options());
+  const int64_t row_bytes = D * x.element_size();
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "pack_tokens_cpu", [&] {
+    check_rows_in_range<index_t>(idx, N);
+    const index_t* ip = idx.data_ptr<index_t>();
+    copy_rows<index_t>(
+        static_cast<const char*>(src.data_ptr()), N, static_cast<char*>(out.data_ptr()), M, B, M,
+        row_bytes, [&](int64_t b, int64_t m) { return static_cast<int64_t>(ip[b * M + m]); },
+        [](int64_t, int64_t m) { return m; });
+  });
+  return out;
+}
+
+at::Tensor scatter_merge_cpu(const at::Tensor& packed, const at::Tensor& cached,
+                             const at::Tensor& index) {
+  check_merge_args(packed, cached, index);
+  const at::Tensor src = packed.contiguous();
+  const at::Tensor idx = index.contiguous();
+  const int64_t B = cached.size(0), N = cached.size(1), D = cached.size(2), M = index.size(1);
+  at::Tensor out = cached.clone(at::MemoryFormat::Contiguous);
+  const int64_t row_bytes = D * cached.element_size();
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_merge_cpu", [&] {
+    check_rows_in_range<index_t>(idx, N);
+    const index_t* ip = idx.data_ptr<index_t>();
+    copy_rows<index_t>(
+        static_cast<const char*>(src.data_ptr()), M, static_cast<char*>(out.data_ptr()), N, B, M,
+        row_bytes, [](int64_t, int64_t m) { return m; },
+        [&](int64_t b, int64_t m) { return static_cast<int64_t>(ip[b * M + m]); });
+  });
+  return out;
+}
+
+}  // namespace sparse_wam_rt

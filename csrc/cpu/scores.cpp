@@ -1,0 +1,88 @@
+// CPU kernel of action_future_scores (ALGORITHM.md section 1).
+//
+// Work item = (sample b, frame f, tile of kKeyTile keys). For each item the
+// tile's partial sums stay in a small local array while every head and every
+// query of frame f's own group passes over it, so each key row is read from
+// memory once per head and the output is written once.
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/Parallel.h>
+
+#include <cmath>
+#include <vector>
+
+#include "checks.h"
+#include "ops.h"
+
+namespace sparse_wam_rt {
+namespace {
+
+constexpr int64_t kKeyTile = 64;
+
+// Dot product with eight independent accumulators: lets the compiler keep the
+// loop in vector registers without -ffast-math reassociation.
+inline float dot(const float* a, const float* b, int64_t n) {
+  float acc[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+  int64_t i = 0;
+  for (; i + 8 <= n; i += 8)
+    for (int r = 0; r < 8; ++r) acc[r] += a[i + r] * b[i + r];
+  float tail = 0.f;
+  for (; i < n; ++i) tail += a[i] * b[i];
+  return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail;
+}
+
+}  // namespace
+
+at::Tensor action_future_scores_cpu(const at::Tensor& q_act, const at::Tensor& k_fut,
+                                    const at::Tensor& lse, const at::Tensor& alpha,
+                                    double scale, const std::optional<at::Tensor>& visible) {
+  const ScoreDims s = check_scores_args(q_act, k_fut, lse, alpha, visible);
+  const at::Tensor q = q_act.to(at::kFloat).contiguous();
+  const at::Tensor k = k_fut.to(at::kFloat).contiguous();
+  const at::Tensor l = lse.to(at::kFloat).contiguous();
+  const at::Tensor a = alpha.to(at::kFloat).contiguous();
+  const at::Tensor vis = visible.has_value() ? visible->contiguous() : at::Tensor();
+  at::Tensor out = at::empty({s.B, s.F, s.Ns}, q_act.options().dtype(at::kFloat));
+
+  const float* qp = q.data_ptr<float>();
+  const float* kp = k.data_ptr<float>();
+  const float* lp = l.data_ptr<float>();
+  const float* ap = a.data_ptr<float>();
+  const bool* vp = vis.defined() ? vis.data_ptr<bool>() : nullptr;
+  float* op = out.data_ptr<float>();
+  const int64_t tiles = (s.Ns + kKeyTile - 1) / kKeyTile;
+  const int64_t heads_per_kv = s.Nh / s.Nkv;
+  const int64_t keys = s.F * s.Ns;
+  const float fscale = static_cast<float>(scale);
+
+  at::parallel_for(0, s.B * s.F * tiles, 1, [&](int64_t begin, int64_t end) {
+    float acc[kKeyTile];
+    for (int64_t item = begin; item < end; ++item) {
+      const int64_t b = item / (s.F * tiles);
+      const int64_t f = (item / tiles) % s.F;
+      const int64_t j0 = (item % tiles) * kKeyTile;
+      const int64_t nj = std::min(kKeyTile, s.Ns - j0);
+      for (int64_t j = 0; j < nj; ++j) acc[j] = 0.f;
+      for (int64_t h = 0; h < s.Nh; ++h) {
+        const int64_t kv = h / heads_per_kv;
+        const float* key0 = kp + ((b * s.Nkv + kv) * keys + f * s.Ns + j0) * s.d;
+        for (int64_t g = 0; g < s.G; ++g) {
+          const int64_t row = f * s.G + g;  // action query of frame f's group
+          const float* query = qp + ((b * s.Nh + h) * s.H + row) * s.d;
+          const float row_lse = lp[(b * s.Nh + h) * s.H + row];
+          const float weight = ap[f * s.G + g];
+          const bool* row_vis = vp ? vp + row * keys + f * s.Ns + j0 : nullptr;
+          for (int64_t j = 0; j < nj; ++j) {
+            if (row_vis && !row_vis[j]) continue;
+            acc[j] += weight * std::exp(fscale * dot(query, key0 + j * s.d, s.d) - row_lse);
+          }
+        }
+      }
+      float* dst = op + (b * s.F + f) * s.Ns + j0;
+      for (int64_t j = 0; j < nj; ++j) dst[j] = acc[j] / static_cast<float>(s.Nh);
+    }
+  });
+  return out;
+}
+
+}  // namespace sparse_wam_rt

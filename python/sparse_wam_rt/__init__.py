@@ -1,0 +1,40 @@
+"""sparse_wam_rt: Sparse-WAM and its Pilot engine for world action models.
+
+Pilot scores, at the first denoising step of each action chunk, how strongly
+the action tokens attend to every future-frame token (from the attention's own
+log-sum-exp), keeps per-frame core tokens plus shared spatial anchors, and runs
+the remaining steps on a compact fixed-length sequence.
+
+Public surface:
+    ops (also at top level): action_future_scores, layer_quality,
+        select_tokens, query_weights, pack_tokens, scatter_merge
+    reference: the pure-PyTorch spec of every op
+"""
+
+import torch  # noqa: F401  (must be imported before the compiled extension)
+
+from . import reference
+from . import ops
+from .ops import (
+    action_future_scores,
+    cuda_kernels_built,
+    layer_quality,
+    pack_tokens,
+    query_weights,
+    scatter_merge,
+    select_tokens,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ops",
+    "reference",
+    "action_future_scores",
+    "layer_quality",
+    "select_tokens",
+    "query_weights",
+    "pack_tokens",
+    "scatter_merge",
+    "cuda_kernels_built",
+]

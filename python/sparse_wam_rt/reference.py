@@ -1,0 +1,217 @@
+"""Pure-PyTorch specification of every Pilot op, written to be read.
+
+Each function here is the contract that the C++ (CPU) and CUDA kernels in
+``csrc/`` must reproduce; the tests compare every backend against it. Nothing
+here is tuned for speed: attention weights are materialised, loops are plain,
+and every quantity is named as in ``ALGORITHM.md`` (sections 1-3).
+
+Conventions shared by all implementations
+-----------------------------------------
+* ``TopK`` returns the indices of the largest keys; equal keys go to the
+  smaller index. A NaN key ranks as ``-inf`` (it never beats a number).
+* Selection works on *sanitised* scores: an entry that is negative or not
+  finite is treated as 0. Scores are attention mass (``>= 0`` by
+  construction); the rule keeps a corrupted profile from producing an
+  invalid selection and avoids a host-side check (which would need a device
+  synchronisation on the GPU).
+* Selection arithmetic is float64, so that the reference and the kernels
+  rank identically on inputs without near-ties; ``layer_quality`` returns
+  float32.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = [
+    "query_weights",
+    "action_future_scores",
+    "layer_quality",
+    "select_tokens",
+    "pack_tokens",
+    "scatter_merge",
+    "topk_indices",
+]
+
+
+def query_weights(group_size: int, kind: str = "central") -> torch.Tensor:
+    """Query weights ``alpha`` for one frame group of ``group_size`` queries.
+
+    ``"central"``: the outer ``floor(G/4)`` queries on each side weigh 1, the
+    others weigh 2, normalised to sum 1 (G=4 -> (1,2,2,1)/6; G<4 -> uniform).
+    ``"uniform"``: every query weighs ``1/G``.
+
+    Returns float32 (G,).
+    """
+    if not isinstance(group_size, int) or isinstance(group_size, bool) or group_size < 1:
+        raise ValueError(f"group_size must be a positive int, got {group_size!r}")
+    if kind == "uniform":
+        w = torch.ones(group_size, dtype=torch.float64)
+    elif kind == "central":
+        outer = group_size // 4
+        w = torch.full((group_size,), 2.0, dtype=torch.float64)
+        w[:outer] = 1.0
+        w[group_size - outer:] = 1.0
+    else:
+        raise ValueError(f"kind must be 'central' or 'uniform', got {kind!r}")
+    return (w / w.sum()).to(torch.float32)
+
+
+def action_future_scores(
+    q_act: torch.Tensor,
+    k_fut: torch.Tensor,
+    lse: torch.Tensor,
+    alpha: torch.Tensor,
+    *,
+    scale: float | None = None,
+    visible: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Frame-aligned action-to-future attention mass of one layer (section 1).
+
+    Args:
+        q_act: (B, Nh, H, d) action queries, after q-norm and RoPE.
+        k_fut: (B, Nkv, F*Ns, d) future-frame keys, frame-major.
+        lse: (B, Nh, H) natural-log log-sum-exp of each action query's scaled
+            logits over *all* keys it attends to.
+        alpha: (F, G) query weights, G = H // F.
+        scale: softmax scale, default ``d ** -0.5``.
+        visible: optional bool (H, F*Ns); False keys contribute 0.
+
+    Returns:
+        float32 (B, F, Ns): ``S[b,f,j] = 1/Nh sum_h sum_g alpha[f,g] *
+        exp(scale <q[b,h,f*G+g], k[b,h//(Nh/Nkv),f*Ns+j]> - lse[b,h,f*G+g])``.
+    """
+    B, Nh, H, d = q_act.shape
+    Nkv, FNs = k_fut.shape[1], k_fut.shape[2]
+    F, G = alpha.shape
+    Ns = FNs // F
+    if scale is None:
+        scale = d ** -0.5
+    q = q_act.float().reshape(B, Nh, F, G, d)
+    # GQA: query head h reads kv head h // (Nh // Nkv).
+    k = k_fut.float().repeat_interleave(Nh // Nkv, dim=1).reshape(B, Nh, F, Ns, d)
+    # Frame f's own query group against frame f's own keys only.
+    logits = torch.einsum("bhfgd,bhfnd->bhfgn", q, k) * scale
+    prob = torch.exp(logits - lse.float().reshape(B, Nh, F, G, 1))
+    if visible is not None:
+        blocks = visible.reshape(F, G, F, Ns)
+        own = torch.stack([blocks[f, :, f, :] for f in range(F)])  # (F, G, Ns)
+        prob = prob * own.to(prob.dtype)
+    weighted = prob * alpha.float().reshape(1, 1, F, G, 1)
+    return weighted.sum(dim=(1, 3)) / Nh
+
+
+def _sanitise(scores: torch.Tensor) -> torch.Tensor:
+    s = scores.double()
+    return torch.where(torch.isfinite(s) & (s > 0), s, torch.zeros_like(s))
+
+
+def _layer_quality64(scores: torch.Tensor):
+    """(R, E, Q) in float64 from sanitised scores (..., L, F, Ns)."""
+    s = _sanitise(scores)
+    F, Ns = s.shape[-2], s.shape[-1]
+    R = s.sum(dim=(-1, -2)) / F
+    mass = s.sum(dim=-1, keepdim=True)
+    sbar = torch.where(mass > 0, s / mass.clamp_min(1e-300), torch.zeros_like(s))
+    plogp = torch.where(sbar > 0, sbar * torch.log(sbar.clamp_min(1e-300)), torch.zeros_like(sbar))
+    # With Ns == 1 there is a single position: the entropy is 0 by definition.
+    norm = F * math.log(Ns) if Ns > 1 else 1.0
+    E = -plogp.sum(dim=(-1, -2)) / norm
+    Q = R * (1.0 - E)
+    return R, E, Q
+
+
+def layer_quality(scores: torch.Tensor):
+    """Layer quality (section 2) from scores (B, L, F, Ns).
+
+    Returns ``(R, E, Q)``, each float32 (B, L): frame-aligned mass ``R``,
+    normalised spatial entropy ``E`` and quality ``Q = R * (1 - E)``.
+    """
+    return tuple(t.float() for t in _layer_quality64(scores))
+
+
+def topk_indices(keys: torch.Tensor, k: int) -> torch.Tensor:
+    """Indices (last dim) of the ``k`` largest keys, ties to the smaller index.
+
+    NaN ranks as -inf. The result is in rank order (best first).
+    """
+    keys = torch.nan_to_num(keys.double(), nan=-math.inf)
+    order = torch.sort(keys, dim=-1, descending=True, stable=True).indices
+    return order[..., :k]
+
+
+def _weighted_layer_mean(s: torch.Tensor, q: torch.Tensor, layers: torch.Tensor) -> torch.Tensor:
+    """sum_l q_l s_l / sum_l q_l over ``layers``; the plain mean if sum q_l == 0."""
+    s_sel, q_sel = s[layers], q[layers]
+    total = q_sel.sum()
+    if total != 0:
+        return (q_sel[:, None, None] * s_sel).sum(0) / total
+    return s_sel.mean(0)
+
+
+def select_tokens(
+    scores: torch.Tensor,
+    *,
+    core: int,
+    anchors: int,
+    informative_layers: int = 6,
+    cv_penalty: float = 1.0,
+) -> torch.Tensor:
+    """Per-frame core tokens plus shared spatial anchors (sections 2-3).
+
+    Args:
+        scores: (B, L, F, Ns) per-layer action-to-future scores.
+        core: Kc, frame-specific core tokens per frame.
+        anchors: Ks, shared anchor positions per frame.
+        informative_layers: K_layer, layers (largest quality) used for V.
+        cv_penalty: lambda of the anchor key ``mu / (1 + lambda * CV)``.
+
+    Returns:
+        int64 (B, F, core + anchors): each frame's kept positions, ascending.
+    """
+    B, L, F, Ns = scores.shape
+    _, _, Q_all = _layer_quality64(scores)
+    s_all = _sanitise(scores)
+    out = torch.empty(B, F, core + anchors, dtype=torch.int64)
+    for b in range(B):
+        s, q = s_all[b], Q_all[b]
+        core_layers = topk_indices(q, min(informative_layers, L))
+        V = _weighted_layer_mean(s, q, core_layers)  # (F, Ns)
+        V_all = _weighted_layer_mean(s, q, torch.arange(L))  # (F, Ns)
+
+        # Common candidate pool, then each frame's core tokens inside it.
+        pool = topk_indices(V.max(dim=0).values, Ns - anchors).sort().values
+        core_sets = [pool[topk_indices(V[f, pool], core)] for f in range(F)]
+
+        # Shared anchors: strong, consistent positions outside every core set.
+        taken = torch.zeros(Ns, dtype=torch.bool)
+        for c in core_sets:
+            taken[c] = True
+        free = torch.nonzero(~taken).flatten()  # ascending, so ties keep index order
+        mu = V_all.mean(dim=0)
+        std = V_all.std(dim=0, unbiased=False)
+        cv = torch.where(mu > 0, std / mu.clamp_min(1e-300), torch.zeros_like(mu))
+        stability = mu / (1.0 + cv_penalty * cv)
+        shared = free[topk_indices(stability[free], anchors)]
+
+        for f in range(F):
+            out[b, f] = torch.cat([core_sets[f], shared]).sort().values
+    return out.to(scores.device)
+
+
+def pack_tokens(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Rows ``index`` (B, M) of ``x`` (B, N, D) -> (B, M, D), dtype of x."""
+    return torch.gather(x, 1, index[..., None].expand(-1, -1, x.shape[-1]))
+
+
+def scatter_merge(packed: torch.Tensor, cached: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``cached`` (B, N, D) with rows ``index`` (B, M) replaced by ``packed`` (B, M, D).
+
+    Returns a new tensor; ``cached`` is not modified. Indices in a row must be
+    distinct.
+    """
+    out = cached.clone()
+    out.scatter_(1, index[..., None].expand(-1, -1, cached.shape[-1]), packed.to(cached.dtype))
+    return out
