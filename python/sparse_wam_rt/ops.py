@@ -134,8 +134,9 @@ def _check_index(index, batch: int, name_batch: str) -> None:
         raise ValueError(f"index batch {index.shape[0]} must match {name_batch} batch {batch}")
 
 
-def _check_index_range(index, n: int) -> None:
-    """Eager-only value check (one device read on the GPU); skipped under tracing."""
+def _check_index_values(index, n: int, distinct: bool) -> None:
+    """Eager-only value check (one device read on the GPU); skipped under
+    tracing and CUDA-graph capture, where the caller vouches for the index."""
     if index.numel() == 0 or torch.compiler.is_compiling() or index.is_meta:
         return
     if index.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
@@ -143,6 +144,12 @@ def _check_index_range(index, n: int) -> None:
     lo, hi = int(index.min()), int(index.max())
     if lo < 0 or hi >= n:
         raise IndexError(f"index values must lie in [0, {n}), got min {lo} and max {hi}")
+    if distinct and index.shape[1] > 1:
+        ordered = index.sort(dim=1).values
+        repeats = (ordered[:, 1:] == ordered[:, :-1]).any(dim=1)
+        if bool(repeats.any()):
+            row = int(repeats.nonzero()[0, 0])
+            raise ValueError(f"index must hold distinct values in each row; row {row} repeats a value")
 
 
 def _check_pack_args(x, index) -> None:
@@ -167,18 +174,29 @@ def _check_merge_args(packed, cached, index) -> None:
         raise ValueError(f"index selects M={index.shape[1]} rows but cached has only N={N}")
 
 
-def _require_backend(op: str, t: torch.Tensor) -> None:
-    key = {"cpu": "CPU", "cuda": "CUDA"}.get(t.device.type)
-    if key is None or not torch._C._dispatch_has_kernel_for_dispatch_key(f"sparse_wam_rt::{op}", key):
-        raise RuntimeError(
-            f"sparse_wam_rt.{op}: no kernel for device {t.device} in this build "
-            f"(CUDA kernels built: {cuda_kernels_built()}); use sparse_wam_rt.reference.{op} "
-            "or rebuild with SPARSE_WAM_RT_CUDA=ON on a machine with a CUDA torch")
+def _kernel_devices(op: str) -> frozenset:
+    return frozenset(dev for dev, key in (("cpu", "CPU"), ("cuda", "CUDA"))
+                     if torch._C._dispatch_has_kernel_for_dispatch_key(f"sparse_wam_rt::{op}", key))
+
+
+# Which device types have compiled kernels, per op: fixed once the library is
+# loaded, so it is read once here (and stays a constant for torch.compile).
+_KERNEL_DEVICES = {op: _kernel_devices(op) for op in
+                   ("action_future_scores", "layer_quality", "select_tokens", "pack_tokens",
+                    "scatter_merge")}
 
 
 def cuda_kernels_built() -> bool:
     """True when this build of the extension registered its CUDA kernels."""
-    return torch._C._dispatch_has_kernel_for_dispatch_key("sparse_wam_rt::pack_tokens", "CUDA")
+    return all("cuda" in devs for devs in _KERNEL_DEVICES.values())
+
+
+def _require_backend(op: str, t: torch.Tensor) -> None:
+    if t.device.type not in _KERNEL_DEVICES[op]:
+        raise RuntimeError(
+            f"sparse_wam_rt.{op}: no kernel for device {t.device} in this build "
+            f"(CUDA kernels built: {cuda_kernels_built()}); use sparse_wam_rt.reference.{op} "
+            "or rebuild with SPARSE_WAM_RT_CUDA=ON on a machine with a CUDA torch")
 
 
 # --------------------------------------------------------------------------
@@ -265,7 +283,7 @@ def pack_tokens(x, index, *, check_index: bool = True) -> torch.Tensor:
     """
     _check_pack_args(x, index)
     if check_index:
-        _check_index_range(index, x.shape[1])
+        _check_index_values(index, x.shape[1], distinct=False)
     _require_backend("pack_tokens", x)
     return _OPS.pack_tokens(x, index)
 
@@ -280,14 +298,15 @@ def scatter_merge(packed, cached, index, *, check_index: bool = True) -> torch.T
         packed: (B, M, D) float32/float16/bfloat16.
         cached: (B, N, D), same dtype; not modified.
         index: (B, M) int64 or int32, distinct values in [0, N) per row.
-        check_index: as in ``pack_tokens``.
+        check_index: verify range and distinctness in eager mode (one device
+            read on the GPU); see ``pack_tokens``.
 
     Returns:
         (B, N, D), dtype of cached, contiguous.
     """
     _check_merge_args(packed, cached, index)
     if check_index:
-        _check_index_range(index, cached.shape[1])
+        _check_index_values(index, cached.shape[1], distinct=True)
     _require_backend("scatter_merge", cached)
     return _OPS.scatter_merge(packed, cached, index)
 

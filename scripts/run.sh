@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# One entry point that sets up everything on a fresh machine, then runs a job.
+#
+#   bash scripts/run.sh demo [args...]   the main job: dense vs Sparse-WAM demo
+#   bash scripts/run.sh test [pytest args...]   the test suite
+#   bash scripts/run.sh bench [args...]  kernel micro-benchmarks (bench/kernels.py)
+#
+# Set-up (idempotent): a virtual environment in .venv (or $SWR_VENV); torch is
+# reused from the base interpreter when it has one (the venv then sees system
+# site-packages), else the CPU build torch==2.13.0 is installed; then build
+# tools, test tools, and the extension itself (pip --no-build-isolation).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+job="${1:-test}"
+shift || true
+
+PY="${PYTHON:-python3}"
+VENV="${SWR_VENV:-.venv}"
+if [ ! -x "$VENV/bin/python" ]; then
+  if "$PY" -c "import torch" >/dev/null 2>&1; then
+    echo "[setup] creating $VENV on top of the base interpreter's torch" >&2
+    "$PY" -m venv --system-site-packages "$VENV"
+  else
+    echo "[setup] creating $VENV" >&2
+    "$PY" -m venv "$VENV"
+  fi
+fi
+VPY="$VENV/bin/python"
+if ! "$VPY" -c "import torch" >/dev/null 2>&1; then
+  # Pinned on purpose: a bare `torch` would resolve to a multi-GB CUDA build.
+  echo "[setup] installing torch==2.13.0 (CPU build)" >&2
+  "$VPY" -m pip install -q torch==2.13.0
+fi
+need=()
+for mod in scikit_build_core:scikit-build-core ninja:ninja pytest:pytest hypothesis:hypothesis numpy:numpy; do
+  "$VPY" -c "import ${mod%%:*}" >/dev/null 2>&1 || need+=("${mod##*:}")
+done
+if [ ${#need[@]} -gt 0 ]; then
+  echo "[setup] installing ${need[*]}" >&2
+  "$VPY" -m pip install -q "${need[@]}"
+fi
+echo "[setup] building sparse_wam_rt against torch $("$VPY" -c 'import torch; print(torch.__version__)')" >&2
+"$VPY" -m pip install -q --no-build-isolation --no-deps -e .
+
+case "$job" in
+  test)  exec "$VPY" -m pytest -q -p no:cacheprovider "$@" ;;
+  demo)  exec "$VPY" -m sparse_wam_rt demo "$@" ;;
+  bench) exec "$VPY" bench/kernels.py "$@" ;;
+  *) echo "unknown job '$job' (expected test, demo or bench)" >&2; exit 2 ;;
+esac
