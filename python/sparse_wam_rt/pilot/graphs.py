@@ -1,0 +1,138 @@
+"""Execution backends for fixed-shape steps: eager, CUDA graphs, torch.compile.
+
+A Sparse-WAM sparse step has the same sequence length at every step of every
+chunk, so it can be recorded once as a CUDA graph and replayed: the replay
+launches the whole forward with one call, which matters most where an H100 is
+under-used (a few hundred tokens). The dense baseline gets the same treatment,
+so that speedups compare like with like.
+
+``StaticStep`` wraps a function of tensors. It owns static input buffers of
+the shapes seen at construction; each call checks the new inputs against them
+(shape, dtype, device: a mismatch is an error, never a silent re-record),
+copies them in, and replays. On the CPU (or with ``capture=False``) it runs the
+function directly but keeps the same checks and buffer refresh, so that the
+logic is testable without a GPU.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import torch
+
+__all__ = ["BACKENDS", "resolve_backend", "StaticStep", "compile_step"]
+
+#: Execution backends a user can ask for. ``"auto"`` picks the fastest that
+#: works on the device: CUDA graphs on a GPU, eager on the CPU.
+BACKENDS = ("auto", "eager", "graphs", "compile", "compile+graphs")
+
+
+def resolve_backend(backend: str, device: torch.device | str) -> str:
+    """Turns ``"auto"`` into a concrete backend for ``device`` and checks the name.
+
+    CUDA graphs need a CUDA device: asking for them elsewhere is an error.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    device = torch.device(device)
+    if backend == "auto":
+        return "graphs" if device.type == "cuda" else "eager"
+    if "graphs" in backend and device.type != "cuda":
+        raise ValueError(f"backend {backend!r} needs a CUDA device, got {device}")
+    return backend
+
+
+def compile_step(fn: Callable) -> Callable:
+    """``torch.compile(fullgraph=True)`` with static shapes: the sparse and
+    dense steps never change shape within a policy, so no dynamic shapes."""
+    return torch.compile(fn, fullgraph=True, dynamic=False)
+
+
+@dataclass(frozen=True)
+class _Spec:
+    shape: tuple
+    dtype: torch.dtype
+    device: torch.device
+
+
+def _flat_tensors(name: str, values: Sequence) -> list[torch.Tensor]:
+    for i, v in enumerate(values):
+        if not isinstance(v, torch.Tensor):
+            raise TypeError(f"{name}[{i}] must be a tensor, got {type(v).__name__}")
+    return list(values)
+
+
+class StaticStep:
+    """A fixed-shape step ``fn(*inputs) -> tensor or tuple of tensors``, replayed.
+
+    Args:
+        fn: the step; pure function of its tensor inputs (module parameters
+            and buffers captured by closure are fine: graphs read them in place).
+        example_inputs: tensors with the shapes/dtypes/devices every later call
+            uses; they seed the static buffers.
+        capture: record a CUDA graph (needs CUDA tensors). ``False`` runs ``fn``
+            eagerly with the same checks.
+        warmup: eager runs before capture (lets lazy initialisation, cuBLAS
+            handles and torch.compile's first call happen outside the graph).
+        pool: optional graph memory pool shared with other StaticSteps.
+
+    Outputs of a captured step live in static buffers that the next replay
+    overwrites: clone them if they must outlive it.
+    """
+
+    def __init__(self, fn: Callable, example_inputs: Sequence[torch.Tensor], *, capture: bool,
+                 warmup: int = 2, pool=None):
+        inputs = _flat_tensors("example_inputs", example_inputs)
+        self._fn = fn
+        self._specs = [_Spec(tuple(t.shape), t.dtype, t.device) for t in inputs]
+        self._static = [t.detach().clone() for t in inputs]
+        self.captured = bool(capture)
+        self.replays = 0
+        self._graph = None
+        self._outputs = None
+        if not self.captured:
+            return
+        if any(t.device.type != "cuda" for t in inputs):
+            raise ValueError("StaticStep(capture=True) needs every example input on a CUDA device")
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side), torch.no_grad():
+            for _ in range(max(warmup, 1)):
+                fn(*self._static)
+        torch.cuda.current_stream().wait_stream(side)
+        self._graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self._graph, pool=pool), torch.no_grad():
+            self._outputs = fn(*self._static)
+
+    @property
+    def pool(self):
+        """The graph's memory pool, to share with steps replayed in sequence."""
+        return self._graph.pool() if self._graph is not None else None
+
+    def refresh(self, *inputs: torch.Tensor) -> None:
+        """Copies ``inputs`` into the static buffers after checking them."""
+        inputs = _flat_tensors("inputs", inputs)
+        if len(inputs) != len(self._specs):
+            raise ValueError(f"StaticStep takes {len(self._specs)} inputs, got {len(inputs)}")
+        for i, (t, spec) in enumerate(zip(inputs, self._specs)):
+            if tuple(t.shape) != spec.shape or t.dtype != spec.dtype or t.device != spec.device:
+                raise ValueError(
+                    f"input {i} must be {spec.shape} {spec.dtype} on {spec.device} as at capture, "
+                    f"got {tuple(t.shape)} {t.dtype} on {t.device}")
+        for buf, t in zip(self._static, inputs):
+            if buf.data_ptr() != t.data_ptr():
+                buf.copy_(t)
+
+    def __call__(self, *inputs: torch.Tensor):
+        self.refresh(*inputs)
+        self.replays += 1
+        if self._graph is None:
+            with torch.no_grad():
+                return self._fn(*self._static)
+        self._graph.replay()
+        return self._outputs
+
+    def static_inputs(self) -> list[torch.Tensor]:
+        """The static input buffers (write into them directly to skip a copy)."""
+        return list(self._static)

@@ -1,0 +1,61 @@
+"""The fixed-shape execution backends: buffer refresh and shape checks run on
+the CPU; capture and replay run where a GPU is present."""
+
+import pytest
+import torch
+
+from sparse_wam_rt.pilot.graphs import StaticStep, resolve_backend
+
+
+def affine(x, index):
+    return x * 2 + index.to(x.dtype).unsqueeze(-1), x.sum()
+
+
+def test_resolve_backend():
+    assert resolve_backend("auto", "cpu") == "eager"
+    assert resolve_backend("auto", "cuda") == "graphs"
+    assert resolve_backend("compile", "cpu") == "compile"
+    with pytest.raises(ValueError, match="needs a CUDA device, got cpu"):
+        resolve_backend("graphs", "cpu")
+    with pytest.raises(ValueError, match="backend must be one of"):
+        resolve_backend("fast", "cpu")
+
+
+def test_static_step_refreshes_buffers_and_checks_shapes():
+    g = torch.Generator().manual_seed(3)
+    x0, i0 = torch.randn(2, 5, 3, generator=g), torch.randint(0, 9, (2, 5), generator=g)
+    step = StaticStep(affine, [x0, i0], capture=False)
+    x1, i1 = torch.randn(2, 5, 3, generator=g), torch.randint(0, 9, (2, 5), generator=g)
+    out, total = step(x1, i1)
+    torch.testing.assert_close(out, affine(x1, i1)[0])
+    torch.testing.assert_close(total, x1.sum())
+    # The static buffers now hold the new inputs, not copies of the example.
+    assert torch.equal(step.static_inputs()[0], x1) and not torch.equal(step.static_inputs()[0], x0)
+    assert step.replays == 1 and not step.captured
+    with pytest.raises(ValueError, match=r"input 0 must be \(2, 5, 3\) torch.float32 on cpu as at capture, got \(2, 6, 3\)"):
+        step(torch.randn(2, 6, 3), i1)
+    with pytest.raises(ValueError, match="input 1 must be .*torch.int64.*got .*torch.int32"):
+        step(x1, i1.int())
+    with pytest.raises(ValueError, match="takes 2 inputs, got 1"):
+        step(x1)
+    with pytest.raises(TypeError, match=r"inputs\[1\] must be a tensor"):
+        step(x1, 3)
+
+
+def test_static_step_capture_needs_cuda_tensors():
+    with pytest.raises(ValueError, match="needs every example input on a CUDA device"):
+        StaticStep(affine, [torch.randn(2, 3, 1), torch.zeros(2, 3, dtype=torch.long)], capture=True)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_cuda_graph_replay_matches_eager():
+    g = torch.Generator(device="cuda").manual_seed(5)
+    x = torch.randn(4, 33, 7, device="cuda", generator=g)
+    idx = torch.randint(0, 50, (4, 33), device="cuda", generator=g)
+    step = StaticStep(affine, [x, idx], capture=True)
+    for _ in range(3):
+        x2 = torch.randn(4, 33, 7, device="cuda", generator=g)
+        i2 = torch.randint(0, 50, (4, 33), device="cuda", generator=g)
+        out, total = step(x2, i2)
+        ref_out, ref_total = affine(x2, i2)
+        assert torch.equal(out, ref_out) and torch.allclose(total, ref_total)
