@@ -101,7 +101,7 @@ endif()
 if(_with_cuda)
   target_compile_definitions(_C PRIVATE SPARSE_WAM_RT_WITH_CUDA USE_CUDA)
   target_compile_options(_C PRIVATE
-    $<$<COMPILE_LANGUAGE:CUDA>:-O3 --use_fast_math=false -lineinfo --expt-relaxed-constexpr>)
+    $<$<COMPILE_LANGUAGE:CUDA>:-O3 -lineinfo --expt-relaxed-constexpr>)
   target_link_libraries(_C PRIVATE c10_cuda torch_cuda CUDA::cudart)
 endif()
 

@@ -1,0 +1,406 @@
+// layer_quality and select_tokens on the GPU (ALGORITHM.md sections 2-3),
+// framework-free.
+//
+// scores (B, L, F, Ns), float32 / fp16 / bf16, contiguous. All selection
+// arithmetic is float64 and follows python/sparse_wam_rt/reference.py term by
+// term (same sanitising, same formulas, torch's summation order for the sums
+// over layers and frames, Welford for the population std as torch computes it),
+// so the indices agree with the reference except on near-ties. No host
+// synchronisation, no dynamic shapes; every ranking is exact and deterministic:
+// "larger key first, equal keys to the smaller index" becomes an order on
+// (order_key(x), index) pairs, and the k best of a set are found by a
+// block-wide radix select on the 64-bit keys plus an index-ordered scan for the
+// elements equal to the threshold.
+//
+// Four launches for select_tokens (one for layer_quality):
+//   1. quality_kernel   grid B*L        R, E, Q per (sample, layer): Q as float64
+//   2. values_kernel    grid (tiles, B) V (core layers), V_all (all layers) per
+//                                       (f, j): order keys of V, of max_f V, and
+//                                       of the anchor key mu / (1 + lambda CV)
+//   3. core_kernel      grid (F, B)     candidate pool (top Ns-Ks of max_f V) and
+//                                       frame f's Kc core tokens inside it
+//   4. anchors_kernel   grid B          anchors (top Ks of the anchor key outside
+//                                       every core set), then each frame's kept
+//                                       positions, ascending, into the output
+#pragma once
+
+#include "common.cuh"
+
+namespace sparse_wam_rt {
+namespace cuda {
+
+template <typename T>
+__device__ __forceinline__ double load_sanitised(const T* p) {
+  return sanitised_score(static_cast<double>(to_float(*p)));
+}
+
+// ---- 1. layer quality ---------------------------------------------------------------
+// One block per (b, l). Warp w handles frames w, w + nwarps, ...; frame mass
+// and entropy sums go lane-strided then through a fixed xor tree.
+template <typename T>
+__global__ void __launch_bounds__(256) quality_kernel(const T* __restrict__ scores, int F, int Ns,
+                                                      float* R, float* E, float* Q,
+                                                      double* Q64) {
+  __shared__ double warp_mass[32], warp_ent[32];
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, nwarps = blockDim.x >> 5;
+  const long long bl = blockIdx.x;
+  const T* s = scores + bl * F * Ns;
+  double my_mass = 0.0, my_ent = 0.0;  // this warp's frames, in order (lane 0's copy is used)
+  for (int f = warp; f < F; f += nwarps) {
+    const T* row = s + (long long)f * Ns;
+    double m = 0.0;
+    for (int j = lane; j < Ns; j += 32) m = __dadd_rn(m, load_sanitised(row + j));
+    m = warp_sum(m);
+    double e = 0.0;
+    if (m > 0.0) {
+      for (int j = lane; j < Ns; j += 32) {
+        const double sb = __ddiv_rn(load_sanitised(row + j), m);
+        if (sb > 0.0) e = __dadd_rn(e, __dmul_rn(sb, log(sb)));
+      }
+      e = warp_sum(e);
+    }
+    my_mass = __dadd_rn(my_mass, m);
+    my_ent = __dadd_rn(my_ent, e);
+  }
+  if (lane == 0) {
+    warp_mass[warp] = my_mass;
+    warp_ent[warp] = my_ent;
+  }
+  __syncthreads();
+  if (threadIdx.x == 0) {
+    double total = 0.0, ent = 0.0;
+    for (int w = 0; w < nwarps; ++w) {
+      total = __dadd_rn(total, warp_mass[w]);
+      ent = __dadd_rn(ent, warp_ent[w]);
+    }
+    const double norm = Ns > 1 ? __dmul_rn(static_cast<double>(F), log(static_cast<double>(Ns))) : 1.0;
+    const double r = __ddiv_rn(total, static_cast<double>(F));
+    const double e = __ddiv_rn(-ent, norm);
+    const double q = __dmul_rn(r, __dsub_rn(1.0, e));
+    if (R) R[bl] = static_cast<float>(r);
+    if (E) E[bl] = static_cast<float>(e);
+    if (Q) Q[bl] = static_cast<float>(q);
+    if (Q64) Q64[bl] = q;
+  }
+}
+
+// ---- 2. V, V_all and the per-position keys ---------------------------------------------
+// Block (tile of TJ positions, sample b). Dynamic shared memory:
+//   double Qs[L]; double vall[F*TJ]; unsigned long long vk[F*TJ]; int order[L].
+template <typename T>
+__global__ void __launch_bounds__(256) values_kernel(const T* __restrict__ scores,
+                                                     const double* __restrict__ Q64, int L, int F,
+                                                     int Ns, int k_layers, int TJ, double lam,
+                                                     unsigned long long* vkey,
+                                                     unsigned long long* maxkey,
+                                                     unsigned long long* stabkey) {
+  extern __shared__ unsigned long long smem_u64[];
+  double* Qs = reinterpret_cast<double*>(smem_u64);
+  double* vall = Qs + L;
+  unsigned long long* vk = reinterpret_cast<unsigned long long*>(vall + F * TJ);
+  int* order = reinterpret_cast<int*>(vk + F * TJ);
+  __shared__ double tot_core, tot_all;
+
+  const int b = blockIdx.y;
+  const int j0 = blockIdx.x * TJ;
+  for (int l = threadIdx.x; l < L; l += blockDim.x) Qs[l] = Q64[(long long)b * L + l];
+  __syncthreads();
+  // Rank of each layer by Q (ties to the lower layer): order[rank] = layer.
+  for (int l = threadIdx.x; l < L; l += blockDim.x) {
+    int rank = 0;
+    for (int m = 0; m < L; ++m) rank += ranks_before(Qs[m], m, Qs[l], l) ? 1 : 0;
+    order[rank] = l;
+  }
+  __syncthreads();
+  if (threadIdx.x == 0) {
+    double tc = 0.0, ta = 0.0;
+    for (int r = 0; r < k_layers; ++r) tc = __dadd_rn(tc, Qs[order[r]]);
+    for (int l = 0; l < L; ++l) ta = __dadd_rn(ta, Qs[l]);
+    tot_core = tc;
+    tot_all = ta;
+  }
+  __syncthreads();
+
+  const long long layer_stride = (long long)F * Ns;
+  const T* sb = scores + (long long)b * L * layer_stride;
+  const double tc = tot_core, ta = tot_all;
+  for (int pidx = threadIdx.x; pidx < F * TJ; pidx += blockDim.x) {
+    const int f = pidx / TJ, jl = pidx % TJ, j = j0 + jl;
+    if (j >= Ns) continue;
+    const T* col = sb + (long long)f * Ns + j;
+    // reference: (q_sel[:, None, None] * s_sel).sum(0) / q_sel.sum(), or s_sel.mean(0)
+    double v, va;
+    if (tc != 0.0) {
+      v = torch_outer_sum(k_layers, [&](int r) {
+        const int l = order[r];
+        return __dmul_rn(Qs[l], load_sanitised(col + l * layer_stride));
+      });
+      v = __ddiv_rn(v, tc);
+    } else {
+      v = torch_outer_sum(k_layers,
+                          [&](int r) { return load_sanitised(col + order[r] * layer_stride); });
+      v = __ddiv_rn(v, static_cast<double>(k_layers));
+    }
+    if (ta != 0.0) {
+      va = torch_outer_sum(L, [&](int l) {
+        return __dmul_rn(Qs[l], load_sanitised(col + l * layer_stride));
+      });
+      va = __ddiv_rn(va, ta);
+    } else {
+      va = torch_outer_sum(L, [&](int l) { return load_sanitised(col + l * layer_stride); });
+      va = __ddiv_rn(va, static_cast<double>(L));
+    }
+    const unsigned long long key = order_key(v);
+    vk[pidx] = key;
+    vall[pidx] = va;
+    vkey[((long long)b * F + f) * Ns + j] = key;
+  }
+  __syncthreads();
+  for (int jl = threadIdx.x; jl < TJ; jl += blockDim.x) {
+    const int j = j0 + jl;
+    if (j >= Ns) continue;
+    unsigned long long mk = 0ull;
+    for (int f = 0; f < F; ++f) mk = max(mk, vk[f * TJ + jl]);
+    // mu = V_all.mean(0); std = V_all.std(0, unbiased=False) (torch: Welford).
+    const double mu = __ddiv_rn(torch_outer_sum(F, [&](int f) { return vall[f * TJ + jl]; }),
+                                static_cast<double>(F));
+    double mean = 0.0, m2 = 0.0;
+    for (int f = 0; f < F; ++f) {
+      const double x = vall[f * TJ + jl];
+      const double delta = __dsub_rn(x, mean);
+      mean = __dadd_rn(mean, __ddiv_rn(delta, static_cast<double>(f + 1)));
+      m2 = __dadd_rn(m2, __dmul_rn(delta, __dsub_rn(x, mean)));
+    }
+    const double sd = __dsqrt_rn(__ddiv_rn(m2, static_cast<double>(F)));
+    const double cv = mu > 0.0 ? __ddiv_rn(sd, mu) : 0.0;
+    const double stab = __ddiv_rn(mu, __dadd_rn(1.0, __dmul_rn(lam, cv)));
+    maxkey[(long long)b * Ns + j] = mk;
+    stabkey[(long long)b * Ns + j] = order_key(stab);
+  }
+}
+
+// ---- block-wide exact top-k -------------------------------------------------------------
+struct TopKShared {
+  unsigned int hist[256];
+  unsigned long long part_and[32], part_or[32];
+  unsigned int part_cnt[32];
+  unsigned long long prefix;
+  int shift, width, k_rem, mode;
+};
+
+enum : int { kSearch = 0, kExact = 1, kTies = 2, kAll = 3, kNone = 4 };
+
+// Among the candidates i in [0, n) (cand(i)), marks the k best by
+// (key(i) descending, i ascending): store(i, selected) is called once for every
+// i in [0, n), by some thread. All threads of the block must call this with the
+// same arguments; blockDim.x must be a multiple of 32. Ends with the block in
+// sync only for `s`; the caller syncs before reading what store() wrote.
+template <class Cand, class Key, class Store>
+__device__ void block_top_k(int n, int k, Cand cand, Key key, Store store, TopKShared& s) {
+  const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5, nwarps = blockDim.x >> 5;
+  const int bs = blockDim.x;
+  // Bits shared by all candidates, and their number.
+  unsigned long long a = ~0ull, o = 0ull;
+  unsigned int cnt = 0;
+  for (int i = tid; i < n; i += bs)
+    if (cand(i)) {
+      const unsigned long long u = key(i);
+      a &= u;
+      o |= u;
+      ++cnt;
+    }
+#pragma unroll
+  for (int off = 16; off > 0; off >>= 1) {
+    a &= __shfl_xor_sync(kFullMask, a, off);
+    o |= __shfl_xor_sync(kFullMask, o, off);
+  }
+  cnt = __reduce_add_sync(kFullMask, cnt);
+  if (lane == 0) {
+    s.part_and[warp] = a;
+    s.part_or[warp] = o;
+    s.part_cnt[warp] = cnt;
+  }
+  __syncthreads();
+  if (tid == 0) {
+    unsigned long long aa = ~0ull, oo = 0ull;
+    unsigned int c = 0;
+    for (int w = 0; w < nwarps; ++w) {
+      aa &= s.part_and[w];
+      oo |= s.part_or[w];
+      c += s.part_cnt[w];
+    }
+    s.k_rem = k;
+    if (k <= 0) {
+      s.mode = kNone;
+    } else if (static_cast<unsigned int>(k) >= c) {
+      s.mode = kAll;
+    } else if (aa == oo) {  // every candidate has the same key: ties only
+      s.mode = kTies;
+      s.prefix = aa;
+      s.shift = 0;
+    } else {
+      const int hb = 63 - __clzll(static_cast<long long>(aa ^ oo));  // highest differing bit
+      s.prefix = hb >= 63 ? 0ull : (aa & ~((2ull << hb) - 1ull));
+      s.shift = max(hb - 7, 0);
+      s.width = hb - s.shift + 1;
+      s.mode = kSearch;
+    }
+  }
+  __syncthreads();
+
+  // MSB-first radix select: find the bucket holding the k-th best, narrow the
+  // prefix, stop when the bucket holds exactly the number still needed (then
+  // every candidate with the prefix is in) or when all 64 bits are resolved.
+  while (s.mode == kSearch) {
+    const int shift = s.shift, width = s.width, hi = shift + width;
+    const unsigned long long prefix = s.prefix;
+    for (int i = tid; i < 256; i += bs) s.hist[i] = 0u;
+    __syncthreads();
+    for (int base = 0; base < n; base += bs) {
+      const int i = base + tid;
+      bool in = i < n && cand(i);
+      unsigned int digit = 0u;
+      if (in) {
+        const unsigned long long u = key(i);
+        in = hi >= 64 || (u >> hi) == (prefix >> hi);
+        digit = static_cast<unsigned int>(u >> shift) & ((1u << width) - 1u);
+      }
+      const unsigned int peers = __match_any_sync(kFullMask, in ? digit : 256u + lane);
+      if (in && lane == __ffs(peers) - 1) atomicAdd(&s.hist[digit], __popc(peers));
+    }
+    __syncthreads();
+    if (warp == 0) {
+      unsigned int h[8], lane_sum = 0u;
+#pragma unroll
+      for (int q = 0; q < 8; ++q) {
+        h[q] = s.hist[lane * 8 + q];
+        lane_sum += h[q];
+      }
+      unsigned int suffix = lane_sum;  // sum over lanes >= lane
+#pragma unroll
+      for (int off = 1; off < 32; off <<= 1) {
+        const unsigned int y = __shfl_down_sync(kFullMask, suffix, off);
+        if (lane + off < 32) suffix += y;
+      }
+      unsigned int above = suffix - lane_sum;  // candidates in higher buckets
+      const unsigned int need = static_cast<unsigned int>(s.k_rem);
+#pragma unroll
+      for (int q = 7; q >= 0; --q) {
+        if (above < need && need <= above + h[q]) {
+          const unsigned int rem = need - above;
+          s.prefix = prefix | (static_cast<unsigned long long>(lane * 8 + q) << shift);
+          s.k_rem = static_cast<int>(rem);
+          if (h[q] == rem) {
+            s.mode = kExact;
+          } else if (shift == 0) {
+            s.mode = kTies;
+          } else {
+            s.width = min(8, shift);
+            s.shift = shift - s.width;
+          }
+        }
+        above += h[q];
+      }
+    }
+    __syncthreads();
+  }
+
+  const int mode = s.mode, shift = s.shift, k_rem = s.k_rem;
+  const unsigned long long tkey = s.prefix >> shift;
+  if (mode != kTies) {
+    for (int i = tid; i < n; i += bs) {
+      bool sel = false;
+      if (mode == kAll) sel = cand(i);
+      else if (mode == kExact) sel = cand(i) && (key(i) >> shift) >= tkey;
+      store(i, sel);
+    }
+    return;
+  }
+  // Ties at the threshold: the k_rem smallest indices among keys == threshold.
+  __shared__ unsigned int tie_part[32];
+  int run = 0;
+  for (int base = 0; base < n; base += bs) {
+    const int i = base + tid;
+    bool c = i < n && cand(i);
+    const unsigned long long u = c ? key(i) : 0ull;
+    const bool eq = c && u == tkey;
+    const unsigned int bal = __ballot_sync(kFullMask, eq);
+    if (lane == 0) tie_part[warp] = __popc(bal);
+    __syncthreads();
+    int before = run, total = 0;
+    for (int w = 0; w < nwarps; ++w) {
+      if (w < warp) before += tie_part[w];
+      total += tie_part[w];
+    }
+    before += __popc(bal & ((1u << lane) - 1u));
+    if (i < n) store(i, c && (u > tkey || (eq && before < k_rem)));
+    run += total;
+    __syncthreads();
+  }
+}
+
+// ---- 3. pool and core tokens of frame f ---------------------------------------------------
+// Block (f, b); dynamic shared memory: Ns bytes (pool membership).
+__global__ void __launch_bounds__(256) core_kernel(const unsigned long long* __restrict__ vkey,
+                                                   const unsigned long long* __restrict__ maxkey,
+                                                   int F, int Ns, int core, int anchors,
+                                                   uint8_t* core_flags) {
+  extern __shared__ uint8_t pool[];
+  __shared__ TopKShared s;
+  const int f = blockIdx.x, b = blockIdx.y;
+  const unsigned long long* mk = maxkey + (long long)b * Ns;
+  const unsigned long long* vk = vkey + ((long long)b * F + f) * Ns;
+  uint8_t* out = core_flags + ((long long)b * F + f) * Ns;
+  block_top_k(
+      Ns, Ns - anchors, [](int) { return true; }, [&](int j) { return __ldg(mk + j); },
+      [&](int j, bool sel) { pool[j] = sel ? 1 : 0; }, s);
+  __syncthreads();
+  block_top_k(
+      Ns, core, [&](int j) { return pool[j] != 0; }, [&](int j) { return __ldg(vk + j); },
+      [&](int j, bool sel) { out[j] = sel ? 1 : 0; }, s);
+}
+
+// ---- 4. anchors and the output rows ----------------------------------------------------------
+// Block b; dynamic shared memory: 2*Ns bytes (free positions, anchors).
+__global__ void __launch_bounds__(256) anchors_kernel(const unsigned long long* __restrict__ stabkey,
+                                                      const uint8_t* __restrict__ core_flags,
+                                                      int F, int Ns, int anchors, int kept,
+                                                      long long* out) {
+  extern __shared__ uint8_t flags[];
+  uint8_t* is_free = flags;
+  uint8_t* is_anchor = flags + Ns;
+  __shared__ TopKShared s;
+  const int b = blockIdx.x;
+  const uint8_t* cf = core_flags + (long long)b * F * Ns;
+  for (int j = threadIdx.x; j < Ns; j += blockDim.x) {
+    uint8_t taken = 0;
+    for (int f = 0; f < F; ++f) taken |= cf[(long long)f * Ns + j];
+    is_free[j] = taken ? 0 : 1;
+  }
+  __syncthreads();
+  const unsigned long long* sk = stabkey + (long long)b * Ns;
+  block_top_k(
+      Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return __ldg(sk + j); },
+      [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; }, s);
+  __syncthreads();
+  // Frame f keeps core(f) | anchors, emitted in ascending order by a ballot scan.
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, nwarps = blockDim.x >> 5;
+  for (int f = warp; f < F; f += nwarps) {
+    const uint8_t* c = cf + (long long)f * Ns;
+    long long* row = out + ((long long)b * F + f) * kept;
+    int run = 0;
+    for (int base = 0; base < Ns; base += 32) {
+      const int j = base + lane;
+      const bool keep = j < Ns && (c[j] || is_anchor[j]);
+      const unsigned int bal = __ballot_sync(kFullMask, keep);
+      const int pos = run + __popc(bal & ((1u << lane) - 1u));
+      if (keep && pos < kept) row[pos] = j;
+      run += __popc(bal);
+    }
+    // Never leave a slot unwritten (cannot happen: |core(f)| + |anchors| == kept).
+    for (int pos = run + lane; pos < kept; pos += 32) row[pos] = -1;
+  }
+}
+
+}  // namespace cuda
+}  // namespace sparse_wam_rt

@@ -1,0 +1,196 @@
+"""The adapter protocol: everything the Pilot engine needs to know about a WAM.
+
+A WAM becomes a Sparse-WAM policy through a small adapter that says
+
+1. **the token layout** (``layout()``): which segments the joint attention
+   sequence holds, in which order, with F, Ns, H and the visibility rule;
+2. **the attention geometry** (``attention_spec()``): layers, query and
+   key/value heads, head dimension, softmax scale;
+3. **how to tokenise once per chunk** (``prepare()``): step-invariant inputs
+   (observation embedding, text K/V, rotary tables, which tokens are clean)
+   as a :class:`TokenContext`. Every tensor with a token axis is a
+   :class:`TokenTensor` that names the layout segments it covers; the engine
+   gathers the kept rows of those once per selection (that is how packed
+   sequences get their rotary tables and per-token modulation);
+4. **how to run one forward** (``forward()``) on a full *or* packed context
+   with the step's noisy latents and sigma, calling the engine's
+   ``attention(layer, q, k, v)`` at every joint-attention site. ``q`` is
+   (B, Nh, N, d) and ``k, v`` are (B, Nkv or Nh, N, d), after the model's
+   q/k normalisation and rotary embedding, with tokens in layout order. The
+   engine returns the attention output (B, Nh, N, d) computed under the
+   layout's visibility (any mask the model would have passed is replaced)
+   and, on profiled steps, records the log-sum-exp it produced.
+
+The forward must be token-wise except for attention (true of DiT blocks:
+norms, projections, modulation, FFNs and heads act per token), and must take
+its sequence lengths from the tensors it is given, never from a config: the
+packed forward is then the same code on a shorter sequence. Models that call
+``torch.nn.functional.scaled_dot_product_attention`` inside attention modules
+need no edit: :func:`sparse_wam_rt.adapters.route_sdpa` intercepts those
+calls (see ``adapters/twin_tower.py`` for a complete example).
+
+Latents travel as tokens: future latents (B, F*Ns, C) frame-major in layout
+order, actions (B, H, A).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import torch
+
+from .layout import TokenLayout
+
+__all__ = ["AttentionSpec", "TokenTensor", "TokenContext", "WAMAdapter", "AttentionFn"]
+
+#: ``attention(layer, q, k, v, scale=None) -> out``: the engine's side of an attention site.
+AttentionFn = Callable[..., torch.Tensor]
+
+
+@dataclass(frozen=True)
+class AttentionSpec:
+    """Geometry of the joint attention.
+
+    Attributes:
+        num_layers: L, joint-attention sites per forward (one per layer).
+        num_heads: Nh query heads.
+        num_kv_heads: Nkv key/value heads (GQA: query head h reads kv head
+            ``h // (Nh // Nkv)``); equal to Nh without GQA.
+        head_dim: d.
+        scale: softmax scale; ``None`` means ``d ** -0.5``.
+    """
+
+    num_layers: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+    scale: float | None = None
+
+    def __post_init__(self):
+        for name in ("num_layers", "num_heads", "num_kv_heads", "head_dim"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"AttentionSpec.{name} must be a positive int, got {v!r}")
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(f"AttentionSpec: num_heads={self.num_heads} must be a multiple of "
+                             f"num_kv_heads={self.num_kv_heads}")
+
+    @property
+    def softmax_scale(self) -> float:
+        """The scale actually used: ``scale`` or ``d ** -0.5``."""
+        return float(self.head_dim ** -0.5 if self.scale is None else self.scale)
+
+
+@dataclass
+class TokenTensor:
+    """A tensor with a token axis (dim 1) covering consecutive layout segments.
+
+    Attributes:
+        data: floating tensor (1 or B', n, ...), where n is the total length
+            of ``span``. A leading 1 broadcasts over the batch (e.g. rotary
+            tables); packing expands it to one row per sample, so the model
+            must accept a per-sample table of the same rank. Encode masks as
+            0/1 floats.
+        span: names of the segments covered, consecutive, in sequence order.
+    """
+
+    data: torch.Tensor
+    span: tuple[str, ...]
+
+
+@dataclass
+class TokenContext:
+    """Step-invariant inputs of one action chunk (full or packed).
+
+    Attributes:
+        tokens: per-token tensors the engine gathers when it packs.
+        extras: anything else the forward needs, passed through unchanged
+            (tensors without a token axis over the future segment, lists,
+            ``None``).
+        batch: B', rows per forward: B, or 2B when the unconditional branch
+            of classifier-free guidance is batched behind the conditional one.
+    """
+
+    tokens: Mapping[str, TokenTensor]
+    extras: Mapping[str, Any] = field(default_factory=dict)
+    batch: int = 1
+
+
+class WAMAdapter(abc.ABC):
+    """Describe a WAM to the engine (see the module docstring for the contract).
+
+    Subclasses set ``self.model`` (the ``nn.Module``) and implement the four
+    abstract methods; the other methods have defaults.
+    """
+
+    model: torch.nn.Module
+
+    @abc.abstractmethod
+    def layout(self) -> TokenLayout:
+        """The full (dense) token layout of one forward."""
+
+    @abc.abstractmethod
+    def attention_spec(self) -> AttentionSpec:
+        """Layers, heads and head dimension of the joint attention."""
+
+    @abc.abstractmethod
+    def prepare(self, conditions: Any, *, unconditional: bool) -> TokenContext:
+        """Tokenise one chunk's conditions over the full layout.
+
+        Args:
+            conditions: the model's own condition object (observation, text...).
+            unconditional: also build the unconditional branch and batch it
+                *behind* the conditional one (rows ``B..2B-1``).
+
+        Returns:
+            A :class:`TokenContext` with ``batch`` = B or 2B.
+        """
+
+    @abc.abstractmethod
+    def forward(self, context: TokenContext, x_future: torch.Tensor, x_action: torch.Tensor,
+                sigma: torch.Tensor, attention: AttentionFn) -> tuple[torch.Tensor, torch.Tensor]:
+        """One denoiser forward on a full or packed context.
+
+        Args:
+            context: from :meth:`prepare`, possibly packed by the engine.
+            x_future: (B', n_fut, C) noisy future tokens, n_fut = F*Ns or F*K.
+            x_action: (B', H, A) noisy actions.
+            sigma: (B',) float32 noise level in [0, 1].
+            attention: call ``attention(layer, q, k, v)`` at each joint site.
+
+        Returns:
+            ``(v_future (B', n_fut, C), v_action (B', H, A))`` flow-matching
+            velocities (any floating dtype).
+        """
+
+    # -- defaults ------------------------------------------------------------
+
+    def latent_shapes(self) -> tuple[int, int]:
+        """``(C, A)``: channels per future latent token and action dimension."""
+        raise NotImplementedError(f"{type(self).__name__} must implement latent_shapes()")
+
+    def batch_size(self, conditions: Any) -> int:
+        """B of a condition object (default: dim 0 of its first tensor field)."""
+        if isinstance(conditions, torch.Tensor):
+            return conditions.shape[0]
+        values = conditions.values() if isinstance(conditions, Mapping) else vars(conditions).values()
+        for v in values:
+            if isinstance(v, torch.Tensor):
+                return v.shape[0]
+        raise TypeError(f"cannot infer the batch size of {type(conditions).__name__}: override batch_size()")
+
+    def sampler_defaults(self) -> dict:
+        """Default sampler settings (``num_steps``, ``shift``, ``guidance_scale``)."""
+        return {}
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the model's first parameter."""
+        return next(self.model.parameters()).device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """Dtype of the model's first parameter."""
+        return next(self.model.parameters()).dtype

@@ -1,0 +1,76 @@
+"""Adapter for :class:`~sparse_wam_rt.models.twin_tower.TwinTowerWAM` (the bring-your-own-WAM example).
+
+The model's code is untouched. The adapter
+
+1. describes its token layout: ``[actions H | observation Ns | future F*Ns]``
+   and the visibility its boolean mask encodes;
+2. builds the step-invariant inputs once per chunk: the complex rotary
+   factors (stored as real pairs so the engine can gather them per token) and
+   the observation's clean flag;
+3. replays the model's ``forward`` with its own submodules, taking lengths
+   from the (possibly packed) tensors, inside :func:`route_sdpa` so that each
+   layer's ``JointSelfAttention`` SDPA call reaches the engine.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..models.twin_tower import TwinTowerWAM
+from .base import AttentionSpec, TokenContext, TokenTensor, WAMAdapter
+from .intercept import route_sdpa
+from .layout import Segment, TokenLayout
+
+__all__ = ["TwinTowerAdapter"]
+
+
+class TwinTowerAdapter(WAMAdapter):
+    """Conditions: the observation frame, a tensor (B, Ns, latent_dim). No guidance."""
+
+    def __init__(self, model: TwinTowerWAM):
+        self.model = model
+        self.cfg = model.cfg
+
+    def layout(self) -> TokenLayout:
+        c = self.cfg
+        return TokenLayout(
+            segments=(Segment("act", c.horizon, "action"), Segment("obs", c.frame_tokens, "context"),
+                      Segment("fut", c.frames * c.frame_tokens, "future")),
+            future_frames=c.frames, tokens_per_frame=c.frame_tokens,
+            visibility={"act": ("act", "obs", "fut"), "obs": ("obs",), "fut": ("obs", "fut")},
+            frame_grid=tuple(c.views))
+
+    def attention_spec(self) -> AttentionSpec:
+        c = self.cfg
+        # The model repeats kv heads before SDPA, so the engine sees Nh key heads.
+        return AttentionSpec(c.depth, c.heads, c.heads, c.head_dim)
+
+    def latent_shapes(self):
+        return self.cfg.latent_dim, self.cfg.action_dim
+
+    def prepare(self, obs: torch.Tensor, *, unconditional: bool) -> TokenContext:
+        if unconditional:
+            raise ValueError("TwinTowerWAM has no condition to drop: use guidance_scale=1.0")
+        m, c = self.model, self.cfg
+        freqs = torch.view_as_real(m.joint_freqs().to(obs.device))[None]           # (1, N, d/2, 2)
+        n_video = (c.frames + 1) * c.frame_tokens
+        clean = torch.zeros(1, n_video, 1, device=obs.device)
+        clean[:, :c.frame_tokens] = 1.0
+        return TokenContext(
+            tokens={"freqs": TokenTensor(freqs, ("act", "obs", "fut")),
+                    "clean": TokenTensor(clean, ("obs", "fut"))},
+            extras={"obs": obs}, batch=obs.shape[0])
+
+    def forward(self, context, x_future, x_action, sigma, attention):
+        m = self.model
+        obs = context.extras["obs"]
+        freqs = torch.view_as_complex(context.tokens["freqs"].data)[:, :, None]   # (1|B, N, 1, d/2)
+        clean = context.tokens["clean"].data[..., 0]                               # (1|B, Nv)
+        video = m.video_in(torch.cat([obs, x_future], 1))
+        a = m.action_in(x_action)
+        ev = m.video_time(sigma[:, None] * (1 - clean))
+        ea = m.action_time(sigma)[:, None]
+        with route_sdpa([layer.attn for layer in m.layers], attention):
+            for layer in m.layers:
+                a, video = layer(a, video, ea, ev, freqs, None)
+        return m.video_out(video[:, obs.shape[1]:]), m.action_out(a)

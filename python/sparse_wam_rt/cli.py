@@ -1,0 +1,283 @@
+"""Command line: ``python -m sparse_wam_rt demo|presets``.
+
+``demo`` runs dense and Sparse-WAM inference of a reference WAM on the same
+seeded inputs and prints one table: median latency per action chunk,
+speedup, FLOPs as % of dense, relative error of the sparse action chunk (and
+future latents) against the dense one, mean cross-step and cross-frame
+attention overlap (from a separate diagnostic chunk that profiles every step
+densely, off the timed path), and tokens kept per frame. ``--json`` writes the
+same figures under stable keys; ``--heatmap`` writes a PNG of each future
+frame's scores with its kept tokens framed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+
+import torch
+
+__all__ = ["main", "build_parser", "run_demo", "Progress"]
+
+_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+class Progress:
+    """A one-line progress bar on stderr (no dependency). Disabled: silent."""
+
+    def __init__(self, total: int, enabled: bool, label: str = "", width: int = 28, stream=None):
+        self.total, self.enabled, self.label, self.width = max(total, 1), enabled, label, width
+        self.stream = stream or sys.stderr
+        self.done = 0
+
+    def step(self, note: str = "") -> None:
+        """Advances by one and redraws."""
+        self.done += 1
+        if not self.enabled:
+            return
+        filled = self.width * self.done // self.total
+        bar = "#" * filled + "." * (self.width - filled)
+        self.stream.write(f"\r{self.label} [{bar}] {self.done}/{self.total} {note:<12}")
+        self.stream.flush()
+
+    def close(self) -> None:
+        """Ends the line."""
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated step numbers, got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with the ``demo`` and ``presets`` subcommands."""
+    from .models.presets import preset_names
+
+    parser = argparse.ArgumentParser(
+        prog="python -m sparse_wam_rt",
+        description="Sparse-WAM / Pilot: action-guided sparse inference for world action models.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    demo = sub.add_parser(
+        "demo", help="dense vs Sparse-WAM inference on the same seeded inputs (one table)",
+        description="Runs dense and Sparse-WAM inference of a reference WAM (seeded random weights) on "
+                    "the same seeded inputs and prints latency, speedup, FLOPs, errors, attention overlaps "
+                    "and tokens kept per frame.")
+    demo.add_argument("--preset", default="tiny", choices=preset_names(), help="model preset (default: tiny)")
+    demo.add_argument("--scaled", action="store_true",
+                      help="use a CPU-sized copy of the preset (same structure, budgets scaled to its Ns)")
+    demo.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    demo.add_argument("--dtype", default="float32", choices=list(_DTYPES), help="model dtype (default: float32)")
+    demo.add_argument("--core", type=int, default=None, help="Kc core tokens per frame (default: the preset's)")
+    demo.add_argument("--anchors", type=int, default=None, help="Ks shared anchors per frame (default: the preset's)")
+    demo.add_argument("--full-steps", type=_int_list, default=None, metavar="K,K,...",
+                      help="denoising steps that run dense and refresh the selection (default: 0)")
+    demo.add_argument("--steps", type=int, default=None, help="denoising steps (default: the preset's)")
+    demo.add_argument("--chunks", type=int, default=None,
+                      help="timed action chunks (default: 5 on the CPU, 30 on CUDA as in the paper)")
+    demo.add_argument("--warmup", type=int, default=None,
+                      help="untimed warm-up chunks per mode (default: 1 on the CPU, 5 on CUDA)")
+    demo.add_argument("--batch", type=int, default=1, help="samples per chunk (default: 1)")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the weights, inputs and noise (default: 0)")
+    demo.add_argument("--json", metavar="PATH", default=None, help="write the figures as JSON")
+    demo.add_argument("--heatmap", metavar="PATH", default=None,
+                      help="write a PNG of each future frame's core scores with the kept tokens framed "
+                           "(first sample of the first timed chunk)")
+    demo.add_argument("--progress", choices=("auto", "on", "off"), default="auto",
+                      help="progress bar on stderr (auto: when stderr is a terminal)")
+    demo.set_defaults(handler=run_demo)
+    presets = sub.add_parser("presets", help="list the model presets and their paper settings")
+    presets.set_defaults(handler=list_presets)
+    return parser
+
+
+def list_presets(args) -> dict:
+    """Prints one line per preset: shapes, sampler and paper budgets."""
+    from .models.presets import PRESETS
+    from .pilot.config import PAPER_SETTINGS
+
+    for name, cfg in PRESETS.items():
+        s = PAPER_SETTINGS[name]
+        print(f"{name:14s} L={cfg.num_layers:<3d} hidden={cfg.video_hidden}/{cfg.action_hidden} "
+              f"heads={cfg.num_heads}/{cfg.num_kv_heads}x{cfg.head_dim} Ns={cfg.tokens_per_frame} "
+              f"F={cfg.future_frames} H={cfg.action_horizon} steps={cfg.num_steps} w={cfg.guidance_scale} "
+              f"Kc/Ks={s['core']}/{s['anchors']}")
+    return {}
+
+
+def _timed(fn, device: torch.device):
+    """(result, milliseconds), synchronised at both ends (CUDA events on a GPU)."""
+    if device.type == "cuda":
+        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        torch.cuda.synchronize(device)
+        start.record()
+        out = fn()
+        end.record()
+        torch.cuda.synchronize(device)
+        return out, start.elapsed_time(end)
+    t0 = time.perf_counter()
+    out = fn()
+    return out, (time.perf_counter() - t0) * 1e3
+
+
+def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30))
+
+
+def _sparse_config(args, cfg, base_name):
+    from .models.presets import get_preset
+    from .pilot.config import PAPER_SETTINGS, SparseConfig
+
+    paper = dict(PAPER_SETTINGS[base_name])
+    if args.scaled:
+        # Keep the paper's budget as a fraction of Ns on the smaller frames.
+        ratio = cfg.tokens_per_frame / get_preset(base_name).tokens_per_frame
+        paper["core"] = max(1, round(paper["core"] * ratio))
+        paper["anchors"] = max(0, round(paper["anchors"] * ratio))
+        paper["informative_layers"] = min(paper.get("informative_layers", 6), cfg.num_layers)
+    if args.core is not None:
+        paper["core"] = args.core
+    if args.anchors is not None:
+        paper["anchors"] = args.anchors
+    if args.full_steps is not None:
+        paper["full_steps"] = args.full_steps
+    return SparseConfig(**paper)
+
+
+def run_demo(args) -> dict:
+    """Runs the demo for parsed ``args``; prints the table and returns the figures."""
+    from .heatmap import render_selection_heatmap, write_png
+    from .models.flops import chunk_flops
+    from .models.presets import build_model, example_inputs, get_preset, scaled_down
+    from .pilot.measures import core_score_maps, cross_frame_overlap, cross_step_overlap
+    from .pilot.policy import enable
+    from .pilot.schedule import SamplerConfig
+
+    device, dtype = torch.device(args.device), _DTYPES[args.dtype]
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {args.device}: no CUDA device is available")
+    on_gpu = device.type == "cuda"
+    args.chunks = args.chunks if args.chunks is not None else (30 if on_gpu else 5)
+    args.warmup = args.warmup if args.warmup is not None else (5 if on_gpu else 1)
+    for name in ("chunks", "batch"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.warmup < 0:
+        raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
+    cfg = get_preset(args.preset)
+    if args.scaled:
+        cfg = scaled_down(cfg)
+    sampler = SamplerConfig(num_steps=args.steps or cfg.num_steps, shift=cfg.shift,
+                            guidance_scale=cfg.guidance_scale)
+    sparse = _sparse_config(args, cfg, args.preset)
+    model = build_model(cfg, seed=args.seed, device=device, dtype=dtype)
+    policy = enable(model, sparse, sampler=sampler)  # validates everything before any compute
+
+    chunks = []
+    for i in range(args.chunks):
+        g = torch.Generator().manual_seed(args.seed * 100003 + i + 1)
+        chunks.append((example_inputs(cfg, args.batch, generator=g, device=device),
+                       policy.engine.initial_noise(args.batch, g)))
+    show = args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
+    bar = Progress(2 * (args.warmup + args.chunks) + 1, show, label=f"demo {cfg.name}")
+    for _ in range(args.warmup):
+        policy.sample_dense(chunks[0][0], noise=chunks[0][1])
+        bar.step("warm-up")
+        policy.sample(chunks[0][0], noise=chunks[0][1])
+        bar.step("warm-up")
+    dense_ms, sparse_ms, act_err, lat_err, first_sparse = [], [], [], [], None
+    for inputs, noise in chunks:
+        dense, t_dense = _timed(lambda: policy.sample_dense(inputs, noise=noise), device)
+        bar.step("dense")
+        sparse_out, t_sparse = _timed(lambda: policy.sample(inputs, noise=noise), device)
+        bar.step("sparse")
+        dense_ms.append(t_dense)
+        sparse_ms.append(t_sparse)
+        act_err.append(_rel_err(sparse_out.actions, dense.actions))
+        lat_err.append(_rel_err(sparse_out.future_latents, dense.future_latents))
+        first_sparse = first_sparse or sparse_out
+    diagnostic = policy.profile_steps(chunks[0][0], noise=chunks[0][1])
+    bar.step("diagnostic")
+    bar.close()
+
+    k_layers = sparse.informative_layers
+    kept, ns = sparse.kept_per_frame, cfg.tokens_per_frame
+    flops_dense = chunk_flops(cfg, num_steps=sampler.num_steps, batch=args.batch)["total"]
+    flops_sparse = chunk_flops(cfg, kept_per_frame=kept, full_steps=sparse.full_steps,
+                               num_steps=sampler.num_steps, batch=args.batch)["total"]
+    med_dense, med_sparse = statistics.median(dense_ms), statistics.median(sparse_ms)
+    results = {
+        "preset": cfg.name, "device": str(device), "dtype": args.dtype, "batch": args.batch,
+        "chunks": args.chunks, "warmup": args.warmup, "seed": args.seed,
+        "num_steps": sampler.num_steps, "guidance_scale": sampler.guidance_scale,
+        "full_steps": list(sparse.full_steps),
+        "core": sparse.core, "anchors": sparse.anchors, "informative_layers": k_layers,
+        "tokens_per_frame": kept, "tokens_per_frame_dense": ns,
+        "pruning_ratio": 1.0 - kept / ns,
+        "sequence_length_dense": policy.layout.total, "sequence_length_sparse": policy.packed_layout.total,
+        "layout_dense": policy.layout.describe(), "layout_sparse": policy.packed_layout.describe(),
+        "dense_ms": med_dense, "sparse_ms": med_sparse, "speedup": med_dense / med_sparse,
+        "dense_ms_all": dense_ms, "sparse_ms_all": sparse_ms,
+        "flops_dense": flops_dense, "flops_sparse": flops_sparse, "flops_pct": 100.0 * flops_sparse / flops_dense,
+        "action_rel_err": statistics.mean(act_err), "latent_rel_err": statistics.mean(lat_err),
+        "cross_step_overlap": cross_step_overlap(diagnostic.step_scores, k_layers),
+        "cross_frame_overlap": cross_frame_overlap(diagnostic.step_scores, k_layers),
+    }
+    print(format_table(results))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in results.items()},
+                      f, indent=2)
+    if args.heatmap:
+        maps = core_score_maps(first_sparse.chunk.scores, k_layers)[0]
+        write_png(args.heatmap, render_selection_heatmap(maps, first_sparse.selection[0], policy.layout.frame_grid))
+    return results
+
+
+def format_table(r: dict) -> str:
+    """The demo's table as text."""
+    def num(v, fmt):
+        return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+    rows = [
+        ("median latency per chunk (ms)", num(r["dense_ms"], ".2f"), num(r["sparse_ms"], ".2f")),
+        ("speedup", "1.00x", num(r["speedup"], ".2f") + "x"),
+        ("FLOPs per chunk (GFLOP)", num(r["flops_dense"] / 1e9, ".3f"), num(r["flops_sparse"] / 1e9, ".3f")),
+        ("FLOPs (% of dense)", "100.0 %", num(r["flops_pct"], ".1f") + " %"),
+        ("tokens kept per frame", str(r["tokens_per_frame_dense"]),
+         f"{r['tokens_per_frame']} ({r['core']} core + {r['anchors']} anchors)"),
+        ("sequence length (tokens)", str(r["sequence_length_dense"]), str(r["sequence_length_sparse"])),
+        ("action chunk rel. error vs dense", "", num(r["action_rel_err"], ".2e")),
+        ("future latents rel. error vs dense", "", num(r["latent_rel_err"], ".2e")),
+        ("cross-step attention overlap", num(r["cross_step_overlap"], ".3f"), ""),
+        ("cross-frame attention overlap", num(r["cross_frame_overlap"], ".3f"), ""),
+    ]
+    head = (f"Sparse-WAM demo | preset {r['preset']} | {r['device']} {r['dtype']} | batch {r['batch']} | "
+            f"{r['num_steps']} steps, guidance {r['guidance_scale']:g}, full steps {r['full_steps']} | "
+            f"{r['chunks']} timed chunks (+{r['warmup']} warm-up)")
+    w0 = max(len(a) for a, _, _ in rows)
+    w1 = max(10, max(len(b) for _, b, _ in rows))
+    w2 = max(10, max(len(c) for _, _, c in rows))
+    lines = [head, f"layout {r['layout_dense']}  ->  packed {r['layout_sparse']}", "",
+             f"{'':{w0}}  {'dense':>{w1}}  {'sparse':>{w2}}", f"{'-' * w0}  {'-' * w1}  {'-' * w2}"]
+    lines += [f"{a:{w0}}  {b:>{w1}}  {c:>{w2}}" for a, b, c in rows]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """Entry point; returns the exit code (2 for invalid settings, with the reason on stderr)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        args.handler(args)
+    except (ValueError, TypeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0

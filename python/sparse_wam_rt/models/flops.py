@@ -1,0 +1,133 @@
+"""FLOP counts of the reference WAM, dense or sparse (ALGORITHM.md section 5).
+
+Every matmul counts ``2*m*n*k``; attention counts the query-key pairs actually
+computed (block visibility: a pair that is masked out is not computed by the
+engine's per-block attention), ``2*d`` FLOPs per pair and head for the
+logits and ``2*d`` for the value product. Elementwise work (norms, RoPE,
+modulation, softmax) is not counted.
+
+A chunk is: ``prepare`` once (observation embedding, text prefix, text K/V),
+then per step one forward per guidance branch, dense on full steps and over
+the packed sequence on sparse steps, plus, on profiled steps, the scorer's
+action-to-future products (``2*d`` per action query, own-frame key and head,
+conditional branch only). The CPU path's extra log-sum-exp of the action rows
+is not counted: on CUDA the flash kernel returns it for free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .wam import WAMConfig
+
+__all__ = ["FlopCount", "forward_flops", "prepare_flops", "scoring_flops", "chunk_flops", "attention_pairs"]
+
+
+@dataclass
+class FlopCount:
+    """FLOPs by part; ``total`` is their sum."""
+
+    parts: dict = field(default_factory=dict)
+
+    @property
+    def total(self) -> int:
+        """Sum over parts."""
+        return int(sum(self.parts.values()))
+
+    def add(self, part: str, flops: int) -> None:
+        """Adds ``flops`` to ``part``."""
+        self.parts[part] = self.parts.get(part, 0) + int(flops)
+
+    def scaled(self, factor: int) -> "FlopCount":
+        """Every part times ``factor`` (e.g. batch rows)."""
+        return FlopCount({k: v * factor for k, v in self.parts.items()})
+
+
+def attention_pairs(cfg: WAMConfig, tokens_per_frame: int | None = None) -> int:
+    """Query-key pairs per head of one joint attention."""
+    lengths = dict(cfg.segments(tokens_per_frame))
+    return sum(lengths[q] * sum(lengths[k] for k in keys) for q, keys in cfg.visibility().items())
+
+
+def _streams(cfg: WAMConfig, tokens_per_frame: int):
+    """(tokens, hidden, ffn) per expert stream."""
+    total = sum(n for _, n in cfg.segments(tokens_per_frame))
+    if not cfg.mixture_of_transformers:
+        return [(total, cfg.video_hidden, cfg.video_ffn)]
+    return [(total - cfg.action_horizon, cfg.video_hidden, cfg.video_ffn),
+            (cfg.action_horizon, cfg.action_hidden, cfg.action_ffn)]
+
+
+def forward_flops(cfg: WAMConfig, *, tokens_per_frame: int | None = None, batch: int = 1) -> FlopCount:
+    """One denoiser forward (``forward_tokens``) over ``batch`` rows.
+
+    Args:
+        tokens_per_frame: Ns (dense, default) or Kc + Ks (packed).
+    """
+    ns = cfg.tokens_per_frame if tokens_per_frame is None else tokens_per_frame
+    n_fut, H = cfg.future_frames * ns, cfg.action_horizon
+    nh, nkv, d = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+    dv, da = cfg.video_hidden, cfg.action_hidden
+    c = FlopCount()
+    c.add("embed", 2 * n_fut * cfg.latent_channels * dv + 2 * H * cfg.action_dim * da)
+    streams = _streams(cfg, ns)
+    # Time embedding of two timesteps (clean and noisy) per row, then per-stream projections.
+    c.add("time", 2 * (2 * 256 * dv + 2 * dv * dv + sum(2 * dv * 8 * h for _, h, _ in streams)))
+    ffn_mats = 3 if cfg.ffn_activation == "swiglu" else 2
+    L = cfg.num_layers
+    for n, h, f in streams:
+        c.add("qkv", L * 2 * n * h * (nh + 2 * nkv) * d)
+        c.add("out_proj", L * 2 * n * nh * d * h)
+        c.add("ffn", L * ffn_mats * 2 * n * h * f)
+        if cfg.text_mode == "cross":
+            c.add("cross_proj", L * 2 * (2 * n * h * nh * d))
+            c.add("cross_attention", L * 4 * n * cfg.text_tokens * nh * d)
+    c.add("attention", L * 4 * attention_pairs(cfg, ns) * nh * d)
+    c.add("head", 2 * n_fut * dv * cfg.latent_channels + 2 * H * da * cfg.action_dim)
+    return c.scaled(batch)
+
+
+def prepare_flops(cfg: WAMConfig, *, batch: int = 1) -> FlopCount:
+    """``JointWAM.prepare`` over ``batch`` rows (all guidance branches)."""
+    c = FlopCount()
+    c.add("embed", 2 * cfg.tokens_per_frame * cfg.latent_channels * cfg.video_hidden)
+    if cfg.text_mode == "prefix":
+        c.add("embed", 2 * cfg.text_tokens * cfg.text_dim * cfg.video_hidden)
+    if cfg.text_mode == "cross":
+        experts = 2 if cfg.mixture_of_transformers else 1
+        c.add("cross_proj", cfg.num_layers * experts * 2 * (2 * cfg.text_tokens * cfg.text_dim * cfg.num_heads * cfg.head_dim))
+    return c.scaled(batch)
+
+
+def scoring_flops(cfg: WAMConfig, *, batch: int = 1) -> int:
+    """Profiler matmuls of one full step: every layer, conditional branch."""
+    return (cfg.num_layers * 2 * cfg.num_heads * cfg.action_horizon * cfg.tokens_per_frame * cfg.head_dim
+            * batch)
+
+
+def chunk_flops(cfg: WAMConfig, *, kept_per_frame: int | None = None, full_steps=(0,), num_steps: int | None = None,
+                guidance_scale: float | None = None, batch: int = 1) -> dict:
+    """FLOPs of one action chunk.
+
+    Args:
+        kept_per_frame: Kc + Ks for Sparse-WAM; ``None`` for the dense chunk.
+        full_steps: steps that run dense (sparse chunk only).
+        num_steps, guidance_scale: default to the config's sampler settings.
+        batch: B samples.
+
+    Returns:
+        ``{"prepare", "forward", "scoring", "total"}`` in FLOPs.
+    """
+    steps = cfg.num_steps if num_steps is None else num_steps
+    w = cfg.guidance_scale if guidance_scale is None else guidance_scale
+    rows = batch * (1 if w == 1.0 else 2)
+    prep = prepare_flops(cfg, batch=rows).total
+    dense = forward_flops(cfg, batch=rows).total
+    if kept_per_frame is None:
+        fwd, score = steps * dense, 0
+    else:
+        full = len([k for k in set(full_steps) if k < steps])
+        packed = forward_flops(cfg, tokens_per_frame=kept_per_frame, batch=rows).total
+        fwd = full * dense + (steps - full) * packed
+        score = full * scoring_flops(cfg, batch=batch)
+    return {"prepare": prep, "forward": fwd, "scoring": score, "total": prep + fwd + score}

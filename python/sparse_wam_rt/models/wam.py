@@ -1,0 +1,495 @@
+"""A reference joint video-action diffusion transformer (WAM).
+
+One denoiser forward takes the clean current latent frame (the observation),
+F noisy future latent frames of Ns tokens each, H noisy action tokens and the
+noise level sigma, and returns flow-matching velocities for the future tokens
+and the actions. Every layer runs **one joint attention** over
+
+    [text prefix (optional)] [observation Ns] [future F*Ns, frame-major] [actions H]
+
+with, depending on the configuration:
+
+* a mixture of transformers (``mixture_of_transformers=True``, FastWAM): a
+  video expert and an action expert with their own hidden sizes, norms,
+  projections and FFNs, whose queries/keys/values meet in one shared head
+  space for the joint attention; otherwise one expert for all tokens (Cosmos);
+* GQA (``num_kv_heads < num_heads``);
+* FastWAM-style block visibility (``attention_mask="fastwam"``: observation
+  tokens see no future frame, video tokens see no action token, action
+  tokens see all) or full attention (``"full"``); a text prefix sees itself;
+* 3D RoPE on video tokens (frame, row, column; camera views side by side) and
+  1D RoPE on actions and text;
+* per-token timestep modulation (adaLN, Wan-style): the observation and the
+  text are clean (sigma = 0), future and action tokens carry the step's sigma;
+* RMS q/k normalisation per head;
+* optional text conditioning, by per-expert cross-attention (``"cross"``;
+  text K/V computed once per chunk) or as a prefix of the joint sequence
+  (``"prefix"``).
+
+Weights are seeded random (no pretrained weights are available);
+``load_state_dict`` takes a checkpoint of the same configuration.
+
+The forward is split so that a sparse engine can run it on a packed sequence:
+``prepare`` builds the step-invariant :class:`WAMContext` once per chunk and
+``forward_tokens`` runs one step, taking every length from its inputs and
+calling ``attend(layer, q, k, v)`` at each joint attention (default: the
+model's own masked SDPA). ``forward`` chains the two.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .rope import apply_rope, rope_angles_1d, rope_angles_3d, rope_table, video_positions
+
+__all__ = ["WAMConfig", "WAMInputs", "WAMContext", "JointWAM"]
+
+
+@dataclass(frozen=True)
+class WAMConfig:
+    """Shapes and options of a :class:`JointWAM`.
+
+    Attributes (all ints positive unless noted):
+        name: preset name (used by ``SparseConfig.for_preset``).
+        num_layers: L.
+        video_hidden, action_hidden: expert hidden sizes (equal without MoT).
+        num_heads, num_kv_heads, head_dim: Nh, Nkv (GQA when smaller), d.
+        video_ffn, action_ffn: FFN inner sizes.
+        ffn_activation: ``"gelu"`` (2 matrices, tanh GELU) or ``"swiglu"`` (3).
+        mixture_of_transformers: separate video and action experts.
+        frame_grid: ``((rows, cols), ...)`` per camera view; Ns = sum rows*cols.
+        future_frames: F.
+        action_horizon: H (a multiple of F for Pilot's scoring).
+        action_dim: A, numbers per action token.
+        latent_channels: C, numbers per latent token (patchified latent).
+        text_mode: ``"none"``, ``"cross"`` or ``"prefix"``.
+        text_tokens, text_dim: text length T and embedding width.
+        attention_mask: ``"fastwam"`` (block visibility) or ``"full"``.
+        rope_theta: rotary base.
+        num_steps, shift, guidance_scale: the backbone's sampler defaults.
+        notes: free text (which dimensions are assumed rather than public).
+    """
+
+    name: str
+    num_layers: int
+    video_hidden: int
+    action_hidden: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+    video_ffn: int
+    action_ffn: int
+    frame_grid: tuple[tuple[int, int], ...]
+    future_frames: int
+    action_horizon: int = 32
+    action_dim: int = 7
+    latent_channels: int = 64
+    ffn_activation: str = "gelu"
+    mixture_of_transformers: bool = True
+    text_mode: str = "none"
+    text_tokens: int = 0
+    text_dim: int = 0
+    attention_mask: str = "fastwam"
+    rope_theta: float = 10000.0
+    num_steps: int = 10
+    shift: float = 5.0
+    guidance_scale: float = 1.0
+    notes: str = field(default="", compare=False)
+
+    def __post_init__(self):
+        ints = ("num_layers", "video_hidden", "action_hidden", "num_heads", "num_kv_heads", "head_dim",
+                "video_ffn", "action_ffn", "future_frames", "action_horizon", "action_dim",
+                "latent_channels", "num_steps")
+        for name in ints:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"WAMConfig.{name} must be a positive int, got {v!r}")
+        grid = tuple((int(r), int(c)) for r, c in self.frame_grid)
+        if not grid or any(r < 1 or c < 1 for r, c in grid):
+            raise ValueError(f"WAMConfig.frame_grid must be ((rows, cols), ...) with positive sizes, got {self.frame_grid}")
+        object.__setattr__(self, "frame_grid", grid)
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(f"WAMConfig: num_heads={self.num_heads} must be a multiple of "
+                             f"num_kv_heads={self.num_kv_heads}")
+        if self.head_dim % 2 or self.head_dim < 6:
+            raise ValueError(f"WAMConfig.head_dim must be even and >= 6 (3D RoPE), got {self.head_dim}")
+        if not self.mixture_of_transformers and self.action_hidden != self.video_hidden:
+            raise ValueError(f"WAMConfig: without mixture_of_transformers one expert serves all tokens, so "
+                             f"action_hidden ({self.action_hidden}) must equal video_hidden ({self.video_hidden})")
+        if self.ffn_activation not in ("gelu", "swiglu"):
+            raise ValueError(f"WAMConfig.ffn_activation must be 'gelu' or 'swiglu', got {self.ffn_activation!r}")
+        if self.text_mode not in ("none", "cross", "prefix"):
+            raise ValueError(f"WAMConfig.text_mode must be 'none', 'cross' or 'prefix', got {self.text_mode!r}")
+        if self.text_mode != "none" and (self.text_tokens < 1 or self.text_dim < 1):
+            raise ValueError(f"WAMConfig: text_mode={self.text_mode!r} needs text_tokens >= 1 and text_dim >= 1, "
+                             f"got {self.text_tokens} and {self.text_dim}")
+        if self.attention_mask not in ("fastwam", "full"):
+            raise ValueError(f"WAMConfig.attention_mask must be 'fastwam' or 'full', got {self.attention_mask!r}")
+        if self.guidance_scale != 1.0 and self.text_mode == "none":
+            raise ValueError(f"WAMConfig: guidance_scale={self.guidance_scale} needs text conditioning to drop "
+                             "(text_mode 'cross' or 'prefix')")
+        if not self.shift > 0:
+            raise ValueError(f"WAMConfig.shift must be > 0, got {self.shift}")
+
+    @property
+    def tokens_per_frame(self) -> int:
+        """Ns: tokens of one latent frame over all camera views."""
+        return sum(r * c for r, c in self.frame_grid)
+
+    @property
+    def prefix_tokens(self) -> int:
+        """Text tokens inside the joint sequence (0 unless text_mode is 'prefix')."""
+        return self.text_tokens if self.text_mode == "prefix" else 0
+
+    def segments(self, tokens_per_frame: int | None = None) -> list[tuple[str, int]]:
+        """``[(name, length), ...]`` of the joint sequence, in order."""
+        ns = self.tokens_per_frame if tokens_per_frame is None else tokens_per_frame
+        segs = [("text", self.text_tokens)] if self.text_mode == "prefix" else []
+        return segs + [("obs", self.tokens_per_frame), ("future", self.future_frames * ns),
+                       ("action", self.action_horizon)]
+
+    def visibility(self) -> dict[str, tuple[str, ...]]:
+        """Key segments each query segment sees (see the module docstring)."""
+        ctx = ("text",) if self.text_mode == "prefix" else ()
+        if self.attention_mask == "fastwam":
+            vis = {"obs": ctx + ("obs",), "future": ctx + ("obs", "future"),
+                   "action": ctx + ("obs", "future", "action")}
+        else:
+            everything = ctx + ("obs", "future", "action")
+            vis = {name: everything for name in ("obs", "future", "action")}
+        if ctx:
+            vis["text"] = ("text",)
+        return vis
+
+    def replace(self, **changes) -> "WAMConfig":
+        """A validated copy with ``changes`` applied."""
+        return replace(self, **changes)
+
+
+@dataclass
+class WAMInputs:
+    """Conditions of one action chunk.
+
+    Attributes:
+        observation: (B, Ns, C) clean current latent frame as tokens.
+        text: (B, T, text_dim) text embedding, or ``None`` (needs text_mode 'none').
+    """
+
+    observation: torch.Tensor
+    text: torch.Tensor | None = None
+
+
+@dataclass
+class WAMContext:
+    """Step-invariant inputs of one chunk (what ``JointWAM.prepare`` returns).
+
+    Attributes:
+        rope: (1 or B', N, d) float32 rotary table ``[cos | sin]`` per token of
+            the joint sequence.
+        noisy: (1 or B', N, 1) float, 1 where the token carries the step's
+            sigma (future, action), 0 where it is clean (text, observation).
+        observation: (B', Ns, Dv) embedded observation tokens.
+        text_prefix: (B', T, Dv) embedded text prefix, or ``None``.
+        text_kv: per layer, per stream ``(k, v)`` (B', Nh, T, d) of the text
+            cross-attention, or ``None``.
+        batch: B'.
+    """
+
+    rope: torch.Tensor
+    noisy: torch.Tensor
+    observation: torch.Tensor
+    text_prefix: torch.Tensor | None
+    text_kv: list | None
+    batch: int
+
+
+def _sinusoid(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding (B, dim) float32 of timesteps t (B,)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[:, None] * freqs[None]
+    return torch.cat([args.cos(), args.sin()], dim=-1)
+
+
+class FeedForward(nn.Module):
+    """Token-wise FFN: GELU(tanh) with 2 matrices or SwiGLU with 3."""
+
+    def __init__(self, hidden: int, inner: int, activation: str):
+        super().__init__()
+        self.activation = activation
+        self.up = nn.Linear(hidden, inner)
+        self.gate = nn.Linear(hidden, inner) if activation == "swiglu" else None
+        self.down = nn.Linear(inner, hidden)
+
+    def forward(self, x):
+        if self.gate is not None:
+            return self.down(F.silu(self.gate(x)) * self.up(x))
+        return self.down(F.gelu(self.up(x), approximate="tanh"))
+
+
+class TextCrossAttention(nn.Module):
+    """Cross-attention from one expert's tokens to the text (Nh heads of d)."""
+
+    def __init__(self, hidden: int, text_dim: int, heads: int, head_dim: int):
+        super().__init__()
+        self.heads, self.head_dim = heads, head_dim
+        self.norm = nn.LayerNorm(hidden, eps=1e-6)
+        self.q = nn.Linear(hidden, heads * head_dim)
+        self.k = nn.Linear(text_dim, heads * head_dim)
+        self.v = nn.Linear(text_dim, heads * head_dim)
+        self.q_norm = nn.RMSNorm(head_dim, eps=1e-6)
+        self.k_norm = nn.RMSNorm(head_dim, eps=1e-6)
+        self.out = nn.Linear(heads * head_dim, hidden)
+
+    def _heads(self, x):
+        return x.unflatten(-1, (self.heads, self.head_dim)).transpose(1, 2)
+
+    def text_kv(self, text: torch.Tensor):
+        """K/V (B, Nh, T, d) of the text; step-invariant, computed once per chunk."""
+        return self.k_norm(self._heads(self.k(text))), self._heads(self.v(text))
+
+    def forward(self, x, kv):
+        q = self.q_norm(self._heads(self.q(self.norm(x))))
+        o = F.scaled_dot_product_attention(q, kv[0], kv[1])
+        return self.out(o.transpose(1, 2).flatten(2))
+
+
+class ExpertLayer(nn.Module):
+    """One layer's weights for one token stream (video, action, or all tokens)."""
+
+    def __init__(self, cfg: WAMConfig, hidden: int, ffn: int):
+        super().__init__()
+        self.heads, self.kv_heads, self.head_dim = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+        qkv = (cfg.num_heads + 2 * cfg.num_kv_heads) * cfg.head_dim
+        self.norm_attn = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
+        self.qkv = nn.Linear(hidden, qkv)
+        self.q_norm = nn.RMSNorm(cfg.head_dim, eps=1e-6)
+        self.k_norm = nn.RMSNorm(cfg.head_dim, eps=1e-6)
+        self.out = nn.Linear(cfg.num_heads * cfg.head_dim, hidden)
+        self.cross = (TextCrossAttention(hidden, cfg.text_dim, cfg.num_heads, cfg.head_dim)
+                      if cfg.text_mode == "cross" else None)
+        self.norm_ffn = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
+        self.ffn = FeedForward(hidden, ffn, cfg.ffn_activation)
+        # Per-layer offset of the six adaLN terms (shift/scale/gate for attention and FFN).
+        self.modulation = nn.Parameter(torch.randn(1, 6, hidden) / hidden ** 0.5)
+
+    def qkv_heads(self, x, mod):
+        """q (B, Nh, n, d), k and v (B, Nkv, n, d) after q/k norm, before RoPE."""
+        shift, scale = mod[:, :, 0], mod[:, :, 1]
+        h = self.norm_attn(x) * (1 + scale) + shift
+        q, k, v = self.qkv(h).split([self.heads * self.head_dim, self.kv_heads * self.head_dim,
+                                     self.kv_heads * self.head_dim], dim=-1)
+        def heads(t):
+            return t.unflatten(-1, (-1, self.head_dim)).transpose(1, 2)
+        return self.q_norm(heads(q)), self.k_norm(heads(k)), heads(v)
+
+    def finish(self, x, attn, mod, text_kv):
+        """Residual updates after the joint attention; ``attn`` is (B, n, Nh*d)."""
+        x = x + mod[:, :, 2] * self.out(attn)
+        if self.cross is not None:
+            x = x + self.cross(x, text_kv)
+        h = self.norm_ffn(x) * (1 + mod[:, :, 4]) + mod[:, :, 3]
+        return x + mod[:, :, 5] * self.ffn(h)
+
+
+class JointBlock(nn.Module):
+    """One transformer layer: per-stream experts around one joint attention."""
+
+    def __init__(self, cfg: WAMConfig):
+        super().__init__()
+        self.video = ExpertLayer(cfg, cfg.video_hidden, cfg.video_ffn)
+        self.action = ExpertLayer(cfg, cfg.action_hidden, cfg.action_ffn) if cfg.mixture_of_transformers else None
+
+    def experts(self) -> list[ExpertLayer]:
+        """The experts of the model's streams: [video, action] with MoT, else [shared]."""
+        return [self.video] if self.action is None else [self.video, self.action]
+
+    def forward(self, streams, stream_mods, rope, text_kv, attend, layer: int):
+        experts = self.experts()
+        mods = [expert.modulation[None] + m for expert, m in zip(experts, stream_mods)]
+        parts = [expert.qkv_heads(x, m) for expert, x, m in zip(experts, streams, mods)]
+        q, k, v = (torch.cat(t, dim=2) for t in zip(*parts))  # joint sequence, layout order
+        q, k = apply_rope(q, rope), apply_rope(k, rope)
+        out = attend(layer, q, k, v).transpose(1, 2).flatten(2)  # (B, N, Nh*d)
+        outs = out.split([x.shape[1] for x in streams], dim=1)
+        kv = text_kv if text_kv is not None else [None] * len(streams)
+        return [expert.finish(x, o, m, c) for expert, x, o, m, c in zip(experts, streams, outs, mods, kv)]
+
+
+class JointWAM(nn.Module):
+    """Reference joint video-action DiT (see the module docstring).
+
+    Call ``model(inputs, x_future, x_action, sigma)`` for one dense denoiser
+    forward with the model's own masked attention.
+    """
+
+    def __init__(self, config: WAMConfig):
+        super().__init__()
+        cfg = self.config = config
+        dv, da = cfg.video_hidden, cfg.action_hidden
+        self.patch_embed = nn.Linear(cfg.latent_channels, dv)
+        self.action_embed = nn.Linear(cfg.action_dim, da)
+        self.text_embed = nn.Linear(cfg.text_dim, dv) if cfg.text_mode == "prefix" else None
+        self.time_freq_dim = 256
+        self.time_embed = nn.Sequential(nn.Linear(self.time_freq_dim, dv), nn.SiLU(), nn.Linear(dv, dv))
+        hiddens = [dv, da] if cfg.mixture_of_transformers else [dv]
+        # Per stream: the six per-layer adaLN terms and the head's shift/scale.
+        self.time_proj = nn.ModuleList(nn.Sequential(nn.SiLU(), nn.Linear(dv, 8 * h)) for h in hiddens)
+        self.blocks = nn.ModuleList(JointBlock(cfg) for _ in range(cfg.num_layers))
+        self.head_norms = nn.ModuleList(nn.LayerNorm(h, elementwise_affine=False, eps=1e-6) for h in hiddens)
+        self.video_head = nn.Linear(dv, cfg.latent_channels)
+        self.action_head = nn.Linear(da, cfg.action_dim)
+        self._tables: dict = {}  # per-device rotary table and clean/noisy flags (not weights)
+
+    # -- once per chunk ------------------------------------------------------
+
+    def rope_table(self) -> torch.Tensor:
+        """(1, N, d) float32 rotary table of the full joint sequence, layout order (CPU)."""
+        cfg = self.config
+        parts = []
+        if cfg.text_mode == "prefix":
+            parts.append(rope_angles_1d(torch.arange(cfg.text_tokens), cfg.head_dim, cfg.rope_theta))
+        # Observation is latent frame 0, future frames are 1..F.
+        pos = video_positions(cfg.frame_grid, 1 + cfg.future_frames)
+        parts.append(rope_angles_3d(pos, cfg.head_dim, cfg.rope_theta))
+        parts.append(rope_angles_1d(torch.arange(cfg.action_horizon), cfg.head_dim, cfg.rope_theta))
+        return rope_table(torch.cat(parts))[None]
+
+    def noisy_mask(self) -> torch.Tensor:
+        """(1, N, 1) float32 (CPU): 1 for future and action tokens, 0 for the clean text and observation."""
+        flags = [torch.full((n,), 0.0 if name in ("text", "obs") else 1.0) for name, n in self.config.segments()]
+        return torch.cat(flags)[None, :, None]
+
+    def _position_tables(self, device) -> tuple[torch.Tensor, torch.Tensor]:
+        """(rope, noisy) on ``device``, built once per device (float32 whatever the model dtype)."""
+        key = str(device)
+        if key not in self._tables:
+            self._tables[key] = (self.rope_table().to(device), self.noisy_mask().to(device))
+        return self._tables[key]
+
+    def prepare(self, inputs: WAMInputs, *, unconditional: bool = False) -> WAMContext:
+        """Step-invariant inputs of one chunk.
+
+        Args:
+            inputs: observation (B, Ns, C) and text (B, T, text_dim) or None.
+            unconditional: batch the unconditional branch (text replaced by
+                zeros) behind the conditional one: B' = 2B.
+        """
+        cfg = self.config
+        obs, text = inputs.observation, inputs.text
+        self._check_inputs(obs, text)
+        if unconditional:
+            if text is None:
+                raise ValueError("classifier-free guidance needs WAMInputs.text to drop; got text=None")
+            obs = torch.cat([obs, obs])
+            text = torch.cat([text, torch.zeros_like(text)])
+        device, dtype = self.patch_embed.weight.device, self.patch_embed.weight.dtype
+        text = text.to(device, dtype) if text is not None and cfg.text_mode != "none" else None
+        text_kv = None
+        if cfg.text_mode == "cross":
+            text_kv = [[expert.cross.text_kv(text) for expert in block.experts()] for block in self.blocks]
+        rope, noisy = self._position_tables(device)
+        return WAMContext(
+            rope=rope,
+            noisy=noisy,
+            observation=self.patch_embed(obs.to(device, dtype)),
+            text_prefix=self.text_embed(text) if cfg.text_mode == "prefix" else None,
+            text_kv=text_kv,
+            batch=obs.shape[0])
+
+    def _check_inputs(self, obs, text):
+        cfg = self.config
+        want = (cfg.tokens_per_frame, cfg.latent_channels)
+        if obs.dim() != 3 or tuple(obs.shape[1:]) != want:
+            raise ValueError(f"WAMInputs.observation must have shape (B, Ns, C) = (B, {want[0]}, {want[1]}), "
+                             f"got {tuple(obs.shape)}")
+        if cfg.text_mode == "none":
+            return
+        if text is None:
+            raise ValueError(f"text_mode={cfg.text_mode!r} needs WAMInputs.text of shape "
+                             f"(B, {cfg.text_tokens}, {cfg.text_dim}), got None")
+        if tuple(text.shape) != (obs.shape[0], cfg.text_tokens, cfg.text_dim):
+            raise ValueError(f"WAMInputs.text must have shape (B, T, text_dim) = "
+                             f"{(obs.shape[0], cfg.text_tokens, cfg.text_dim)}, got {tuple(text.shape)}")
+
+    # -- one denoising step --------------------------------------------------
+
+    def forward_tokens(self, ctx: WAMContext, x_future: torch.Tensor, x_action: torch.Tensor,
+                       sigma: torch.Tensor, attend: Callable | None = None):
+        """One denoiser forward on a full or packed context.
+
+        Args:
+            ctx: from :meth:`prepare`, or its packed version (rope and noisy
+                rows gathered to the packed sequence).
+            x_future: (B', n_fut, C) noisy future tokens (n_fut = F*Ns dense).
+            x_action: (B', H, A) noisy actions.
+            sigma: (B',) or scalar noise level in [0, 1].
+            attend: ``attend(layer, q, k, v) -> (B', Nh, N, d)``; ``None``
+                uses the model's own masked SDPA.
+
+        Returns:
+            ``(v_future (B', n_fut, C), v_action (B', H, A))`` in the model dtype.
+        """
+        cfg = self.config
+        B, dtype = ctx.batch, self.patch_embed.weight.dtype
+        video = [ctx.text_prefix] if ctx.text_prefix is not None else []
+        video += [ctx.observation, self.patch_embed(x_future.to(dtype))]
+        video = torch.cat(video, dim=1)
+        action = self.action_embed(x_action.to(dtype))
+        n_future, n_video = x_future.shape[1], video.shape[1]
+        streams = [video, action] if cfg.mixture_of_transformers else [torch.cat([video, action], dim=1)]
+        if attend is None:
+            attend = self._own_attention(ctx, n_future)
+
+        # Per-token modulation: the clean embedding where noisy == 0, the step's elsewhere.
+        sigma = torch.as_tensor(sigma, device=video.device, dtype=torch.float32).reshape(-1).expand(B)
+        t_noisy = self.time_embed(_sinusoid(sigma * 1000.0, self.time_freq_dim).to(dtype))
+        t_clean = self.time_embed(_sinusoid(torch.zeros_like(sigma), self.time_freq_dim).to(dtype))
+        noisy = (ctx.noisy > 0.5).expand(B, -1, -1).split([x.shape[1] for x in streams], dim=1)
+        stream_mods, head_mods = [], []
+        for proj, flag, x in zip(self.time_proj, noisy, streams):
+            hidden = x.shape[-1]
+            e = torch.where(flag[..., None], proj(t_noisy)[:, None].unflatten(-1, (8, hidden)),
+                            proj(t_clean)[:, None].unflatten(-1, (8, hidden)))  # (B', n, 8, D)
+            stream_mods.append(e[:, :, :6])
+            head_mods.append(e[:, :, 6:])
+
+        for i, block in enumerate(self.blocks):
+            kv = ctx.text_kv[i] if ctx.text_kv is not None else None
+            streams = block(streams, stream_mods, ctx.rope, kv, attend, i)
+
+        outs = [norm(x) * (1 + m[:, :, 1]) + m[:, :, 0] for norm, x, m in zip(self.head_norms, streams, head_mods)]
+        if cfg.mixture_of_transformers:
+            video_out, action_out = outs[0], outs[1]
+        else:
+            video_out, action_out = outs[0][:, :n_video], outs[0][:, n_video:]
+        v_future = self.video_head(video_out[:, n_video - n_future:])
+        return v_future, self.action_head(action_out)
+
+    def forward(self, inputs: WAMInputs, x_future, x_action, sigma):
+        """Dense forward (conditional branch) with the model's own attention."""
+        return self.forward_tokens(self.prepare(inputs), x_future, x_action, sigma)
+
+    def _own_attention(self, ctx: WAMContext, n_future: int):
+        """SDPA with a boolean mask built from the visibility rule and the lengths."""
+        cfg = self.config
+        ns = n_future // cfg.future_frames
+        lengths = dict(cfg.segments(ns))
+        names = [name for name, _ in cfg.segments(ns)]
+        starts = dict(zip(names, [sum(lengths[m] for m in names[:i]) for i in range(len(names))]))
+        total = sum(lengths.values())
+        mask = torch.zeros(total, total, dtype=torch.bool, device=ctx.rope.device)
+        for query, keys in cfg.visibility().items():
+            for key in keys:
+                mask[starts[query]:starts[query] + lengths[query], starts[key]:starts[key] + lengths[key]] = True
+        gqa = cfg.num_kv_heads != cfg.num_heads
+
+        def attend(layer, q, k, v):
+            return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=gqa)
+        return attend

@@ -1,0 +1,132 @@
+"""Sparse-WAM settings: budgets, layer and anchor rules, query weights, schedule."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+
+from .. import ops
+from ..adapters.layout import TokenLayout
+
+__all__ = ["SparseConfig", "PAPER_SETTINGS"]
+
+#: The paper's defaults per backbone (Table "Backbone and default Sparse-WAM
+#: configurations"): core tokens Kc and shared anchors Ks per frame, six
+#: informative layers, CV penalty 1, central query weights, one full step.
+PAPER_SETTINGS = {
+    "cosmos3-nano": dict(core=80, anchors=104),
+    "cosmos3-edge": dict(core=80, anchors=104),
+    "fastwam-joint": dict(core=19, anchors=12),
+    # Not in the paper: a third of the tiny preset's 96 tokens per frame.
+    "tiny": dict(core=20, anchors=12, informative_layers=2),
+}
+
+
+def _positive_int(name, v, minimum=1):
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise TypeError(f"SparseConfig.{name} must be an int, got {type(v).__name__} {v!r}")
+    if v < minimum:
+        raise ValueError(f"SparseConfig.{name} must be >= {minimum}, got {v}")
+
+
+@dataclass(frozen=True)
+class SparseConfig:
+    """How Pilot selects and reuses tokens (ALGORITHM.md sections 1-4).
+
+    Attributes:
+        core: Kc, frame-specific core tokens per frame (>= 0).
+        anchors: Ks, shared anchor positions per frame (>= 0); Kc + Ks must
+            be in [1, Ns].
+        informative_layers: K_layer, layers of largest quality for core scores.
+        cv_penalty: lambda of the anchor key ``mu / (1 + lambda * CV)``.
+        query_weights: ``"central"`` (default), ``"uniform"``, or a tensor of
+            G weights (shared by every frame) or (F, G); rows are normalised.
+        full_steps: denoising steps that run dense and refresh the selection
+            and the velocity cache; must contain 0. Default ``(0,)``.
+    """
+
+    core: int
+    anchors: int
+    informative_layers: int = 6
+    cv_penalty: float = 1.0
+    query_weights: object = "central"
+    full_steps: tuple[int, ...] = (0,)
+
+    def __post_init__(self):
+        _positive_int("core", self.core, 0)
+        _positive_int("anchors", self.anchors, 0)
+        if self.core + self.anchors < 1:
+            raise ValueError(f"SparseConfig: core + anchors must be >= 1 token per frame, "
+                             f"got {self.core} + {self.anchors}")
+        _positive_int("informative_layers", self.informative_layers)
+        if isinstance(self.cv_penalty, bool) or not isinstance(self.cv_penalty, (int, float)):
+            raise TypeError(f"SparseConfig.cv_penalty must be a float, got {type(self.cv_penalty).__name__}")
+        if not 0.0 <= self.cv_penalty < float("inf"):
+            raise ValueError(f"SparseConfig.cv_penalty must be finite and >= 0, got {self.cv_penalty}")
+        if isinstance(self.query_weights, str):
+            if self.query_weights not in ("central", "uniform"):
+                raise ValueError(f"SparseConfig.query_weights must be 'central', 'uniform' or a tensor, "
+                                 f"got {self.query_weights!r}")
+        elif not isinstance(self.query_weights, torch.Tensor):
+            raise TypeError(f"SparseConfig.query_weights must be a str or a tensor, got "
+                            f"{type(self.query_weights).__name__}")
+        steps = tuple(self.full_steps)
+        if not steps or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in steps):
+            raise ValueError(f"SparseConfig.full_steps must be non-negative ints, got {self.full_steps!r}")
+        if 0 not in steps:
+            raise ValueError(f"SparseConfig.full_steps must contain step 0 (the first step builds the "
+                             f"selection), got {steps}")
+        object.__setattr__(self, "full_steps", tuple(sorted(set(steps))))
+
+    @property
+    def kept_per_frame(self) -> int:
+        """Kc + Ks."""
+        return self.core + self.anchors
+
+    @classmethod
+    def for_preset(cls, name: str, **overrides) -> "SparseConfig":
+        """The paper's settings for a preset name (``overrides`` replace fields)."""
+        if name not in PAPER_SETTINGS:
+            raise ValueError(f"unknown preset {name!r} for SparseConfig.for_preset; expected one of "
+                             f"{list(PAPER_SETTINGS)}")
+        return cls(**{**PAPER_SETTINGS[name], **overrides})
+
+    def replace(self, **changes) -> "SparseConfig":
+        """A validated copy with ``changes`` applied."""
+        return replace(self, **changes)
+
+    def validate(self, layout: TokenLayout, num_layers: int, num_steps: int) -> None:
+        """Checks the settings against a model before any compute.
+
+        Raises ``ValueError`` naming the argument with expected and actual values.
+        """
+        ns, f, h = layout.tokens_per_frame, layout.future_frames, layout.action_horizon
+        if self.core > ns - self.anchors:
+            raise ValueError(f"SparseConfig: core + anchors = {self.core} + {self.anchors} = "
+                             f"{self.kept_per_frame} exceeds tokens per frame Ns = {ns}")
+        if h % f:
+            raise ValueError(f"action horizon H = {h} (action tokens) must be divisible by the number of "
+                             f"future frames F = {f}: each frame is scored by its own group of H/F queries")
+        late = [s for s in self.full_steps if s >= num_steps]
+        if late:
+            raise ValueError(f"SparseConfig.full_steps {self.full_steps} has steps {late} beyond the "
+                             f"{num_steps} denoising steps (valid: 0..{num_steps - 1})")
+        self.query_weight_matrix(f, h // f)
+
+    def query_weight_matrix(self, frames: int, group: int, device=None) -> torch.Tensor:
+        """alpha (F, G) float32, rows normalised to sum 1."""
+        if isinstance(self.query_weights, str):
+            w = ops.query_weights(group, self.query_weights).expand(frames, group)
+        else:
+            w = self.query_weights.detach().float().cpu()
+            if w.dim() == 1:
+                w = w.expand(frames, -1)
+            if tuple(w.shape) != (frames, group):
+                raise ValueError(f"SparseConfig.query_weights must have shape (G,) = ({group},) or (F, G) = "
+                                 f"({frames}, {group}), got {tuple(self.query_weights.shape)}")
+            if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or bool((w.sum(1) <= 0).any()):
+                raise ValueError("SparseConfig.query_weights must be finite, non-negative, and every row "
+                                 "must have a positive sum")
+            w = w / w.sum(dim=1, keepdim=True)
+        return w.contiguous().to(device)

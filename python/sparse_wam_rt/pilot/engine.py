@@ -1,0 +1,316 @@
+"""The Pilot chunk loop (ALGORITHM.md section 4).
+
+One action chunk, T flow-matching steps:
+
+    full step  : dense forward of every branch; the conditional branch is
+                 profiled in every layer -> scores (B, L, F, Ns)
+                 -> select_tokens -> PackPlan -> packed context (once)
+                 -> cache the future velocity
+    sparse step: pack the future latents, forward the packed sequence,
+                 merge: kept rows from this step, the others from the cache
+    every step : Euler update of all future latents and of the actions
+
+Selections and caches live for one chunk. A sparse step is a
+:class:`SparseStep`: a function of tensors (the packed inputs plus the
+prebuilt index and context buffers) with static shapes, no ``.item()`` and
+no data-dependent Python branches, ready for CUDA-graph capture
+(``pilot.graphs.StaticStep(step.fn, step.inputs(...))``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch.utils import _pytree as pytree
+
+from .. import ops
+from ..adapters.base import TokenContext, WAMAdapter
+from .attention import LayoutAttention
+from .config import SparseConfig
+from .packing import PackPlan, check_context
+from .profiling import ScoreProfiler
+from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
+
+__all__ = ["PilotEngine", "SparseStep", "ChunkResult", "StepRecord", "MODES"]
+
+#: ``sparse``: Pilot. ``dense``: every step dense, nothing profiled (the
+#: baseline). ``profile``: every step dense *and* profiled (diagnostics:
+#: cross-step overlap), off the timed path.
+MODES = ("sparse", "dense", "profile")
+
+
+@dataclass
+class StepRecord:
+    """What one step did (kept only with ``trace=True``).
+
+    Attributes:
+        step: k. kind: ``"full"`` or ``"sparse"``. sigma: sigma_k.
+        v_future: (B, F*Ns, C) float32 velocity the sampler used (merged on sparse steps).
+        v_action: (B, H, A) float32.
+        v_future_packed: (B, F*K, C) on sparse steps, else ``None``.
+        cached: (B, F*Ns, C) the cache the merge read (sparse steps), else ``None``.
+    """
+
+    step: int
+    kind: str
+    sigma: float
+    v_future: torch.Tensor
+    v_action: torch.Tensor
+    v_future_packed: torch.Tensor | None = None
+    cached: torch.Tensor | None = None
+
+
+@dataclass
+class ChunkResult:
+    """One action chunk.
+
+    Attributes:
+        actions: (B, H, A) float32 denoised action chunk.
+        future: (B, F*Ns, C) float32 predicted future latents (tokens).
+        selection: (B, F, Kc+Ks) int64 of the last full step (sparse mode).
+        scores: (B, L, F, Ns) float32 of the last profiled step.
+        step_scores: per step, the scores of that step (profile mode).
+        full_steps: steps that ran dense.
+        records: per-step :class:`StepRecord` (``trace=True``).
+        captures: per profiled step, per layer, the captured ``q_act``,
+            ``k_fut``, ``lse`` (``capture=True``).
+    """
+
+    actions: torch.Tensor
+    future: torch.Tensor
+    selection: torch.Tensor | None = None
+    scores: torch.Tensor | None = None
+    step_scores: list = field(default_factory=list)
+    full_steps: tuple[int, ...] = ()
+    records: list = field(default_factory=list)
+    captures: list = field(default_factory=list)
+
+
+def _rows(x: torch.Tensor, branches: int) -> torch.Tensor:
+    """Branch rows: the sample rows repeated (conditional first)."""
+    return x if branches == 1 else x.repeat(branches, *([1] * (x.dim() - 1)))
+
+
+def _guide(v: torch.Tensor, branches: int, scale: float) -> torch.Tensor:
+    """Classifier-free guidance on float32 velocities: ``v_u + w (v_c - v_u)``."""
+    v = v.float()
+    if branches == 1:
+        return v
+    cond, uncond = v.chunk(2)
+    return uncond + scale * (cond - uncond)
+
+
+class SparseStep:
+    """One packed denoising step, as a function of tensors.
+
+    Built once per selection. ``step(x_future, x_action, sigma, cached)``
+    with x_future (B, F*Ns, C) float32, x_action (B, H, A) float32, sigma a
+    0-dim float32 tensor and cached (B, F*Ns, C) float32 returns
+    ``(v_future (B, F*Ns, C), v_action (B, H, A))`` float32: the packed
+    forward of every branch, guidance, and the merge with the cache.
+
+    ``fn(*inputs(...))`` is the same computation with every tensor it reads
+    passed explicitly (sample inputs, the future index, the packed context's
+    tensors): what CUDA-graph capture and ``torch.compile`` need. It returns
+    ``(v_future, v_action, v_future_packed (B, F*K, C))``.
+    """
+
+    def __init__(self, adapter: WAMAdapter, plan: PackPlan, context: TokenContext,
+                 attention: LayoutAttention, sampler: SamplerConfig):
+        self.adapter = adapter
+        self.plan = plan
+        self.context = context
+        self.attention = attention
+        self.branches = sampler.branches
+        self.guidance_scale = float(sampler.guidance_scale)
+        leaves, self._spec = pytree.tree_flatten(
+            ({k: t.data for k, t in context.tokens.items()}, dict(context.extras)))
+        self._tensor_slots = [i for i, leaf in enumerate(leaves) if isinstance(leaf, torch.Tensor)]
+        self._leaves = leaves
+
+    def inputs(self, x_future, x_action, sigma, cached) -> list[torch.Tensor]:
+        """The flat tensor inputs of :meth:`fn`."""
+        return [x_future, x_action, sigma, cached, self.plan.future_index,
+                *(self._leaves[i] for i in self._tensor_slots)]
+
+    def _context(self, tensors) -> TokenContext:
+        leaves = list(self._leaves)
+        for slot, t in zip(self._tensor_slots, tensors):
+            leaves[slot] = t
+        token_data, extras = pytree.tree_unflatten(leaves, self._spec)
+        tokens = {k: type(tt)(token_data[k], tt.span) for k, tt in self.context.tokens.items()}
+        return TokenContext(tokens=tokens, extras=extras, batch=self.context.batch)
+
+    def fn(self, x_future, x_action, sigma, cached, future_index, *context_tensors):
+        """The step (see class docstring); every tensor it reads is an argument."""
+        ctx = self._context(context_tensors)
+        rows = ctx.batch
+        x_packed = ops.pack_tokens(x_future, future_index, check_index=False)
+        v_future, v_action = self.adapter.forward(
+            ctx, _rows(x_packed, self.branches), _rows(x_action, self.branches), sigma.expand(rows),
+            self.attention)
+        v_packed = _guide(v_future, self.branches, self.guidance_scale)
+        merged = ops.scatter_merge(v_packed, cached, future_index, check_index=False)
+        return merged, _guide(v_action, self.branches, self.guidance_scale), v_packed
+
+    def __call__(self, x_future, x_action, sigma, cached):
+        merged, v_action, _ = self.fn(*self.inputs(x_future, x_action, sigma, cached))
+        return merged, v_action
+
+
+class PilotEngine:
+    """Runs action chunks of one WAM, dense or with Pilot.
+
+    Args:
+        adapter: the WAM's :class:`~sparse_wam_rt.adapters.WAMAdapter`.
+        config: the :class:`SparseConfig` (budgets, layers, schedule).
+        sampler: the :class:`SamplerConfig` (steps, shift, guidance).
+
+    Every setting is checked against the adapter's layout here, before any
+    compute.
+    """
+
+    def __init__(self, adapter: WAMAdapter, config: SparseConfig, sampler: SamplerConfig):
+        if not isinstance(config, SparseConfig):
+            raise TypeError(f"config must be a SparseConfig, got {type(config).__name__}")
+        if not isinstance(sampler, SamplerConfig):
+            raise TypeError(f"sampler must be a SamplerConfig, got {type(sampler).__name__}")
+        self.adapter = adapter
+        self.config = config
+        self.sampler = sampler
+        self.layout = adapter.layout()
+        self.spec = adapter.attention_spec()
+        config.validate(self.layout, self.spec.num_layers, sampler.num_steps)
+        self.channels, self.action_dim = adapter.latent_shapes()
+        self.schedule = StepSchedule(sampler.num_steps, config.full_steps)
+        self.packed_layout = self.layout.with_tokens_per_frame(config.kept_per_frame)
+        scale = self.spec.softmax_scale
+        self.dense_attention = LayoutAttention(self.layout, scale)
+        self.packed_attention = LayoutAttention(self.packed_layout, scale)
+        f = self.layout.future_frames
+        self._alpha_cpu = config.query_weight_matrix(f, self.layout.action_horizon // f)
+        self._alpha: dict[torch.device, torch.Tensor] = {}
+        self._sigmas: dict[torch.device, torch.Tensor] = {}
+
+    # -- helpers -------------------------------------------------------------
+
+    def alpha(self, device) -> torch.Tensor:
+        """Query weights (F, G) float32 on ``device``."""
+        device = torch.device(device)
+        if device not in self._alpha:
+            self._alpha[device] = self._alpha_cpu.to(device)
+        return self._alpha[device]
+
+    def sigmas(self, device) -> torch.Tensor:
+        """sigma_0..sigma_T float32 (T+1,) on ``device`` (built once per device)."""
+        device = torch.device(device)
+        if device not in self._sigmas:
+            self._sigmas[device] = flow_matching_sigmas(self.sampler.num_steps, self.sampler.shift, device=device)
+        return self._sigmas[device]
+
+    def initial_noise(self, batch: int, generator: torch.Generator | None = None):
+        """``(x_future (B, F*Ns, C), x_action (B, H, A))`` float32 standard normal.
+
+        Drawn on the CPU generator, then moved: a seed gives the same noise on
+        every device.
+        """
+        x_f = torch.randn(batch, self.layout.future.length, self.channels, generator=generator)
+        x_a = torch.randn(batch, self.layout.action_horizon, self.action_dim, generator=generator)
+        return x_f.to(self.adapter.device), x_a.to(self.adapter.device)
+
+    def _check_noise(self, noise, batch):
+        x_f, x_a = noise
+        want_f = (batch, self.layout.future.length, self.channels)
+        want_a = (batch, self.layout.action_horizon, self.action_dim)
+        if tuple(x_f.shape) != want_f:
+            raise ValueError(f"noise[0] (future latents) must have shape (B, F*Ns, C) = {want_f}, got {tuple(x_f.shape)}")
+        if tuple(x_a.shape) != want_a:
+            raise ValueError(f"noise[1] (actions) must have shape (B, H, A) = {want_a}, got {tuple(x_a.shape)}")
+        device = self.adapter.device
+        return x_f.to(device, torch.float32), x_a.to(device, torch.float32)
+
+    def _dense_forward(self, ctx, x_f, x_a, sigma, profiler):
+        branches = self.sampler.branches
+        attention = self.dense_attention.with_profiler(profiler)
+        v_f, v_a = self.adapter.forward(ctx, _rows(x_f, branches), _rows(x_a, branches),
+                                        sigma.expand(ctx.batch), attention)
+        if tuple(v_f.shape) != (ctx.batch, *x_f.shape[1:]) or tuple(v_a.shape) != (ctx.batch, *x_a.shape[1:]):
+            raise ValueError(f"{type(self.adapter).__name__}.forward returned velocities of shapes "
+                             f"{tuple(v_f.shape)} and {tuple(v_a.shape)}, expected {(ctx.batch, *x_f.shape[1:])} "
+                             f"and {(ctx.batch, *x_a.shape[1:])}")
+        w = self.sampler.guidance_scale
+        return _guide(v_f, branches, w), _guide(v_a, branches, w)
+
+    def select(self, scores: torch.Tensor) -> torch.Tensor:
+        """Kept positions (B, F, Kc+Ks) from scores (B, L, F, Ns)."""
+        c = self.config
+        return ops.select_tokens(scores, core=c.core, anchors=c.anchors,
+                                 informative_layers=c.informative_layers, cv_penalty=float(c.cv_penalty))
+
+    def build_sparse_step(self, ctx: TokenContext, selection: torch.Tensor) -> SparseStep:
+        """Index maps, packed context and the step function of one selection."""
+        plan = PackPlan(self.layout, selection, self.sampler.branches)
+        return SparseStep(self.adapter, plan, plan.pack_context(ctx), self.packed_attention, self.sampler)
+
+    # -- the chunk loop --------------------------------------------------------
+
+    def run_chunk(self, conditions: Any, noise=None, *, mode: str = "sparse",
+                  generator: torch.Generator | None = None, trace: bool = False,
+                  capture: bool = False) -> ChunkResult:
+        """Denoises one action chunk.
+
+        Args:
+            conditions: the adapter's condition object (batch B).
+            noise: ``(x_future (B, F*Ns, C), x_action (B, H, A))`` initial
+                noise; drawn from ``generator`` when ``None``.
+            mode: one of :data:`MODES`.
+            trace: keep a :class:`StepRecord` per step.
+            capture: keep the profiled layers' q/k/LSE (tests).
+
+        Returns:
+            A :class:`ChunkResult`.
+        """
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        batch = self.adapter.batch_size(conditions)
+        x_f, x_a = self._check_noise(noise if noise is not None else self.initial_noise(batch, generator), batch)
+        branches = self.sampler.branches
+        ctx = self.adapter.prepare(conditions, unconditional=branches == 2)
+        check_context(ctx, self.layout, f"{type(self.adapter).__name__}.prepare()")
+        if ctx.batch != batch * branches:
+            raise ValueError(f"{type(self.adapter).__name__}.prepare() returned batch {ctx.batch}, expected "
+                             f"B * branches = {batch} * {branches}")
+        sigmas = self.sigmas(x_f.device)
+        result = ChunkResult(actions=x_a, future=x_f)
+        full_steps, step, cached = [], None, None
+        for k in range(self.sampler.num_steps):
+            sigma, sigma_next = sigmas[k], sigmas[k + 1]
+            full = mode != "sparse" or self.schedule.is_full(k)
+            v_packed = None
+            if full:
+                profiler = None
+                if mode != "dense":
+                    profiler = ScoreProfiler(self.alpha(x_f.device), self.spec.num_layers, batch, capture=capture)
+                v_f, v_a = self._dense_forward(ctx, x_f, x_a, sigma, profiler)
+                full_steps.append(k)
+                if profiler is not None:
+                    result.scores = profiler.scores()
+                    if mode == "profile":
+                        result.step_scores.append(result.scores)
+                    if capture:
+                        result.captures.append(profiler.captured)
+                if mode == "sparse":
+                    result.selection = self.select(result.scores)
+                    step = self.build_sparse_step(ctx, result.selection)
+                    cached = v_f
+            else:
+                v_f, v_a, v_packed = step.fn(*step.inputs(x_f, x_a, sigma, cached))
+            if trace:
+                result.records.append(StepRecord(k, "full" if full else "sparse", float(sigma), v_f.clone(),
+                                                 v_a.clone(), v_packed, None if full else cached))
+            x_f = euler_update(x_f, v_f, sigma, sigma_next)
+            x_a = euler_update(x_a, v_a, sigma, sigma_next)
+        result.actions, result.future, result.full_steps = x_a, x_f, tuple(full_steps)
+        return result

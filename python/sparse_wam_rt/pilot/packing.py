@@ -1,0 +1,128 @@
+"""Packing: the index maps of one selection (ALGORITHM.md section 4).
+
+A :class:`PackPlan` is built once per selection (per full step, i.e. once
+per chunk by default) from ``select_tokens``' output. It holds
+
+* ``future_index`` (B, F*K): which rows of the future segment are kept,
+  ``f * Ns + j`` for every kept position j of frame f (frame-major, ascending
+  within a frame, so the packed future segment is itself frame-major);
+* per-span sequence indices for the context's per-token tensors (rotary
+  tables, clean/noisy flags, ...), gathered once into a packed
+  :class:`TokenContext` that every layer and every sparse step reuses.
+
+Guidance branches share the conditional branch's selection: their rows use
+the same indices. Everything is index arithmetic on the device: no host
+synchronisation, static shapes.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .. import ops
+from ..adapters.base import TokenContext, TokenTensor
+from ..adapters.layout import TokenLayout
+
+__all__ = ["PackPlan", "check_context"]
+
+
+def check_context(ctx: TokenContext, layout: TokenLayout, what: str = "context") -> None:
+    """Checks a context's per-token tensors against the layout (metadata only)."""
+    if not isinstance(ctx, TokenContext):
+        raise TypeError(f"{what} must be a TokenContext, got {type(ctx).__name__}")
+    for name, tt in ctx.tokens.items():
+        if not isinstance(tt, TokenTensor):
+            raise TypeError(f"{what}.tokens[{name!r}] must be a TokenTensor, got {type(tt).__name__}")
+        layout.check_span(tuple(tt.span), f"{what}.tokens[{name!r}]")
+        t = tt.data
+        n = layout.span_length(tuple(tt.span))
+        if t.dim() < 2 or t.shape[1] != n:
+            raise ValueError(f"{what}.tokens[{name!r}] must have its token axis at dim 1 with {n} tokens "
+                             f"(segments {tuple(tt.span)} of layout {layout.describe()}), got shape {tuple(t.shape)}")
+        if t.shape[0] not in (1, ctx.batch):
+            raise ValueError(f"{what}.tokens[{name!r}] batch must be 1 or {ctx.batch}, got {t.shape[0]}")
+        if not t.is_floating_point():
+            raise TypeError(f"{what}.tokens[{name!r}] must be floating (encode masks as 0/1 floats), got {t.dtype}")
+
+
+class PackPlan:
+    """Index maps of one selection.
+
+    Args:
+        layout: the full (dense) layout.
+        selection: int64 (B, F, K) kept positions per frame, ascending
+            (``ops.select_tokens``).
+        branches: forward rows per sample (2 with guidance): the context has
+            ``B * branches`` rows, conditional ones first.
+
+    Attributes:
+        packed_layout: the layout of the packed sequence (K tokens per frame).
+        future_index: int64 (B, F*K), kept rows of the future segment.
+        row_future_index: int64 (B*branches, F*K), the same for every row.
+    """
+
+    def __init__(self, layout: TokenLayout, selection: torch.Tensor, branches: int = 1):
+        B, F, K = selection.shape
+        if F != layout.future_frames:
+            raise ValueError(f"selection has {F} frames, layout has F = {layout.future_frames}")
+        self.layout = layout
+        self.packed_layout = layout.with_tokens_per_frame(K)
+        self.selection = selection
+        self.branches = branches
+        ns = layout.tokens_per_frame
+        offsets = torch.arange(F, device=selection.device, dtype=torch.int64)[:, None] * ns
+        self.future_index = (selection.to(torch.int64) + offsets).reshape(B, F * K)
+        self.row_future_index = self.future_index.repeat(branches, 1)
+        self._span_index: dict[tuple[str, ...], torch.Tensor] = {}
+
+    @property
+    def batch(self) -> int:
+        """B, samples (not branch rows)."""
+        return self.future_index.shape[0]
+
+    def span_index(self, span: tuple[str, ...]) -> torch.Tensor:
+        """int64 (B*branches, packed span length): rows of a per-token tensor covering ``span``."""
+        span = tuple(span)
+        if span not in self._span_index:
+            rows = self.row_future_index.shape[0]
+            parts, offset = [], 0
+            for name in span:
+                seg = self.layout.segment(name)
+                if seg.role == "future":
+                    parts.append(self.row_future_index + offset)
+                else:
+                    idx = torch.arange(offset, offset + seg.length, device=self.future_index.device)
+                    parts.append(idx.expand(rows, -1))
+                offset += seg.length
+            self._span_index[span] = torch.cat(parts, dim=1)
+        return self._span_index[span]
+
+    def pack_context(self, ctx: TokenContext) -> TokenContext:
+        """The packed context: per-token tensors over the future segment gathered once."""
+        rows = self.row_future_index.shape[0]
+        if ctx.batch != rows:
+            raise ValueError(f"context has {ctx.batch} rows, the plan expects B * branches = {rows}")
+        fut = self.layout.future.name
+        tokens = {}
+        for name, tt in ctx.tokens.items():
+            if fut not in tt.span:
+                tokens[name] = tt
+                continue
+            data = tt.data.expand(rows, *tt.data.shape[1:])
+            flat = data.reshape(rows, data.shape[1], -1)
+            packed = ops.pack_tokens(flat, self.span_index(tt.span), check_index=False)
+            tokens[name] = TokenTensor(packed.reshape(rows, packed.shape[1], *data.shape[2:]), tt.span)
+        return TokenContext(tokens=tokens, extras=ctx.extras, batch=ctx.batch)
+
+    def pack_future(self, x: torch.Tensor) -> torch.Tensor:
+        """Kept future tokens (B, F*K, C) of x (B, F*Ns, C)."""
+        return ops.pack_tokens(x, self.future_index, check_index=False)
+
+    def merge_future(self, packed: torch.Tensor, cached: torch.Tensor) -> torch.Tensor:
+        """``M * v_now + (1 - M) * v_cached``: (B, F*Ns, C) from packed (B, F*K, C)."""
+        return ops.scatter_merge(packed, cached, self.future_index, check_index=False)
+
+    def kept_mask(self) -> torch.Tensor:
+        """bool (B, F*Ns): the retained-position mask M."""
+        mask = torch.zeros(self.batch, self.layout.future.length, dtype=torch.bool, device=self.future_index.device)
+        return mask.scatter_(1, self.future_index, True)

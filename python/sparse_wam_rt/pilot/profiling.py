@@ -1,0 +1,129 @@
+"""Attention profiling on full steps (ALGORITHM.md section 1).
+
+Inside each layer's attention the engine takes the action queries, the
+future-frame keys and the log-sum-exp the attention itself produced, and
+turns them into the frame-aligned scores ``S`` (B, F, Ns) with
+``sparse_wam_rt.ops.action_future_scores``. No attention matrix is kept and
+no extra forward runs.
+
+Where the LSE comes from:
+
+* CUDA, float16/bfloat16: the flash SDPA op
+  ``aten._scaled_dot_product_flash_attention`` returns ``(out, logsumexp, ...)``:
+  the block of queries holding the actions runs through it, so the output and
+  the normaliser come from the same kernel call.
+* elsewhere: the block runs through ``scaled_dot_product_attention`` and the
+  LSE of the H action rows (conditional branch only) is computed over the keys
+  they see: (B, Nh, H, N_keys) logits, far less than the attention of the
+  whole sequence.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+import torch.nn.functional as F
+
+from .. import ops
+
+__all__ = ["ScoreProfiler", "action_logsumexp", "attention_with_action_lse"]
+
+
+def action_logsumexp(q_act: torch.Tensor, keys: torch.Tensor, scale: float) -> torch.Tensor:
+    """Row-wise log-sum-exp of the scaled logits of the action queries.
+
+    Args:
+        q_act: (B, Nh, H, d) action queries.
+        keys: (B, Nkv, Nk, d) every key the action queries see (GQA: query head
+            h reads kv head ``h // (Nh // Nkv)``).
+        scale: softmax scale.
+
+    Returns:
+        float32 (B, Nh, H), natural log.
+    """
+    B, Nh, H, d = q_act.shape
+    Nkv = keys.shape[1]
+    # Heads h = kv * rep + r share kv head `kv`: fold them into the query rows
+    # instead of repeating the keys.
+    q = q_act.float().reshape(B, Nkv, (Nh // Nkv) * H, d)
+    logits = torch.matmul(q, keys.float().transpose(-1, -2)) * scale
+    return torch.logsumexp(logits, dim=-1).reshape(B, Nh, H)
+
+
+_flash_failed = False
+
+
+def _flash_capable(q: torch.Tensor) -> bool:
+    return (not _flash_failed and q.is_cuda and q.dtype in (torch.float16, torch.bfloat16)
+            and q.shape[-1] % 8 == 0 and q.shape[-1] <= 256)
+
+
+def attention_with_action_lse(q, k, v, *, scale: float, action_rows: tuple[int, int], cond_rows: int):
+    """Unmasked attention of one query block, plus the LSE of its action rows.
+
+    Args:
+        q: (B', Nh, n_q, d) queries of the block; rows ``action_rows`` are the
+            action tokens.
+        k, v: (B', Nkv, n_k, d) the keys/values the block sees.
+        scale: softmax scale.
+        action_rows: ``(start, stop)`` of the action queries within the block.
+        cond_rows: B, the conditional-branch rows (the first B of B').
+
+    Returns:
+        ``(out (B', Nh, n_q, d), lse float32 (B, Nh, H))``.
+    """
+    global _flash_failed
+    a0, a1 = action_rows
+    if _flash_capable(q):
+        rep = q.shape[1] // k.shape[1]
+        kf = k.repeat_interleave(rep, dim=1) if rep > 1 else k
+        vf = v.repeat_interleave(rep, dim=1) if rep > 1 else v
+        try:
+            out, lse = torch.ops.aten._scaled_dot_product_flash_attention(
+                q, kf, vf, 0.0, False, return_debug_mask=False, scale=scale)[:2]
+            return out, lse[:cond_rows, :, a0:a1].float()
+        except RuntimeError as err:  # e.g. an unsupported head dim on this GPU
+            _flash_failed = True
+            warnings.warn(f"flash SDPA with log-sum-exp failed ({err}); computing the action-row LSE "
+                          "separately from now on", RuntimeWarning, stacklevel=2)
+    out = F.scaled_dot_product_attention(q, k, v, scale=scale, enable_gqa=k.shape[1] != q.shape[1])
+    return out, action_logsumexp(q[:cond_rows, :, a0:a1], k[:cond_rows], scale)
+
+
+class ScoreProfiler:
+    """Collects the conditional branch's scores in every layer of one forward.
+
+    Args:
+        alpha: (F, G) float32 query weights on the model's device.
+        num_layers: L; :meth:`scores` checks that every layer reported.
+        cond_rows: B, rows of the conditional branch (the first B rows).
+        capture: also keep each layer's ``q_act``, ``k_fut`` and ``lse``
+            (tests and diagnostics; costs memory).
+    """
+
+    def __init__(self, alpha: torch.Tensor, num_layers: int, cond_rows: int, *, capture: bool = False):
+        self.alpha = alpha
+        self.num_layers = num_layers
+        self.cond_rows = cond_rows
+        self.capture = capture
+        self._scores: dict[int, torch.Tensor] = {}
+        self.captured: dict[int, dict] = {}
+
+    def record(self, layer: int, q_act: torch.Tensor, k_fut: torch.Tensor, lse: torch.Tensor, scale: float):
+        """Scores one layer: q_act (B, Nh, H, d), k_fut (B, Nkv, F*Ns, d), lse (B, Nh, H)."""
+        if layer in self._scores:
+            raise RuntimeError(f"layer {layer} profiled twice in one forward: attention sites must have "
+                               "distinct layer indices")
+        self._scores[layer] = ops.action_future_scores(q_act, k_fut, lse, self.alpha, scale=scale)
+        if self.capture:
+            self.captured[layer] = dict(q_act=q_act.detach().clone(), k_fut=k_fut.detach().clone(),
+                                        lse=lse.detach().clone(), scale=scale)
+
+    def scores(self) -> torch.Tensor:
+        """float32 (B, L, F, Ns), layers in order."""
+        missing = [i for i in range(self.num_layers) if i not in self._scores]
+        if missing:
+            raise RuntimeError(f"no attention profile for layers {missing} of {self.num_layers}: the adapter's "
+                               "forward must call attention(layer, ...) once for every layer")
+        return torch.stack([self._scores[i] for i in range(self.num_layers)], dim=1)

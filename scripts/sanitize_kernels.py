@@ -1,0 +1,58 @@
+"""Runs every CUDA kernel of sparse_wam_rt once on small inputs, including the
+fallback paths and out-of-range indices, for compute-sanitizer (memcheck,
+racecheck): `compute-sanitizer --tool memcheck python scripts/sanitize_kernels.py`.
+Prints "sanitize: ok" at the end."""
+
+import torch
+
+import sparse_wam_rt as swr
+
+dev = torch.device("cuda")
+torch.manual_seed(0)
+
+
+def scores(dtype, d, Nh=4, Nkv=2, H=8, F=2, Ns=37, vis=True, misalign=False, B=2):
+    q = torch.randn(B, Nh, H, d + 1, device=dev).to(dtype)
+    k = torch.randn(B, Nkv, F * Ns, d + 1, device=dev).to(dtype)
+    q, k = (q[..., 1:], k[..., 1:]) if misalign else (q[..., :d].contiguous(), k[..., :d].contiguous())
+    lse = torch.randn(B, Nh, H, device=dev) + 6
+    alpha = swr.query_weights(H // F).expand(F, -1).contiguous().to(dev)
+    visible = (torch.rand(H, F * Ns, device=dev) > 0.3) if vis else None
+    return swr.action_future_scores(q, k, lse, alpha, visible=visible)
+
+
+for dtype in (torch.bfloat16, torch.float16):
+    for d in (64, 72, 128, 256):
+        scores(dtype, d)
+    scores(dtype, 128, misalign=True)             # element-wise loads
+    scores(dtype, 64, Nh=8, Nkv=1, H=8, F=2)      # 32 rows: two row tiles
+    scores(dtype, 128, Nh=4, Nkv=4, H=32, F=2, Ns=300, vis=False, B=3)
+for d in (128, 20):
+    scores(torch.float32, d)
+scores(torch.float32, 64, misalign=True)
+
+s = torch.rand(2, 5, 3, 37, device=dev)
+s[0, 0, 0, :4] = float("nan")
+s[1, 2, 1, 3] = -1.0
+swr.layer_quality(s)
+swr.select_tokens(s, core=5, anchors=7, informative_layers=3)
+swr.select_tokens(torch.zeros(2, 3, 2, 20, device=dev), core=4, anchors=6)  # ties everywhere
+swr.select_tokens(torch.rand(1, 4, 4, 700, device=dev).half(), core=90, anchors=60)
+swr.select_tokens(torch.rand(1, 2, 2, 9, device=dev), core=0, anchors=9)
+swr.select_tokens(torch.rand(1, 2, 2, 9, device=dev), core=4, anchors=0)
+
+for D, dtype in ((24, torch.bfloat16), (7, torch.float16), (16, torch.float32)):
+    for idt in (torch.int64, torch.int32):
+        x = torch.randn(2, 50, D, device=dev).to(dtype)
+        idx = torch.stack([torch.randperm(50, device=dev)[:20] for _ in range(2)]).to(idt)
+        p = swr.pack_tokens(x, idx)
+        swr.scatter_merge(p, x, idx)
+        bad = idx.clone()
+        bad[0, 0], bad[1, 3] = 57, -2                 # out of range: must be skipped
+        p = torch.ops.sparse_wam_rt.pack_tokens(x, bad)
+        torch.ops.sparse_wam_rt.scatter_merge(p, x, bad)
+x = torch.randn(3, 40, 66, device=dev).to(torch.bfloat16)[..., 1:65].transpose(0, 1).contiguous().transpose(0, 1)
+idx = torch.randint(0, 40, (3, 11), device=dev)
+swr.pack_tokens(x, idx)
+torch.cuda.synchronize()
+print("sanitize: ok")

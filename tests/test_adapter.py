@@ -1,0 +1,157 @@
+"""Bring-your-own-WAM: the independently written TwinTowerWAM through its adapter,
+the layout contract, and route_sdpa."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from sparse_wam_rt.adapters import Segment, TokenContext, TokenLayout, TokenTensor, TwinTowerAdapter, route_sdpa
+from sparse_wam_rt.models.twin_tower import TwinTowerConfig, TwinTowerWAM
+from sparse_wam_rt.pilot import SamplerConfig, SparseConfig, enable
+
+from pilot_helpers import rel_err
+
+
+def twin(core, anchors, steps=4, full_steps=(0,), seed=0):
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = TwinTowerWAM(TwinTowerConfig()).eval()
+    config = SparseConfig(core=core, anchors=anchors, informative_layers=2, full_steps=full_steps)
+    return enable(model, config, adapter=TwinTowerAdapter(model), sampler=SamplerConfig(num_steps=steps))
+
+
+def data(policy, batch=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    c = policy.model.cfg
+    return torch.randn(batch, c.frame_tokens, c.latent_dim, generator=g), policy.engine.initial_noise(batch, g)
+
+
+def test_engine_dense_forward_equals_the_models_own_forward():
+    policy = twin(4, 2)
+    obs, (x_f, x_a) = data(policy)
+    sigma = torch.full((2,), 0.6)
+    with torch.inference_mode():
+        own = policy.model(obs, x_f, x_a, sigma)            # its boolean-mask SDPA
+        ctx = policy.adapter.prepare(obs, unconditional=False)
+        via = policy.adapter.forward(ctx, x_f, x_a, sigma, policy.engine.dense_attention)
+    for a, b in zip(via, own):
+        assert torch.allclose(a, b, atol=1e-5)
+
+
+@pytest.mark.parametrize("full_steps", [(0,), (0, 2)])
+def test_keep_all_matches_dense_through_the_adapter(full_steps):
+    ns = TwinTowerConfig().frame_tokens
+    policy = twin(ns - 5, 5, full_steps=full_steps)
+    obs, noise = data(policy)
+    dense, sparse = policy.sample_dense(obs, noise=noise), policy.sample(obs, noise=noise)
+    assert rel_err(sparse.actions, dense.actions) <= 1e-5
+    assert rel_err(sparse.future_latents, dense.future_latents) <= 1e-5
+
+
+def test_sparse_through_the_adapter():
+    policy = twin(5, 3)
+    c = policy.model.cfg
+    assert policy.layout.names == ("act", "obs", "fut")
+    assert policy.packed_layout.total == c.horizon + c.frame_tokens + c.frames * 8
+    obs, noise = data(policy)
+    out = policy.sample(obs, noise=noise, trace=True)
+    assert out.selection.shape == (2, c.frames, 8)
+    assert not torch.equal(out.selection[0], out.selection[1])
+    dense = policy.sample_dense(obs, noise=noise)
+    assert 0 < rel_err(out.actions, dense.actions) < 0.2
+    assert out.chunk.scores.shape == (2, c.depth, c.frames, c.frame_tokens)
+
+
+def test_the_declared_visibility_is_the_models_mask():
+    policy = twin(4, 2)
+    c = policy.model.cfg
+    own = policy.model.joint_mask(c.horizon, c.frame_tokens, c.frames * c.frame_tokens)
+    assert torch.equal(policy.layout.visibility_mask(), own)
+
+
+def test_guidance_is_refused_for_a_model_without_conditions():
+    policy = twin(4, 2)
+    with pytest.raises(ValueError, match="no condition to drop"):
+        enable(policy.model, policy.config, adapter=policy.adapter,
+               sampler=SamplerConfig(num_steps=2, guidance_scale=2.0)).sample(data(policy)[0])
+
+
+# -- route_sdpa ---------------------------------------------------------------------------
+
+class Site(torch.nn.Module):
+    def __init__(self, calls=1):
+        super().__init__()
+        self.calls = calls
+
+    def forward(self, q):
+        for _ in range(self.calls):
+            q = F.scaled_dot_product_attention(q, q, q)
+        return q
+
+
+def test_route_sdpa_routes_only_inside_sites():
+    seen = []
+
+    def attention(layer, q, k, v, scale=None):
+        seen.append(layer)
+        return torch.zeros_like(q)
+    sites = [Site(), Site()]
+    q = torch.randn(1, 2, 5, 4)
+    with route_sdpa(sites, attention):
+        assert sites[1](q).eq(0).all() and sites[0](q).eq(0).all()
+        outside = F.scaled_dot_product_attention(q, q, q)
+    assert seen == [1, 0] and not outside.eq(0).all()
+    assert not sites[0](q).eq(0).all()  # hooks removed on exit
+
+
+def test_route_sdpa_needs_exactly_one_call_per_site():
+    q = torch.randn(1, 1, 3, 4)
+    for calls, message in ((2, "more than once"), (0, "made 0 scaled_dot_product_attention calls")):
+        site = Site(calls=calls)
+        with pytest.raises(RuntimeError, match=message):
+            with route_sdpa([site], lambda layer, q, k, v, scale=None: q):
+                site(q)
+
+
+# -- the layout contract -------------------------------------------------------------------
+
+def seg(name, n, role="context"):
+    return Segment(name, n, role)
+
+
+def test_layout_that_does_not_add_up_is_refused():
+    with pytest.raises(ValueError, match=r"future segment 'fut' has 20 tokens, expected future_frames \* "
+                                         r"tokens_per_frame = 3 \* 7 = 21"):
+        TokenLayout((seg("act", 6, "action"), seg("fut", 20, "future")), 3, 7)
+    with pytest.raises(ValueError, match="exactly one 'action' segment"):
+        TokenLayout((seg("fut", 6, "future"),), 2, 3)
+    with pytest.raises(ValueError, match="exactly one 'future' segment"):
+        TokenLayout((seg("a", 6, "future"), seg("b", 6, "future"), seg("act", 2, "action")), 2, 3)
+    with pytest.raises(ValueError, match="names must be unique"):
+        TokenLayout((seg("x", 2), seg("x", 6, "future"), seg("act", 2, "action")), 2, 3)
+    with pytest.raises(ValueError, match=r"no entry for segments \['obs'\]"):
+        TokenLayout((seg("obs", 2), seg("fut", 6, "future"), seg("act", 2, "action")), 2, 3,
+                    {"fut": ("fut",), "act": ("fut",)})
+    with pytest.raises(ValueError, match="does not include the future segment"):
+        TokenLayout((seg("fut", 6, "future"), seg("act", 2, "action")), 2, 3, {"fut": ("fut",), "act": ("act",)})
+    with pytest.raises(ValueError, match=r"frame_grid \(\(2, 2\),\) covers 4 tokens, expected tokens_per_frame = 3"):
+        TokenLayout((seg("fut", 6, "future"), seg("act", 2, "action")), 2, 3, frame_grid=((2, 2),))
+
+
+class BadContextAdapter(TwinTowerAdapter):
+    """Returns a per-token tensor one token short."""
+
+    def prepare(self, obs, *, unconditional):
+        ctx = super().prepare(obs, unconditional=unconditional)
+        clean = ctx.tokens["clean"]
+        return TokenContext({**ctx.tokens, "clean": TokenTensor(clean.data[:, 1:], clean.span)}, ctx.extras, ctx.batch)
+
+
+def test_context_that_does_not_match_the_layout_is_refused_before_the_forward(monkeypatch):
+    model = TwinTowerWAM().eval()
+    adapter = BadContextAdapter(model)
+    monkeypatch.setattr(BadContextAdapter, "forward", lambda *a: (_ for _ in ()).throw(AssertionError("ran")))
+    policy = enable(model, SparseConfig(core=4, anchors=2, informative_layers=2), adapter=adapter,
+                    sampler=SamplerConfig(num_steps=2))
+    with pytest.raises(ValueError, match=r"tokens\['clean'\] must have its token axis at dim 1 with 80 tokens"):
+        policy.sample(torch.zeros(1, model.cfg.frame_tokens, model.cfg.latent_dim))

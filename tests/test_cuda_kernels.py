@@ -1,0 +1,391 @@
+"""CUDA-only checks of the GPU kernels (csrc/cuda): the cases the device-
+parametrised tests in test_ops.py do not reach. Every op is compared with
+sparse_wam_rt.reference (scores also with a float64 materialised attention) on
+fresh random inputs: odd sizes, the vector / scalar / tensor-core paths, GQA
+ratios, masks, strided and misaligned inputs, large shapes, adversarial
+selection inputs, poisoned outputs, other streams and CUDA-graph replay.
+
+Skipped without a GPU or without CUDA kernels in the build.
+"""
+
+import math
+import zlib
+
+import pytest
+import torch
+
+import sparse_wam_rt as swr
+from sparse_wam_rt import reference as ref
+
+from helpers import materialised_scores64, scoring_inputs
+
+pytestmark = pytest.mark.skipif(
+    not (torch.cuda.is_available() and swr.cuda_kernels_built()),
+    reason="needs a CUDA device and a build with the CUDA kernels")
+
+CUDA = torch.device("cuda")
+FLOATS = [torch.float32, torch.float16, torch.bfloat16]
+
+
+@pytest.fixture
+def g(request):
+    return torch.Generator().manual_seed(zlib.crc32(request.node.nodeid.encode()))
+
+
+def poison_allocator(nbytes):
+    """Leave a freed block of 0xFF bytes in the caching allocator, so that the
+    next output of about that size is likely carved from it: an element a
+    kernel forgets to write then reads as NaN (float) or -1 (int)."""
+    t = torch.full((max(int(nbytes), 512),), -1, dtype=torch.int8, device=CUDA)
+    del t
+
+
+def scores_cuda(inp, **kw):
+    poison_allocator(4 * inp["q_act"].shape[0] * inp["F"] * inp["Ns"])
+    out = swr.action_future_scores(inp["q_act"].to(CUDA), inp["k_fut"].to(CUDA), inp["lse"].to(CUDA),
+                                   inp["alpha"].to(CUDA),
+                                   visible=None if inp["visible"] is None else inp["visible"].to(CUDA),
+                                   **kw)
+    assert out.dtype == torch.float32 and out.is_cuda
+    assert torch.isfinite(out).all()
+    return out.cpu()
+
+
+# --------------------------------------------------------------------------
+# action_future_scores
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("dtype", FLOATS)
+@pytest.mark.parametrize("d", [64, 72, 128, 256, 40])
+@pytest.mark.parametrize("Nh,Nkv", [(4, 4), (8, 4), (8, 2), (8, 1)])
+def test_scores_vs_float64_attention(g, dtype, d, Nh, Nkv):
+    # (8, 1): 4 x 8 = 32 query rows per kv head, two tensor-core row tiles.
+    inp = scoring_inputs(g, B=2, Nh=Nh, Nkv=Nkv, H=8, d=d, F=2, Ns=97, obs=11, dtype=dtype,
+                         with_visible=True)
+    got = scores_cuda(inp)
+    oracle = materialised_scores64(inp).float()
+    torch.testing.assert_close(got, oracle, rtol=2e-5, atol=1e-8)
+    expected = ref.action_future_scores(inp["q_act"], inp["k_fut"], inp["lse"], inp["alpha"],
+                                        visible=inp["visible"])
+    torch.testing.assert_close(got, expected, rtol=2e-5, atol=1e-8)
+
+
+@pytest.mark.parametrize("dtype", FLOATS)
+@pytest.mark.parametrize("H,F", [(32, 8), (32, 2), (32, 32), (12, 3)])
+@pytest.mark.parametrize("with_visible", [False, True])
+def test_scores_group_shapes(g, dtype, H, F, with_visible):
+    # G = 4 (Cosmos), 16 (FastWAM), 1, and a G that is not a power of two.
+    inp = scoring_inputs(g, B=3, Nh=6, Nkv=3, H=H, d=128, F=F, Ns=41, obs=7, dtype=dtype,
+                         with_visible=with_visible)
+    got = scores_cuda(inp)
+    expected = ref.action_future_scores(inp["q_act"], inp["k_fut"], inp["lse"], inp["alpha"],
+                                        visible=inp["visible"])
+    torch.testing.assert_close(got, expected, rtol=2e-5, atol=1e-8)
+
+
+@pytest.mark.parametrize("dtype", FLOATS)
+def test_scores_strided_views_and_fallbacks(g, dtype):
+    B, Nh, Nkv, H, d, F, Ns = 2, 8, 2, 8, 128, 4, 53
+    inp = scoring_inputs(g, B=B, Nh=Nh, Nkv=Nkv, H=H, d=d, F=F, Ns=Ns, obs=5, dtype=dtype,
+                         with_visible=True)
+    q, k = inp["q_act"].to(CUDA), inp["k_fut"].to(CUDA)
+    lse, alpha, vis = inp["lse"].to(CUDA), inp["alpha"].to(CUDA), inp["visible"].to(CUDA)
+    expected = ref.action_future_scores(inp["q_act"], inp["k_fut"], inp["lse"], inp["alpha"],
+                                        visible=inp["visible"], scale=0.07)
+    variants = {
+        # (B, L, heads, d) storage seen as (B, heads, L, d): the usual layout.
+        "transposed": (q.transpose(1, 2).contiguous().transpose(1, 2),
+                       k.transpose(1, 2).contiguous().transpose(1, 2)),
+        # stride(-1) != 1: the launcher takes a contiguous copy.
+        "d-strided": (q.transpose(-1, -2).contiguous().transpose(-1, -2),
+                      k.transpose(-1, -2).contiguous().transpose(-1, -2)),
+        # one element off 16-byte alignment: element-wise loads.
+        "misaligned": (torch.cat([q.new_zeros(B, Nh, H, 1), q], -1)[..., 1:],
+                       torch.cat([k.new_zeros(B, Nkv, F * Ns, 1), k], -1)[..., 1:]),
+        # a slice of a bigger key tensor (an offset into the sequence).
+        "sliced": (q, torch.cat([k.new_zeros(B, Nkv, 3, d), k], 2)[:, :, 3:]),
+    }
+    for name, (qv, kv) in variants.items():
+        if name == "misaligned":
+            assert qv.data_ptr() % 16 != 0
+        got = swr.action_future_scores(qv, kv, lse, alpha, visible=vis, scale=0.07).cpu()
+        torch.testing.assert_close(got, expected, rtol=2e-5, atol=1e-8, msg=name)
+    # lse and alpha in 16-bit, lse non-contiguous: converted by the launcher.
+    lse_t = lse.transpose(0, 1).contiguous().transpose(0, 1)
+    assert not lse_t.is_contiguous()
+    got = swr.action_future_scores(q, k, lse_t, alpha.half(), visible=vis, scale=0.07).cpu()
+    expected16 = ref.action_future_scores(inp["q_act"], inp["k_fut"], inp["lse"], inp["alpha"].half(),
+                                          visible=inp["visible"], scale=0.07)
+    torch.testing.assert_close(got, expected16, rtol=2e-5, atol=1e-8)
+
+
+@pytest.mark.parametrize("d", [100, 20, 8])
+def test_scores_small_and_odd_head_dims(g, d):
+    # d not a multiple of 8 (16-bit) / 4 (fp32): scalar loads on every path.
+    for dtype in FLOATS:
+        inp = scoring_inputs(g, B=1, Nh=4, Nkv=2, H=4, d=d, F=2, Ns=33, obs=3, dtype=dtype)
+        got = scores_cuda(inp)
+        torch.testing.assert_close(got, materialised_scores64(inp).float(), rtol=2e-5, atol=1e-8)
+
+
+def test_scores_head_dim_above_256_is_a_clear_error(g):
+    inp = scoring_inputs(g, B=1, Nh=2, Nkv=1, H=2, d=264, F=1, Ns=4, obs=1, dtype=torch.bfloat16)
+    with pytest.raises(RuntimeError, match="at most 256"):
+        scores_cuda(inp)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_scores_large_shape(g, dtype):
+    # F*Ns = 32768 keys, enough work for several key rounds per warp.
+    B, Nh, Nkv, H, d, F, Ns = 2, 16, 8, 32, 128, 8, 4096
+    gen = torch.Generator(device=CUDA).manual_seed(int(torch.randint(0, 2**31, (1,), generator=g)))
+    q = torch.randn(B, Nh, H, d, device=CUDA, generator=gen).to(dtype)
+    k = torch.randn(B, Nkv, F * Ns, d, device=CUDA, generator=gen).to(dtype)
+    logits = torch.einsum("bhqd,bhkd->bhqk", q.float(), k.float().repeat_interleave(Nh // Nkv, 1)) * d ** -0.5
+    lse = torch.logsumexp(logits, -1) + 0.5  # as if other keys held some mass
+    alpha = swr.query_weights(H // F).expand(F, -1).contiguous().to(CUDA)
+    vis = torch.rand(H, F * Ns, device=CUDA, generator=gen) > 0.1
+    got = swr.action_future_scores(q, k, lse, alpha, visible=vis)
+    expected = ref.action_future_scores(q, k, lse, alpha, visible=vis)
+    torch.testing.assert_close(got, expected, rtol=3e-5, atol=1e-9)
+    # Deterministic: the same bits on a second run.
+    assert torch.equal(got, swr.action_future_scores(q, k, lse, alpha, visible=vis))
+
+
+def test_scores_on_a_side_stream(g):
+    inp = scoring_inputs(g, B=2, Nh=8, Nkv=2, H=8, d=128, F=4, Ns=200, dtype=torch.bfloat16)
+    expected = scores_cuda(inp)
+    dev = {k: v.to(CUDA) for k, v in inp.items() if isinstance(v, torch.Tensor)}
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        got = swr.action_future_scores(dev["q_act"], dev["k_fut"], dev["lse"], dev["alpha"])
+    s.synchronize()
+    assert torch.equal(got.cpu(), expected)
+
+
+# --------------------------------------------------------------------------
+# layer_quality
+# --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("dtype", FLOATS)
+@pytest.mark.parametrize("shape", [(2, 28, 8, 340), (3, 5, 1, 97), (1, 4, 16, 4096), (2, 3, 5, 1)])
+def test_layer_quality_vs_reference(g, dtype, shape):
+    s = (torch.rand(*shape, generator=g) ** 4).to(dtype)
+    s[0, 0, 0] = 0  # a frame without mass
+    if shape[1] > 2:
+        s[-1, 2, :, :3] = float("nan")
+        s[-1, 1, 0, 0] = float("inf")
+        s[0, 1, -1, -1] = -3.0
+    poison_allocator(4 * shape[0] * shape[1])
+    got = swr.layer_quality(s.to(CUDA))
+    for a, e in zip(got, ref.layer_quality(s)):
+        assert a.dtype == torch.float32 and a.shape == shape[:2]
+        torch.testing.assert_close(a.cpu(), e, rtol=1e-6, atol=1e-7)
+
+
+# --------------------------------------------------------------------------
+# select_tokens: identical indices
+# --------------------------------------------------------------------------
+
+def select_both(scores, **kw):
+    poison_allocator(8 * scores.shape[0] * scores.shape[2] * (kw["core"] + kw["anchors"]))
+    got = swr.select_tokens(scores.to(CUDA), **kw).cpu()
+    expected = ref.select_tokens(scores.cpu(), **kw)
+    return got, expected
+
+
+def check_rows(sel, Ns, kept):
+    assert sel.dtype == torch.int64 and sel.shape[-1] == kept
+    assert ((sel >= 0) & (sel < Ns)).all()
+    assert (sel[..., 1:] > sel[..., :-1]).all()
+
+
+@pytest.mark.parametrize("shape,core,anchors,k_layer", [
+    ((2, 28, 8, 340), 80, 104, 6),    # Cosmos3-Edge-like chunk
+    ((2, 36, 8, 360), 80, 104, 6),    # Cosmos3-Nano-like
+    ((1, 30, 2, 98), 19, 12, 6),      # FastWAM-like
+    ((4, 64, 16, 4096), 300, 200, 6),  # the largest L, F, Ns covered
+    ((16, 8, 4, 512), 60, 40, 6),      # the largest B
+    ((3, 20, 5, 131), 17, 9, 25),     # K_layer > L, L > 16 (cascaded layer sums)
+    ((2, 7, 3, 50), 0, 20, 2),        # anchors only
+    ((2, 7, 3, 50), 16, 0, 2),        # cores only
+    ((1, 3, 4, 12), 5, 7, 1),         # core + anchors == Ns
+    ((2, 4, 1, 1), 0, 1, 6),          # Ns == 1
+])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_select_identical_to_reference(g, shape, core, anchors, k_layer, dtype):
+    if shape[0] * shape[1] * shape[2] * shape[3] > 10**7 and dtype != torch.float32:
+        pytest.skip("the largest shape once is enough")
+    s = (torch.rand(*shape, generator=g) ** 3 * 1e-2).to(dtype)
+    got, expected = select_both(s, core=core, anchors=anchors, informative_layers=k_layer)
+    check_rows(got, shape[3], core + anchors)
+    assert torch.equal(got, expected)
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.5, 1.0, 3.0])
+def test_select_adversarial(g, lam):
+    B, L, F, Ns = 2, 6, 4, 57
+    kw = dict(core=9, anchors=11, informative_layers=3, cv_penalty=lam)
+    cases = {
+        "random": torch.rand(B, L, F, Ns, generator=g),
+        # columns from 3 patterns: exact ties everywhere
+        "patterns": torch.rand(B, L, F, 3, generator=g)[..., torch.randint(0, 3, (Ns,), generator=g)],
+        # multiples of 1/4: exact sums
+        "levels": torch.randint(0, 3, (B, L, F, Ns), generator=g).float() / 4,
+        "all-zero": torch.zeros(B, L, F, Ns),
+        "all-equal": torch.full((B, L, F, Ns), 0.01),
+        "sparse": torch.rand(B, L, F, Ns, generator=g) * (torch.rand(B, L, F, Ns, generator=g) > 0.9),
+        # the same score in every frame: CV = 0 exactly
+        "frame-constant": torch.rand(B, L, 1, Ns, generator=g).expand(B, L, F, Ns).contiguous(),
+    }
+    corrupt = torch.rand(B, L, F, Ns, generator=g)
+    specials = torch.tensor([float("nan"), float("inf"), -float("inf"), -1.0, 0.0, 1e30])
+    mask = torch.rand(B, L, F, Ns, generator=g) < 0.2
+    corrupt[mask] = specials[torch.randint(0, len(specials), (int(mask.sum()),), generator=g)]
+    cases["corrupt"] = corrupt
+    cases["all-nan"] = torch.full((B, L, F, Ns), float("nan"))
+    for name, s in cases.items():
+        got, expected = select_both(s, **kw)
+        check_rows(got, Ns, kw["core"] + kw["anchors"])
+        assert torch.equal(got, expected), name
+    # Ties go to the smaller index: all-zero keeps the first positions.
+    got, _ = select_both(torch.zeros(1, 2, 3, 30), core=4, anchors=5, informative_layers=2)
+    assert torch.equal(got, torch.arange(9).expand(1, 3, 9))
+
+
+def test_select_matches_cpu_kernel_on_random_scores(g):
+    s = torch.rand(4, 28, 8, 340, generator=g) ** 2
+    kw = dict(core=80, anchors=104)
+    assert torch.equal(swr.select_tokens(s.to(CUDA), **kw).cpu(), swr.select_tokens(s, **kw))
+
+
+def test_select_is_deterministic_and_strided_input_ok(g):
+    s = torch.rand(3, 12, 8, 300, generator=g)
+    a = swr.select_tokens(s.to(CUDA), core=50, anchors=40)
+    b = swr.select_tokens(s.to(CUDA).transpose(2, 3).contiguous().transpose(2, 3), core=50, anchors=40)
+    assert torch.equal(a, b)
+    assert torch.equal(a, swr.select_tokens(s.to(CUDA), core=50, anchors=40))
+
+
+# --------------------------------------------------------------------------
+# pack_tokens / scatter_merge
+# --------------------------------------------------------------------------
+
+def rows_perm(g, B, N, M):
+    return torch.stack([torch.randperm(N, generator=g)[:M] for _ in range(B)])
+
+
+@pytest.mark.parametrize("dtype", FLOATS)
+@pytest.mark.parametrize("D", [3072, 8, 7, 1, 130])
+@pytest.mark.parametrize("index_dtype", [torch.int64, torch.int32])
+def test_pack_merge_vs_reference(g, dtype, D, index_dtype):
+    B, N, M = 2, 301, 181
+    x = torch.randn(B, N, D, generator=g).to(dtype)
+    idx = rows_perm(g, B, N, M).to(index_dtype)
+    poison_allocator(B * M * D * x.element_size())
+    packed = swr.pack_tokens(x.to(CUDA), idx.to(CUDA))
+    assert torch.equal(packed.cpu(), ref.pack_tokens(x, idx.long()))
+    fresh = torch.randn(B, M, D, generator=g).to(dtype)
+    cached = x.to(CUDA)
+    before = cached.clone()
+    poison_allocator(B * N * D * x.element_size())
+    merged = swr.scatter_merge(fresh.to(CUDA), cached, idx.to(CUDA))
+    assert torch.equal(cached, before)
+    assert merged.is_contiguous()
+    assert torch.equal(merged.cpu(), ref.scatter_merge(fresh, x, idx.long()))
+
+
+def test_pack_merge_strided_and_misaligned(g):
+    B, N, M, D = 3, 120, 50, 64
+    idx = rows_perm(g, B, N, M)
+    padded = torch.randn(N, B, D + 8, generator=g).to(torch.bfloat16).to(CUDA)
+    odd = torch.randn(N, B, D + 1, generator=g).to(torch.bfloat16).to(CUDA)
+    views = (padded[..., :D].transpose(0, 1),  # strided batch and rows, 16-byte multiples
+             odd[..., 1:].transpose(0, 1))     # rows and base 2 bytes off 16-byte alignment
+    for view in views:
+        assert not view.is_contiguous()
+        got = swr.pack_tokens(view, idx.to(CUDA))
+        assert torch.equal(got, ref.pack_tokens(view, idx.to(CUDA)))
+        fresh = torch.randn(B, M, D, generator=g).to(torch.bfloat16).to(CUDA)
+        fresh_view = torch.cat([fresh, fresh[..., :1]], -1)[..., :D]  # strided packed too
+        merged = swr.scatter_merge(fresh_view, view, idx.to(CUDA))
+        assert torch.equal(merged, ref.scatter_merge(fresh_view, view, idx.to(CUDA)))
+
+
+def test_out_of_range_indices_are_skipped_not_touched(g):
+    # Direct torch.ops calls bypass the Python range check: the kernels must not
+    # read or write out of bounds (compute-sanitizer checks this in gpu_check.sh).
+    x = torch.randn(2, 10, 16, generator=g).to(CUDA)
+    idx = torch.tensor([[0, 12, -1, 3], [9, 10, 2, -7]], device=CUDA)
+    packed = torch.ops.sparse_wam_rt.pack_tokens(x, idx)
+    ok = (idx >= 0) & (idx < 10)
+    assert torch.equal(packed[ok], x[torch.arange(2, device=CUDA)[:, None].expand_as(idx)[ok], idx[ok]])
+    assert (packed[~ok] == 0).all()
+    fresh = torch.randn(2, 4, 16, generator=g).to(CUDA)
+    merged = torch.ops.sparse_wam_rt.scatter_merge(fresh, x, idx)
+    expect = x.clone()
+    for b in range(2):
+        for m in range(4):
+            n = int(idx[b, m])
+            if 0 <= n < 10:
+                expect[b, n] = fresh[b, m]
+    assert torch.equal(merged, expect)
+
+
+def test_merge_repeated_index_is_deterministic(g):
+    # Not allowed through the wrapper; through torch.ops the last m wins, always.
+    x = torch.randn(1, 8, 32, generator=g).to(CUDA)
+    fresh = torch.randn(1, 3, 32, generator=g).to(CUDA)
+    idx = torch.tensor([[5, 5, 1]], device=CUDA)
+    for _ in range(3):
+        merged = torch.ops.sparse_wam_rt.scatter_merge(fresh, x, idx)
+        assert torch.equal(merged[0, 5], fresh[0, 1]) and torch.equal(merged[0, 1], fresh[0, 2])
+
+
+# --------------------------------------------------------------------------
+# CUDA graphs
+# --------------------------------------------------------------------------
+
+def test_cuda_graph_capture_and_replay(g):
+    B, Nh, Nkv, H, d, F, Ns, L = 2, 16, 8, 32, 128, 8, 340, 3
+    core, anchors = 80, 104
+    M = F * (core + anchors)
+
+    def make_inputs():
+        inp = scoring_inputs(g, B=B, Nh=Nh, Nkv=Nkv, H=H, d=d, F=F, Ns=Ns, obs=Ns, dtype=torch.bfloat16)
+        lat = torch.randn(B, F * Ns, 48, generator=g).to(torch.bfloat16)
+        vel = torch.randn(B, M, 48, generator=g).to(torch.bfloat16)
+        return dict(q=inp["q_act"].to(CUDA), k=inp["k_fut"].to(CUDA), lse=inp["lse"].to(CUDA),
+                    alpha=inp["alpha"].to(CUDA), lat=lat.to(CUDA), vel=vel.to(CUDA))
+
+    def step(t):
+        scores = torch.stack([swr.action_future_scores(t["q"], t["k"] * (1 + 0.1 * l), t["lse"], t["alpha"])
+                              for l in range(L)], 1)
+        sel = swr.select_tokens(scores, core=core, anchors=anchors)
+        flat = (sel + torch.arange(F, device=CUDA)[None, :, None] * Ns).reshape(B, M)
+        packed = swr.pack_tokens(t["lat"], flat, check_index=False)
+        merged = swr.scatter_merge(t["vel"], t["lat"], flat, check_index=False)
+        return scores, sel, packed, merged
+
+    static = make_inputs()
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        for _ in range(2):
+            step(static)  # warm-up outside the graph
+    torch.cuda.current_stream().wait_stream(s)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        outs = step(static)
+    for trial in range(3):
+        fresh = make_inputs()
+        for k_, v in fresh.items():
+            static[k_].copy_(v)
+        for o in outs:  # poison the static outputs
+            o.fill_(float("nan") if o.is_floating_point() else -1)
+        graph.replay()
+        torch.cuda.synchronize()
+        eager = step(fresh)
+        for name, a, e in zip(("scores", "select", "pack", "merge"), outs, eager):
+            assert torch.equal(a, e), f"{name} differs after replay {trial}"

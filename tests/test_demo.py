@@ -1,0 +1,98 @@
+"""The main job: ``python -m sparse_wam_rt demo`` (in process, and --help as a subprocess)."""
+
+import io
+import json
+import struct
+import subprocess
+import sys
+import zlib
+
+import pytest
+
+from sparse_wam_rt import cli
+
+KEYS = {"preset", "device", "dtype", "batch", "chunks", "num_steps", "guidance_scale", "full_steps", "core",
+        "anchors", "tokens_per_frame", "tokens_per_frame_dense", "pruning_ratio", "sequence_length_dense",
+        "sequence_length_sparse", "dense_ms", "sparse_ms", "speedup", "flops_dense", "flops_sparse", "flops_pct",
+        "action_rel_err", "latent_rel_err", "cross_step_overlap", "cross_frame_overlap"}
+
+
+def read_png(path):
+    """(width, height, rows) after checking signature, chunk CRCs and the IDAT size."""
+    data = open(path, "rb").read()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    pos, chunks = 8, {}
+    while pos < len(data):
+        (n,) = struct.unpack(">I", data[pos:pos + 4])
+        kind, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + n]
+        (crc,) = struct.unpack(">I", data[pos + 8 + n:pos + 12 + n])
+        assert crc == zlib.crc32(kind + body) & 0xFFFFFFFF
+        chunks[kind] = chunks.get(kind, b"") + body
+        pos += 12 + n
+    w, h, depth, colour = struct.unpack(">IIBB", chunks[b"IHDR"][:10])
+    assert (depth, colour) == (8, 2) and b"IEND" in chunks
+    raw = zlib.decompress(chunks[b"IDAT"])
+    assert len(raw) == h * (1 + 3 * w)
+    return w, h, raw
+
+
+def test_demo_on_tiny_writes_json_and_heatmap(tmp_path, capsys):
+    out_json, out_png = tmp_path / "demo.json", tmp_path / "heat.png"
+    rc = cli.main(["demo", "--chunks", "2", "--warmup", "0", "--json", str(out_json), "--heatmap", str(out_png),
+                   "--progress", "off"])
+    assert rc == 0
+    table = capsys.readouterr().out
+    for label in ("median latency per chunk", "speedup", "FLOPs (% of dense)", "action chunk rel. error",
+                  "cross-step attention overlap", "cross-frame attention overlap", "tokens kept per frame"):
+        assert label in table
+    r = json.loads(out_json.read_text())
+    assert KEYS <= set(r)
+    assert r["preset"] == "tiny" and r["tokens_per_frame"] == r["core"] + r["anchors"] == 32
+    assert r["tokens_per_frame_dense"] == 96 and r["sequence_length_sparse"] == 96 + 2 * 32 + 16
+    assert 0 < r["flops_pct"] < 100 and r["speedup"] > 0 and 0 < r["action_rel_err"] < 1
+    assert 0 < r["cross_step_overlap"] <= 1 and 0 < r["cross_frame_overlap"] <= 1
+    w, h, _ = read_png(out_png)
+    cell, gap = 12, 6  # two views of 6x8 tokens side by side, two frames stacked
+    assert (w, h) == (16 * cell + gap, 2 * 6 * cell + gap)
+
+
+def test_demo_options_and_keep_all(tmp_path, capsys):
+    out_json = tmp_path / "keep_all.json"
+    rc = cli.main(["demo", "--preset", "fastwam-joint", "--scaled", "--core", "5", "--anchors", "3", "--chunks", "1",
+                   "--warmup", "0", "--seed", "3", "--full-steps", "0,5", "--json", str(out_json),
+                   "--progress", "off"])
+    assert rc == 0
+    r = json.loads(out_json.read_text())
+    assert (r["tokens_per_frame"], r["tokens_per_frame_dense"], r["full_steps"]) == (8, 8, [0, 5])
+    assert r["action_rel_err"] <= 1e-5 and r["latent_rel_err"] <= 1e-5
+
+
+def test_demo_rejects_invalid_budgets_before_running(capsys):
+    rc = cli.main(["demo", "--core", "90", "--anchors", "10", "--progress", "off"])
+    assert rc == 2
+    assert "core + anchors = 90 + 10 = 100 exceeds tokens per frame Ns = 96" in capsys.readouterr().err
+
+
+def test_unknown_preset_is_rejected():
+    with pytest.raises(SystemExit) as err:
+        cli.main(["demo", "--preset", "nope"])
+    assert err.value.code == 2
+
+
+def test_progress_bar():
+    stream = io.StringIO()
+    bar = cli.Progress(4, True, label="demo", width=8, stream=stream)
+    for _ in range(4):
+        bar.step("x")
+    bar.close()
+    assert "[####....] 2/4" in stream.getvalue() and "[########] 4/4" in stream.getvalue()
+    silent = io.StringIO()
+    cli.Progress(4, False, stream=silent).step()
+    assert silent.getvalue() == ""
+
+
+def test_help_lists_the_subcommands():
+    run = subprocess.run([sys.executable, "-m", "sparse_wam_rt", "--help"], capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0
+    assert "demo" in run.stdout and "presets" in run.stdout

@@ -1,0 +1,365 @@
+"""The Pilot engine: keep-all equivalence, packing, schedule, cache, profiling, validation."""
+
+import math
+
+import pytest
+import torch
+
+import sparse_wam_rt.ops as ops
+from sparse_wam_rt import reference
+from sparse_wam_rt.adapters import JointWAMAdapter, Segment, TokenLayout, WAMAdapter
+from sparse_wam_rt.models import WAMConfig, WAMInputs, build_model, get_preset
+from sparse_wam_rt.pilot import SamplerConfig, SparseConfig, enable, flow_matching_sigmas
+from sparse_wam_rt.pilot.attention import LayoutAttention, plan_query_blocks
+from sparse_wam_rt.pilot.measures import core_score_maps, cross_frame_overlap, cross_step_overlap, overlap
+from sparse_wam_rt.pilot.profiling import ScoreProfiler
+
+from pilot_helpers import PRESET_CASES, inputs_and_noise, keep_all, make_policy, rel_err
+
+
+# -- the strongest test: keep-all reproduces dense ----------------------------------
+
+@pytest.mark.parametrize("full_steps", [(0,), (0, 2)], ids=["default", "refresh"])
+@pytest.mark.parametrize("name", PRESET_CASES)
+def test_keep_all_reproduces_dense(name, full_steps):
+    policy = keep_all(name, full_steps=full_steps)
+    assert policy.packed_layout.total == policy.layout.total
+    inputs, noise = inputs_and_noise(policy, batch=2)
+    dense = policy.sample_dense(inputs, noise=noise)
+    sparse = policy.sample(inputs, noise=noise)
+    assert sparse.selection.shape == (2, policy.layout.future_frames, policy.layout.tokens_per_frame)
+    assert rel_err(sparse.actions, dense.actions) <= 1e-5
+    assert rel_err(sparse.future_latents, dense.future_latents) <= 1e-5
+
+
+def test_sparse_run_is_close_but_not_equal_to_dense():
+    policy = make_policy("tiny")
+    inputs, noise = inputs_and_noise(policy)
+    dense, sparse = policy.sample_dense(inputs, noise=noise), policy.sample(inputs, noise=noise)
+    err = rel_err(sparse.actions, dense.actions)
+    assert 0 < err < 0.2
+
+
+# -- packing ------------------------------------------------------------------------------
+
+class SpyAdapter(WAMAdapter):
+    """Delegates to the reference adapter; records what each forward saw."""
+
+    def __init__(self, inner):
+        self.inner, self.model, self.config = inner, inner.model, inner.config
+        self.seen = []  # (future tokens, attention q length per layer)
+
+    def layout(self):
+        return self.inner.layout()
+
+    def attention_spec(self):
+        return self.inner.attention_spec()
+
+    def latent_shapes(self):
+        return self.inner.latent_shapes()
+
+    def batch_size(self, c):
+        return self.inner.batch_size(c)
+
+    def prepare(self, c, *, unconditional):
+        return self.inner.prepare(c, unconditional=unconditional)
+
+    def forward(self, ctx, x_f, x_a, sigma, attention):
+        lengths = []
+
+        def spy(layer, q, k, v, scale=None):
+            lengths.append(q.shape[2])
+            return attention(layer, q, k, v, scale=scale)
+        out = self.inner.forward(ctx, x_f, x_a, sigma, spy)
+        self.seen.append((x_f.shape[1], lengths))
+        return out
+
+
+def test_packed_sequence_has_the_documented_length():
+    name = "cosmos3-nano"  # text prefix + obs + 8 frames + 32 actions
+    base = make_policy(name, core=4, anchors=3)
+    spy = SpyAdapter(base.adapter)
+    policy = enable(spy, base.config, sampler=base.sampler)
+    policy.sample(*inputs_and_noise(policy)[:1], generator=torch.Generator().manual_seed(0))
+    cfg = base.adapter.config
+    context = cfg.text_tokens + cfg.tokens_per_frame
+    packed = context + cfg.action_horizon + cfg.future_frames * (4 + 3)
+    dense = context + cfg.action_horizon + cfg.future_frames * cfg.tokens_per_frame
+    assert policy.packed_layout.total == packed
+    seen = spy.seen
+    assert seen[0] == (cfg.future_frames * cfg.tokens_per_frame, [dense] * cfg.num_layers)
+    assert all(s == (cfg.future_frames * 7, [packed] * cfg.num_layers) for s in seen[1:])
+    assert len(seen) == base.sampler.num_steps
+
+
+def test_pack_plan_indices_and_context():
+    policy = make_policy("tiny")
+    inputs, noise = inputs_and_noise(policy)
+    eng = policy.engine
+    with torch.inference_mode():
+        chunk = eng.run_chunk(inputs, noise)
+        ctx = eng.adapter.prepare(inputs, unconditional=True)
+        step = eng.build_sparse_step(ctx, chunk.selection)
+    plan, ns = step.plan, eng.layout.tokens_per_frame
+    B, F, K = chunk.selection.shape
+    assert torch.equal(plan.future_index.view(B, F, K) - torch.arange(F)[:, None] * ns, chunk.selection)
+    # guidance branches share the conditional branch's selection
+    assert torch.equal(plan.row_future_index[:B], plan.row_future_index[B:])
+    rope = step.context.tokens["rope"].data
+    assert rope.shape == (2 * B, eng.packed_layout.total, rope.shape[-1])
+    full = ctx.tokens["rope"].data[0]
+    obs = eng.layout.bounds("obs")[1]
+    for b in range(2 * B):
+        assert torch.equal(rope[b], full[plan.span_index(eng.layout.names)[b]])
+        assert torch.equal(rope[b, obs:obs + F * K], full[obs + plan.row_future_index[b]])
+    assert plan.kept_mask().sum(1).eq(F * K).all()
+
+
+def test_omitted_tokens_take_the_cached_velocity_and_actions_are_recomputed():
+    policy = make_policy("tiny", num_steps=4)
+    inputs, noise = inputs_and_noise(policy)
+    out = policy.sample(inputs, noise=noise, trace=True)
+    records = out.chunk.records
+    assert [r.kind for r in records] == ["full", "sparse", "sparse", "sparse"]
+    cache = records[0].v_future
+    F = out.selection.shape[1]
+    kept_rows = (out.selection + torch.arange(F)[:, None] * policy.layout.tokens_per_frame).flatten(1)
+    mask = torch.zeros(cache.shape[:2], dtype=torch.bool).scatter_(1, kept_rows, True)
+    for r in records[1:]:
+        assert r.cached is not None and torch.equal(r.cached, cache)
+        assert torch.equal(r.v_future[~mask], cache[~mask])                 # omitted: cached, exactly
+        assert torch.equal(r.v_future[mask].view(-1, cache.shape[-1]),
+                           r.v_future_packed.reshape(-1, cache.shape[-1]))  # kept: this step's
+        assert not torch.equal(r.v_future[mask], cache[mask])
+    actions = [r.v_action for r in records]
+    assert all(not torch.equal(a, b) for a, b in zip(actions, actions[1:]))
+
+
+# -- schedule and profiling -------------------------------------------------------------
+
+@pytest.mark.parametrize("full_steps", [(0,), (0, 2)])
+def test_scorer_runs_once_per_full_step_in_every_layer(monkeypatch, full_steps):
+    calls = {"scores": 0, "select": 0}
+    real_scores, real_select = ops.action_future_scores, ops.select_tokens
+
+    def count_scores(*a, **k):
+        calls["scores"] += 1
+        return real_scores(*a, **k)
+
+    def count_select(*a, **k):
+        calls["select"] += 1
+        return real_select(*a, **k)
+    monkeypatch.setattr(ops, "action_future_scores", count_scores)
+    monkeypatch.setattr(ops, "select_tokens", count_select)
+    policy = make_policy("tiny", full_steps=full_steps, num_steps=4)
+    inputs, noise = inputs_and_noise(policy)
+    out = policy.sample(inputs, noise=noise)
+    L = policy.engine.spec.num_layers
+    assert out.chunk.full_steps == full_steps
+    assert calls == {"scores": L * len(full_steps), "select": len(full_steps)}
+    policy.sample_dense(inputs, noise=noise)  # the baseline never profiles
+    assert calls["scores"] == L * len(full_steps)
+    policy.sample(inputs, noise=noise)        # a new chunk profiles again
+    assert calls["scores"] == 2 * L * len(full_steps)
+
+
+def test_sigmas_follow_the_shifted_schedule():
+    s = flow_matching_sigmas(4, 5.0).double()
+    t = torch.tensor([1.0, 0.75, 0.5, 0.25, 0.0], dtype=torch.float64)
+    assert torch.allclose(s, 5 * t / (1 + 4 * t), atol=1e-7)
+    assert s[0] == 1 and s[-1] == 0 and (s[1:] < s[:-1]).all()
+
+
+@pytest.mark.parametrize("name", ["tiny", "cosmos3-edge"])
+def test_engine_scores_equal_reference_on_captured_qk(name):
+    policy = make_policy(name)
+    inputs, noise = inputs_and_noise(policy)
+    with torch.inference_mode():
+        chunk = policy.engine.run_chunk(inputs, noise, capture=True)
+    captured = chunk.captures[0]
+    alpha = policy.engine.alpha("cpu")
+    for layer, c in captured.items():
+        ref = reference.action_future_scores(c["q_act"], c["k_fut"], c["lse"], alpha, scale=c["scale"])
+        assert torch.allclose(chunk.scores[:, layer], ref, rtol=1e-5, atol=1e-7)
+    mass = chunk.scores.sum(-1)
+    assert (mass > 0).all() and (mass <= 1 + 1e-5).all()   # attention mass, not a distribution
+
+
+def _materialised(layout, q, k, v, scale):
+    """Masked full attention and LSE from the materialised (B, Nh, N, N) logits."""
+    rep = q.shape[1] // k.shape[1]
+    kk, vv = k.repeat_interleave(rep, 1).double(), v.repeat_interleave(rep, 1).double()
+    logits = (q.double() @ kk.transpose(-1, -2)) * scale
+    logits = logits.masked_fill(~layout.visibility_mask(), float("-inf"))
+    return torch.softmax(logits, -1) @ vv, torch.logsumexp(logits, -1)
+
+
+LAYOUTS = {
+    "fastwam": TokenLayout((Segment("obs", 6), Segment("future", 12, "future"), Segment("action", 8, "action")),
+                           2, 6, {"obs": ("obs",), "future": ("obs", "future"), "action": ("obs", "future", "action")}),
+    "prefix+full": TokenLayout((Segment("text", 3), Segment("obs", 6), Segment("future", 12, "future"),
+                                Segment("action", 8, "action")), 2, 6,
+                               {"text": ("text",), **{n: ("text", "obs", "future", "action")
+                                                      for n in ("obs", "future", "action")}}),
+    "actions-first": TokenLayout((Segment("act", 8, "action"), Segment("obs", 6), Segment("fut", 12, "future")),
+                                 2, 6, {"act": ("act", "obs", "fut"), "obs": ("obs",), "fut": ("obs", "fut")}),
+    "gapped": TokenLayout((Segment("obs", 6), Segment("future", 12, "future"), Segment("state", 2),
+                           Segment("action", 8, "action")), 2, 6,
+                          {"obs": ("obs", "state"), "future": ("obs", "future"), "state": ("state",),
+                           "action": ("obs", "future", "action")}),
+}
+
+
+@pytest.mark.parametrize("name", list(LAYOUTS))
+def test_block_attention_and_lse_match_materialised_attention(name):
+    layout = LAYOUTS[name]
+    g = torch.Generator().manual_seed(3)
+    B, nb, Nh, Nkv, d = 2, 2, 4, 2, 8
+    q = torch.randn(B * nb, Nh, layout.total, d, generator=g)
+    k, v = (torch.randn(B * nb, Nkv, layout.total, d, generator=g) for _ in range(2))
+    scale = d ** -0.5
+    alpha = ops.query_weights(4).expand(2, 4).contiguous()
+    profiler = ScoreProfiler(alpha, 1, B, capture=True)
+    out = LayoutAttention(layout, scale, profiler)(0, q, k, v)
+    want_out, want_lse = _materialised(layout, q, k, v, scale)
+    assert torch.allclose(out.double(), want_out, atol=1e-5)
+    a0, a1 = layout.bounds(layout.action.name)
+    got_lse = profiler.captured[0]["lse"]
+    assert got_lse.shape == (B, Nh, 8)
+    assert torch.allclose(got_lse.double(), want_lse[:B, :, a0:a1], atol=1e-5)
+    # and the scores equal the ones read off the materialised probabilities
+    f0, f1 = layout.bounds(layout.future.name)
+    probs = torch.exp((q.double() @ k.repeat_interleave(2, 1).double().transpose(-1, -2)) * scale
+                      - want_lse[..., None])[:B, :, a0:a1, f0:f1]
+    own = torch.stack([probs[:, :, f * 4:(f + 1) * 4, f * 6:(f + 1) * 6] for f in range(2)], 2)
+    want_scores = (own * alpha.double()[None, None, :, :, None]).sum((1, 3)) / Nh
+    assert torch.allclose(profiler.scores()[:, 0].double(), want_scores, atol=1e-6)
+
+
+def test_query_blocks_are_unmasked_calls_over_contiguous_keys():
+    blocks = plan_query_blocks(LAYOUTS["fastwam"])
+    assert [(b.rows, b.keys, b.action_rows) for b in blocks] == [
+        ((0, 6), ((0, 6),), None), ((6, 18), ((0, 18),), None), ((18, 26), ((0, 26),), (0, 8))]
+    gapped = plan_query_blocks(LAYOUTS["gapped"])
+    assert gapped[0].keys == ((0, 6), (18, 20))  # gathered into one unmasked call
+
+
+# -- batches and guidance ----------------------------------------------------------------
+
+def test_selection_is_per_sample():
+    policy = make_policy("tiny")
+    inputs, noise = inputs_and_noise(policy, batch=2)
+    both = policy.sample(inputs, noise=noise)
+    assert not torch.equal(both.selection[0], both.selection[1])
+    first = WAMInputs(inputs.observation[:1], inputs.text[:1])
+    alone = policy.sample(first, noise=(noise[0][:1], noise[1][:1]))
+    assert torch.equal(alone.selection[0], both.selection[0])
+    assert torch.allclose(alone.actions[0], both.actions[0], atol=1e-5)
+
+
+def test_guidance_branches_are_batched_and_combined():
+    policy = make_policy("tiny", num_steps=2)
+    assert policy.sampler.guidance_scale == 2.0
+    inputs, noise = inputs_and_noise(policy, batch=2)
+    out = policy.sample(inputs, noise=noise, trace=True)
+    model, w = policy.model, policy.sampler.guidance_scale
+    sigma = torch.ones(2)
+    with torch.inference_mode():
+        v_c = model(inputs, noise[0], noise[1], sigma)
+        v_u = model(WAMInputs(inputs.observation, torch.zeros_like(inputs.text)), noise[0], noise[1], sigma)
+    for got, c, u in zip((out.chunk.records[0].v_future, out.chunk.records[0].v_action), v_c, v_u):
+        assert torch.allclose(got, u + w * (c - u), atol=1e-5)
+
+
+# -- measures ------------------------------------------------------------------------------
+
+def test_overlap_measures():
+    p = torch.tensor([0.5, 0.5, 0.0])
+    assert overlap(p, p) == 1 and overlap(p, torch.tensor([0.0, 0.0, 1.0])) == 0
+    policy = make_policy("tiny")
+    inputs, noise = inputs_and_noise(policy)
+    diag = policy.profile_steps(inputs, noise=noise)
+    assert len(diag.step_scores) == policy.sampler.num_steps
+    step, frame = cross_step_overlap(diag.step_scores, 2), cross_frame_overlap(diag.step_scores, 2)
+    assert 0 < step <= 1 and 0 < frame <= 1
+    same = [diag.step_scores[0]] * 2
+    assert math.isclose(cross_step_overlap(same, 2), 1.0, rel_tol=1e-9)
+    maps = core_score_maps(diag.step_scores[0], 2)
+    assert maps.shape == (2, 2, policy.layout.tokens_per_frame)
+
+
+# -- no host synchronisation in the sparse step ------------------------------------------
+
+def test_sparse_step_is_a_graph_capturable_function_of_tensors():
+    """fullgraph tracing fails on .item(), host syncs and data-dependent branches."""
+    policy = make_policy("fastwam-joint", core=3, anchors=2)
+    inputs, noise = inputs_and_noise(policy)
+    eng = policy.engine
+    with torch.inference_mode():
+        chunk = eng.run_chunk(inputs, noise)
+        step = eng.build_sparse_step(eng.adapter.prepare(inputs, unconditional=False), chunk.selection)
+        args = step.inputs(noise[0], noise[1], torch.tensor(0.5), torch.zeros_like(noise[0]))
+        eager = step.fn(*args)
+        traced = torch.compile(step.fn, backend="eager", fullgraph=True, dynamic=False)(*args)
+    assert all(torch.equal(a, b) for a, b in zip(eager, traced))
+
+
+# -- validation before any compute -----------------------------------------------------------
+
+@pytest.fixture
+def no_compute(monkeypatch):
+    """Any model forward during the test is a failure."""
+    def boom(*a, **k):
+        raise AssertionError("a forward ran before validation failed")
+    monkeypatch.setattr(JointWAMAdapter, "forward", boom)
+    monkeypatch.setattr(JointWAMAdapter, "prepare", boom)
+
+
+def test_budgets_over_ns_raise_before_compute(no_compute):
+    model = build_model(get_preset("tiny"))
+    with pytest.raises(ValueError, match=r"core \+ anchors = 90 \+ 10 = 100 exceeds tokens per frame Ns = 96"):
+        enable(model, SparseConfig(core=90, anchors=10))
+
+
+def test_h_not_divisible_by_f_raises_before_compute(no_compute):
+    model = build_model(get_preset("tiny").replace(action_horizon=10, future_frames=4, num_layers=1))
+    with pytest.raises(ValueError, match=r"H = 10 .* divisible by the number of future frames F = 4"):
+        enable(model, SparseConfig(core=4, anchors=2))
+
+
+def test_other_invalid_settings_raise_clear_errors(no_compute):
+    model = build_model(get_preset("tiny"))
+    with pytest.raises(ValueError, match="unknown preset 'nope'"):
+        SparseConfig.for_preset("nope")
+    with pytest.raises(ValueError, match="must contain step 0"):
+        SparseConfig(core=4, anchors=2, full_steps=(1,))
+    with pytest.raises(ValueError, match=r"steps \[7\] beyond the 4 denoising steps"):
+        enable(model, SparseConfig(core=4, anchors=2, full_steps=(0, 7)))
+    with pytest.raises(ValueError, match=r"query_weights must have shape \(G,\) = \(8,\) or \(F, G\) = \(2, 8\)"):
+        enable(model, SparseConfig(core=4, anchors=2, query_weights=torch.ones(3)))
+    with pytest.raises(TypeError, match="SparseConfig.core must be an int"):
+        SparseConfig(core=2.5, anchors=1)
+    with pytest.raises(TypeError, match="no adapter for Linear"):
+        enable(torch.nn.Linear(2, 2), SparseConfig(core=1, anchors=0))
+    policy = enable(model, SparseConfig(core=4, anchors=2))
+    inputs = WAMInputs(torch.zeros(1, 96, 16), torch.zeros(1, 8, 32))
+    with pytest.raises(ValueError, match=r"noise\[0\] \(future latents\) must have shape \(B, F\*Ns, C\) = \(1, 192, 16\)"):
+        policy.sample(inputs, noise=(torch.zeros(1, 190, 16), torch.zeros(1, 16, 4)))
+
+
+def test_paper_settings():
+    for name, (kc, ks) in {"cosmos3-nano": (80, 104), "cosmos3-edge": (80, 104), "fastwam-joint": (19, 12)}.items():
+        c = SparseConfig.for_preset(name)
+        assert (c.core, c.anchors, c.informative_layers, c.cv_penalty, c.query_weights, c.full_steps) == (
+            kc, ks, 6, 1.0, "central", (0,))
+    alpha = SparseConfig.for_preset("fastwam-joint").query_weight_matrix(2, 16)
+    assert torch.allclose(alpha[0, :4], torch.full((4,), 1 / 24)) and torch.allclose(alpha[0, 4:12], torch.full((8,), 1 / 12))
+    assert torch.allclose(SparseConfig.for_preset("cosmos3-edge").query_weight_matrix(8, 4)[3],
+                          torch.tensor([1, 2, 2, 1]) / 6)
+    # the policy of a full-size preset validates (built on the meta device: no memory, no compute)
+    with torch.device("meta"):
+        from sparse_wam_rt.models import JointWAM
+        big = JointWAM(get_preset("cosmos3-nano"))
+    policy = enable(big)
+    assert policy.packed_layout.total == 64 + 360 + 32 + 8 * 184
+    assert policy.sampler == SamplerConfig(num_steps=4, shift=5.0, guidance_scale=3.0)

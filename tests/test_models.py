@@ -1,0 +1,184 @@
+"""Reference WAMs: presets, structure, masks, RoPE, checkpoints, FLOP counter."""
+
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from sparse_wam_rt.adapters import JointWAMAdapter
+from sparse_wam_rt.models import (JointWAM, WAMConfig, WAMInputs, build_model, chunk_flops, example_inputs,
+                                  forward_flops, get_preset, prepare_flops, scaled_down)
+from sparse_wam_rt.models.flops import attention_pairs, scoring_flops
+from sparse_wam_rt.models.rope import apply_rope, rope_angles_1d, rope_table
+from sparse_wam_rt.pilot.attention import attention_pairs as layout_pairs
+
+from pilot_helpers import PRESET_CASES, small_config
+
+# ALGORITHM.md section 6: layers, views, Ns, F, steps, guidance.
+PAPER = {
+    "cosmos3-nano": (36, 3, 360, 8, 4, 3.0),
+    "cosmos3-edge": (28, 3, 340, 8, 4, 3.0),
+    "fastwam-joint": (30, 2, 98, 2, 10, 1.0),
+}
+
+
+@pytest.mark.parametrize("name", list(PAPER))
+def test_presets_have_the_paper_shapes(name):
+    cfg = get_preset(name)
+    layers, views, ns, frames, steps, w = PAPER[name]
+    assert (cfg.num_layers, len(cfg.frame_grid), cfg.tokens_per_frame, cfg.future_frames, cfg.num_steps,
+            cfg.guidance_scale) == (layers, views, ns, frames, steps, w)
+    assert cfg.action_horizon == 32 and cfg.shift == 5.0
+    assert cfg.action_horizon // cfg.future_frames == {"fastwam-joint": 16}.get(name, 4)  # G
+    assert cfg.notes  # says what is assumed
+
+
+def test_public_backbone_facts():
+    fw, nano, edge = get_preset("fastwam-joint"), get_preset("cosmos3-nano"), get_preset("cosmos3-edge")
+    assert fw.mixture_of_transformers and (fw.video_hidden, fw.action_hidden, fw.num_heads, fw.head_dim,
+                                           fw.video_ffn) == (3072, 1024, 24, 128, 14336)
+    assert fw.attention_mask == "fastwam" and fw.text_mode == "cross"
+    assert (nano.video_hidden, nano.num_heads, nano.num_kv_heads, nano.head_dim) == (4096, 32, 8, 128)
+    assert not nano.mixture_of_transformers and not edge.mixture_of_transformers
+    with torch.device("meta"):
+        sizes = {n: sum(p.numel() for p in JointWAM(get_preset(n)).parameters()) for n in PAPER}
+    assert 6e9 < sizes["cosmos3-nano"] < 9e9          # an 8B-class backbone
+    assert 1.2e9 < sizes["cosmos3-edge"] < 2.5e9      # 2B class
+    assert 4.5e9 < sizes["fastwam-joint"] < 7e9       # Wan2.2-5B video expert + action expert
+
+
+def test_unknown_preset_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown preset 'nope'.*tiny"):
+        get_preset("nope")
+
+
+@pytest.mark.parametrize("name", PRESET_CASES)
+def test_forward_shapes_and_structure(name):
+    cfg = small_config(name)
+    model = build_model(cfg)
+    inputs = example_inputs(cfg, 2, generator=torch.Generator().manual_seed(0))
+    x_f = torch.randn(2, cfg.future_frames * cfg.tokens_per_frame, cfg.latent_channels)
+    x_a = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    with torch.inference_mode():
+        v_f, v_a = model(inputs, x_f, x_a, torch.full((2,), 0.5))
+    assert v_f.shape == x_f.shape and v_a.shape == x_a.shape
+    assert torch.isfinite(v_f).all() and torch.isfinite(v_a).all()
+    assert (model.blocks[0].action is not None) == cfg.mixture_of_transformers
+    if cfg.mixture_of_transformers:
+        assert model.blocks[0].action.qkv.in_features == cfg.action_hidden != cfg.video_hidden
+    assert model.blocks[0].video.qkv.out_features == (cfg.num_heads + 2 * cfg.num_kv_heads) * cfg.head_dim
+
+
+def _velocities(model, cfg, x_a, x_f=None, obs=None, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    inputs = example_inputs(cfg, 1, generator=g)
+    if obs is not None:
+        inputs = WAMInputs(obs, inputs.text)
+    x_f = torch.randn(1, cfg.future_frames * cfg.tokens_per_frame, cfg.latent_channels, generator=g) if x_f is None else x_f
+    with torch.inference_mode():
+        return model(inputs, x_f, x_a, torch.tensor([0.7]))
+
+
+def test_block_mask_video_tokens_see_no_action_token():
+    cfg = small_config("fastwam-joint")
+    model = build_model(cfg)
+    a1, a2 = torch.randn(2, 1, cfg.action_horizon, cfg.action_dim)
+    vf1, va1 = _velocities(model, cfg, a1)
+    vf2, va2 = _velocities(model, cfg, a2)
+    assert torch.equal(vf1, vf2)          # future velocity blind to actions
+    assert not torch.allclose(va1, va2)   # actions see themselves
+
+
+def test_full_mask_future_sees_actions():
+    cfg = small_config("cosmos3-edge")
+    model = build_model(cfg)
+    a1, a2 = torch.randn(2, 1, cfg.action_horizon, cfg.action_dim)
+    assert not torch.allclose(_velocities(model, cfg, a1)[0], _velocities(model, cfg, a2)[0])
+
+
+def test_visibility_rules_match_the_paper():
+    fw = get_preset("fastwam-joint").visibility()
+    assert fw == {"obs": ("obs",), "future": ("obs", "future"), "action": ("obs", "future", "action")}
+    edge = get_preset("cosmos3-edge").visibility()
+    assert edge["text"] == ("text",) and all(set(edge[n]) == {"text", "obs", "future", "action"}
+                                             for n in ("obs", "future", "action"))
+
+
+def test_observation_and_text_are_clean_tokens():
+    cfg = small_config("cosmos3-nano")
+    noisy = build_model(cfg).noisy_mask()[0, :, 0]
+    t, ns = cfg.text_tokens, cfg.tokens_per_frame
+    assert noisy[:t + ns].eq(0).all() and noisy[t + ns:].eq(1).all()
+
+
+def test_rope_is_relative_and_norm_preserving():
+    d = 16
+    q, k = torch.randn(2, 1, 1, 1, d)
+    def rotated(x, pos):
+        return apply_rope(x, rope_table(rope_angles_1d(torch.tensor([float(pos)]), d))[None])
+    dots = [(rotated(q, p + 3) * rotated(k, p)).sum() for p in (0, 5, 11)]
+    assert torch.allclose(torch.stack(dots), dots[0].expand(3), atol=1e-5)
+    assert torch.allclose(rotated(q, 7).norm(), q.norm(), atol=1e-5)
+
+
+def test_seeded_weights_and_checkpoint_round_trip():
+    cfg = small_config("tiny")
+    a, b, c = build_model(cfg, seed=0), build_model(cfg, seed=0), build_model(cfg, seed=1)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+    assert not torch.equal(a.patch_embed.weight, c.patch_embed.weight)
+    c.load_state_dict(a.state_dict())
+    x_a = torch.randn(1, cfg.action_horizon, cfg.action_dim)
+    assert all(torch.equal(u, v) for u, v in zip(_velocities(a, cfg, x_a), _velocities(c, cfg, x_a)))
+
+
+def test_invalid_model_configs_raise_clear_errors():
+    base = get_preset("tiny")
+    with pytest.raises(ValueError, match="action_hidden .* must equal video_hidden"):
+        base.replace(mixture_of_transformers=False)
+    with pytest.raises(ValueError, match="num_heads=4 must be a multiple of num_kv_heads=3"):
+        base.replace(num_kv_heads=3)
+    with pytest.raises(ValueError, match="guidance_scale=2.0 needs text"):
+        base.replace(text_mode="none", text_tokens=0, text_dim=0)
+    model = build_model(base)
+    with pytest.raises(ValueError, match=r"observation must have shape \(B, Ns, C\) = \(B, 96, 16\)"):
+        model.prepare(WAMInputs(torch.zeros(1, 95, 16), torch.zeros(1, 8, 32)))
+
+
+# -- FLOP counter ----------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["tiny", "fastwam-joint", "cosmos3-edge"])
+def test_flop_counter_matches_torch_counting_of_every_matmul(name):
+    """torch's counter sees every linear layer (its CPU SDPA count is 0), so
+    analytic total minus attention cores must equal it exactly."""
+    cfg = small_config(name)
+    model = build_model(cfg)
+    inputs = example_inputs(cfg, 2, generator=torch.Generator().manual_seed(0))
+    x_f = torch.randn(2, cfg.future_frames * cfg.tokens_per_frame, cfg.latent_channels)
+    x_a = torch.randn(2, cfg.action_horizon, cfg.action_dim)
+    with FlopCounterMode(display=False) as counter, torch.inference_mode():
+        model(inputs, x_f, x_a, torch.full((2,), 0.5))
+    fwd, prep = forward_flops(cfg, batch=2), prepare_flops(cfg, batch=2)
+    expected = fwd.total + prep.total - fwd.parts["attention"] - fwd.parts.get("cross_attention", 0)
+    assert counter.get_total_flops() == expected
+
+
+@pytest.mark.parametrize("name", PRESET_CASES)
+def test_attention_counts_only_visible_pairs(name):
+    cfg = small_config(name)
+    layout = JointWAMAdapter(build_model(cfg)).layout()
+    assert attention_pairs(cfg) == int(layout.visibility_mask().sum()) == layout_pairs(layout)
+    packed = layout.with_tokens_per_frame(3)
+    assert attention_pairs(cfg, 3) == int(packed.visibility_mask().sum())
+    assert forward_flops(cfg).parts["attention"] == 4 * cfg.num_layers * attention_pairs(cfg) * cfg.num_heads * cfg.head_dim
+
+
+def test_chunk_flops_dense_and_sparse():
+    cfg = get_preset("cosmos3-edge")
+    dense = chunk_flops(cfg)
+    rows = 2  # guidance 3: two branches
+    assert dense["total"] == prepare_flops(cfg, batch=rows).total + 4 * forward_flops(cfg, batch=rows).total
+    keep_all = chunk_flops(cfg, kept_per_frame=cfg.tokens_per_frame)
+    assert keep_all["total"] == dense["total"] + scoring_flops(cfg)
+    paper = chunk_flops(cfg, kept_per_frame=184)
+    assert 0.4 < paper["total"] / dense["total"] < 0.75
+    refresh = chunk_flops(cfg, kept_per_frame=184, full_steps=(0, 2))
+    assert paper["total"] < refresh["total"] < dense["total"]
