@@ -261,6 +261,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="fewer repetitions, smaller large shape")
     ap.add_argument("--json", metavar="PATH", help="write all numbers as JSON")
     ap.add_argument("--no-dense", action="store_true", help="skip the dense block-stack forwards")
+    ap.add_argument("--profile", action="store_true",
+                    help="also print per-kernel device times (torch.profiler) of a few calls")
     args = ap.parse_args(argv)
     device = torch.device(args.device)
     if device.type == "cuda" and not (torch.cuda.is_available() and swr.cuda_kernels_built()):
@@ -349,20 +351,79 @@ def main(argv=None):
     pack_row, merge_row = pack_merge(PACK["B"], PACK["N"], PACK["D"], int(PACK["N"] * PACK["frac"]), "bench")
 
     # ---- per-chunk Pilot work vs one dense forward -----------------------------------
+    # The whole chunk's Pilot work as one unit: scoring of every layer (each layer
+    # its own q/k/lse tensors), stacking, one selection, then per sparse step one
+    # pack and one merge of the future tokens at D = hidden. Timed as a CUDA graph
+    # replay (L2 flushed before each replay, not between layers) and eagerly.
     chunk = []
     for name, c in PRESETS.items():
-        sc = next(r for r in rows if r["op"] == "action_future_scores" and r["shape"].startswith(name))
-        sel = next(r for r in rows if r["op"] == "select_tokens" and r["shape"].startswith(name))
-        hidden = c["Nh"] * c["d"]
-        pk, mg = pack_merge(c["B"], c["F"] * c["Ns"], hidden, c["F"] * (c["Kc"] + c["Ks"]), name, with_ref=False)
-        best = lambda r: min(v for v in (r["kernel_us"], r["graph_us"]) if v is not None)  # noqa: E731
-        pilot = c["L"] * best(sc) + best(sel) + (c["T"] - 1) * (best(pk) + best(mg))
-        entry = dict(preset=name, pilot_us=pilot, scoring_us=c["L"] * best(sc), select_us=best(sel),
-                     pack_merge_us=(c["T"] - 1) * (best(pk) + best(mg)), dense_us=None, pct_dense=None)
+        if device.type != "cuda":  # nothing to compare with on the CPU (no dense forward there)
+            break
+        B, F, Ns, L, T = c["B"], c["F"], c["Ns"], c["L"], c["T"]
+        hidden, N, M = c["Nh"] * c["d"], F * Ns, F * (c["Kc"] + c["Ks"])
+        layers = [scoring_inputs(c, device, seed=100 + l) for l in range(L)]
+        x = torch.randn(B, N, hidden, device=device, dtype=torch.bfloat16)
+        vel = torch.randn(B, M, hidden, device=device, dtype=torch.bfloat16)
+        offs = (torch.arange(F, device=device) * Ns)[None, :, None]
+
+        def work(layers=layers, x=x, vel=vel, offs=offs, c=c):
+            S = torch.stack([swr.action_future_scores(*t) for t in layers], 1)
+            sel = swr.select_tokens(S, core=c["Kc"], anchors=c["Ks"])
+            flat = (sel + offs).reshape(B, M)
+            for _ in range(T - 1):
+                swr.pack_tokens(x, flat, check_index=False)
+                swr.scatter_merge(vel, x, flat, check_index=False)
+
+        eager_us = timer.time_us(work)
+        graph_us = timer.graph_us(work)
+        pilot = min(v for v in (eager_us, graph_us) if v is not None)
+        entry = dict(preset=name, pilot_us=pilot, pilot_eager_us=eager_us, pilot_graph_us=graph_us,
+                     layers=L, sparse_steps=T - 1, pack_shape=[B, N, M, hidden], dense_us=None,
+                     pct_dense=None)
+        del layers, x, vel
         if device.type == "cuda" and not args.no_dense:
-            dus, S, hid = dense_forward_us(c, device, args.quick)
-            entry.update(dense_us=dus, tokens=S, hidden=hid, pct_dense=100.0 * pilot / dus)
+            torch.cuda.empty_cache()
+            try:
+                dus, S, hid = dense_forward_us(c, device, args.quick)
+                entry.update(dense_us=dus, tokens=S, hidden=hid, pct_dense=100.0 * pilot / dus)
+            except Exception as exc:  # noqa: BLE001
+                print(f"dense forward failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+                torch.cuda.empty_cache()
         chunk.append(entry)
+        print(f"  chunk {name}: Pilot {pilot:.1f} us, dense {entry['dense_us']}", file=sys.stderr)
+
+    # ---- per-kernel breakdown (torch.profiler) ------------------------------------------
+    profile = []
+    if args.profile and device.type == "cuda":
+        from torch.profiler import ProfilerActivity, profile as tprofile
+
+        def prof(label, fn, n=20):
+            fn()
+            torch.cuda.synchronize()
+            with tprofile(activities=[ProfilerActivity.CUDA]) as pr:
+                for _ in range(n):
+                    fn()
+                torch.cuda.synchronize()
+            for ev in pr.key_averages():
+                if ev.device_type is not None and "CUDA" in str(ev.device_type) and ev.count >= n:
+                    us = getattr(ev, "device_time", None) or getattr(ev, "cuda_time", 0.0)
+                    profile.append(dict(case=label, kernel=ev.key[:90], calls=ev.count // n, avg_us=us))
+
+        try:
+            for name in ("edge", "fastwam"):
+                c = PRESETS[name]
+                q, k, lse, alpha = scoring_inputs(c, device)
+                prof(f"scores {name}", lambda: swr.action_future_scores(q, k, lse, alpha))
+                sc = selection_scores(c, device)
+                prof(f"select {name}", lambda: swr.select_tokens(sc, core=c["Kc"], anchors=c["Ks"]))
+            q, k, lse, alpha = scoring_inputs(LARGE, device)
+            prof("scores large", lambda: swr.action_future_scores(q, k, lse, alpha))
+            del q, k, lse, alpha
+        except Exception as exc:  # noqa: BLE001  (the breakdown is optional)
+            print(f"profile failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print()
+        for r in profile:
+            print(f"profile {r['case']:16s} {r['avg_us']:8.2f} us  x{r['calls']}  {r['kernel']}")
 
     # ---- targets -----------------------------------------------------------------------
     def target(key, value, detail=""):
@@ -383,7 +444,8 @@ def main(argv=None):
                f"eager do_bench median; graph replay {edge_sel['graph_us']}"),
         target("pack_pct_copy", pack_row["pct_copy"], pack_row["shape"]),
         target("merge_pct_copy", merge_row["pct_copy"], merge_row["shape"]),
-        *[target("pilot_chunk_pct_dense", e["pct_dense"], e["preset"]) for e in chunk],
+        *([target("pilot_chunk_pct_dense", e["pct_dense"], e["preset"]) for e in chunk]
+          or [target("pilot_chunk_pct_dense", None, "not measured")]),
     ]
 
     # ---- report ------------------------------------------------------------------------
@@ -401,11 +463,11 @@ def main(argv=None):
               f"{f(r['graph_us'], '9.1f')} {f(r['loop_us'], '9.1f')} {f(r['speedup'], '8.1f')} "
               f"{r['GBps']:7.0f} {r['pct_copy']:6.1f}" + (f"  ({r['note']})" if r["note"] else ""))
     print()
-    print(f"{'per chunk':10s} {'scoring us':>11s} {'select us':>10s} {'pack+merge us':>14s} {'Pilot us':>9s} "
+    print(f"{'per chunk':10s} {'L':>3s} {'T-1':>4s} {'Pilot eager us':>15s} {'Pilot graph us':>15s} "
           f"{'dense fwd us':>13s} {'% dense':>8s}")
     for e in chunk:
-        print(f"{e['preset']:10s} {e['scoring_us']:11.1f} {e['select_us']:10.1f} {e['pack_merge_us']:14.1f} "
-              f"{e['pilot_us']:9.1f} {f(e['dense_us'], '13.0f')} {f(e['pct_dense'], '8.2f')}")
+        print(f"{e['preset']:10s} {e['layers']:3d} {e['sparse_steps']:4d} {f(e['pilot_eager_us'], '15.1f')} "
+              f"{f(e['pilot_graph_us'], '15.1f')} {f(e['dense_us'], '13.0f')} {f(e['pct_dense'], '8.2f')}")
     print()
     for t in targets:
         mark = {True: "MET", False: "MISSED", None: "n/a"}[t["met"]]
@@ -414,11 +476,12 @@ def main(argv=None):
     if args.json:
         out = dict(device=str(device), card=card, torch=torch.__version__, timing=timer.method,
                    quick=args.quick, copy_GBps=copy_gbps, copy_bytes=copy_bytes, rows=rows, chunk=chunk,
-                   targets=targets, presets=PRESETS, large=large, pack=PACK,
+                   targets=targets, profile=profile, presets=PRESETS, large=large, pack=PACK,
                    notes=["kernel_us: eager call, device time (L2 flushed per call); graph_us: CUDA graph "
                           "replay; loop_us: back-to-back eager calls incl. host overhead",
-                          "Pilot per chunk = L x scoring + 1 selection + (T-1) x (pack + merge) of the future "
-                          "tokens at D = hidden (upper bound), each at min(kernel_us, graph_us)",
+                          "Pilot per chunk = L x scoring (distinct per-layer tensors) + stack + 1 selection + "
+                          "(T-1) x (pack + merge) of the future tokens at D = hidden (an upper bound), timed as "
+                          "one unit: min(eager, CUDA graph replay), L2 flushed before each run",
                           "dense forward: bf16 block stack, hidden = Nh*d, FFN 4x, SDPA (GQA), LayerNorm, "
                           "tokens = (F+1)*Ns + H, inference_mode, CUDA events median"])
         with open(args.json, "w") as fh:

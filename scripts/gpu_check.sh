@@ -92,7 +92,7 @@ fi
 # ---- tests (against the installed wheel; test_cuda_kernels.py runs first) ---------------------
 XDIST=$("$PY" -c "import xdist" 2>/dev/null && echo "-n 6" || true)
 step tests 220 "$PY" -m pytest tests -x -q -p no:cacheprovider --durations=12 $XDIST
-step bench 200 "$PY" bench/kernels.py --device cuda --json "$OUT/bench_kernels.json"
+step bench 200 "$PY" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json"
 
 # ---- compute-sanitizer ----------------------------------------------------------------------
 SAN=$(command -v compute-sanitizer || echo /usr/local/cuda/bin/compute-sanitizer)

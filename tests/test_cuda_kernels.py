@@ -225,7 +225,12 @@ def test_select_identical_to_reference(g, shape, core, anchors, k_layer, dtype):
 
 @pytest.mark.parametrize("lam", [0.0, 0.5, 1.0, 3.0])
 def test_select_adversarial(g, lam):
-    B, L, F, Ns = 2, 6, 4, 57
+    # Ns = 64 on purpose: torch's CPU sum over an outer dim adds the last
+    # (columns mod 16 or 32, by CPU vector width) columns in another order, so
+    # the *reference* can give two identical score columns keys an ulp apart
+    # and then break their tie by that ulp (see the report / DESIGN notes).
+    # With no tail columns its float64 sums are the same for every position.
+    B, L, F, Ns = 2, 6, 4, 64
     kw = dict(core=9, anchors=11, informative_layers=3, cv_penalty=lam)
     cases = {
         "random": torch.rand(B, L, F, Ns, generator=g),

@@ -96,3 +96,13 @@ def test_help_lists_the_subcommands():
                          timeout=120)
     assert run.returncode == 0
     assert "demo" in run.stdout and "presets" in run.stdout
+
+
+@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a CUDA device")
+def test_demo_on_cuda_bf16(tmp_path):
+    out_json = tmp_path / "cuda.json"
+    rc = cli.main(["demo", "--device", "cuda", "--dtype", "bfloat16", "--chunks", "3", "--warmup", "1",
+                   "--json", str(out_json), "--progress", "off"])
+    assert rc == 0
+    r = json.loads(out_json.read_text())
+    assert r["device"] == "cuda" and r["speedup"] > 0 and r["action_rel_err"] < 0.2

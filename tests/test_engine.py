@@ -363,3 +363,50 @@ def test_paper_settings():
     policy = enable(big)
     assert policy.packed_layout.total == 64 + 360 + 32 + 8 * 184
     assert policy.sampler == SamplerConfig(num_steps=4, shift=5.0, guidance_scale=3.0)
+
+
+# -- CUDA (skipped without a GPU and CUDA kernels): what the CPU cannot check --------------
+
+cuda = pytest.mark.skipif(not (torch.cuda.is_available() and ops.cuda_kernels_built()),
+                          reason="needs a CUDA device and the CUDA kernels")
+
+
+@cuda
+@pytest.mark.parametrize("name", ["fastwam", "prefix+full"])
+def test_cuda_flash_lse_matches_materialised_attention(name):
+    """bf16 on CUDA takes the flash op's own log-sum-exp (no separate LSE pass)."""
+    layout = LAYOUTS[name]
+    g = torch.Generator().manual_seed(5)
+    B, Nh, Nkv, d = 2, 4, 2, 64
+    q = torch.randn(B, Nh, layout.total, d, generator=g).bfloat16()
+    k, v = (torch.randn(B, Nkv, layout.total, d, generator=g).bfloat16() for _ in range(2))
+    alpha = ops.query_weights(4).expand(2, 4).contiguous()
+    profiler = ScoreProfiler(alpha.cuda(), 1, B, capture=True)
+    out = LayoutAttention(layout, d ** -0.5, profiler)(0, q.cuda(), k.cuda(), v.cuda())
+    want_out, want_lse = _materialised(layout, q.float(), k.float(), v.float(), d ** -0.5)
+    a0, a1 = layout.bounds(layout.action.name)
+    assert torch.allclose(profiler.captured[0]["lse"].cpu().double(), want_lse[:, :, a0:a1], atol=2e-3)
+    assert torch.allclose(out.cpu().double(), want_out, atol=3e-2)
+
+
+@cuda
+def test_cuda_keep_all_and_no_host_sync_in_the_sparse_step():
+    policy = keep_all("tiny")
+    policy.model.cuda()
+    inputs, noise = inputs_and_noise(policy)
+    inputs = WAMInputs(inputs.observation.cuda(), inputs.text.cuda())
+    noise = tuple(n.cuda() for n in noise)
+    dense, sparse = policy.sample_dense(inputs, noise=noise), policy.sample(inputs, noise=noise)
+    assert rel_err(sparse.actions, dense.actions) <= 1e-5
+    assert rel_err(sparse.future_latents, dense.future_latents) <= 1e-5
+    eng = policy.engine
+    with torch.inference_mode():
+        step = eng.build_sparse_step(eng.adapter.prepare(inputs, unconditional=True), sparse.selection)
+        args = step.inputs(noise[0], noise[1], eng.sigmas("cuda")[1], torch.zeros_like(noise[0]))
+        step.fn(*args)  # warm-up outside the check
+        torch.cuda.synchronize()
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            step.fn(*args)
+        finally:
+            torch.cuda.set_sync_debug_mode("default")

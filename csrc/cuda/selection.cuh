@@ -270,6 +270,8 @@ __device__ void block_top_k(int n, int k, Cand cand, Key key, Store store, TopKS
     }
     __syncthreads();
     if (warp == 0) {
+      const unsigned int need = static_cast<unsigned int>(s.k_rem);
+      __syncwarp();  // every lane has read k_rem before the finder lane rewrites it
       unsigned int h[8], lane_sum = 0u;
 #pragma unroll
       for (int q = 0; q < 8; ++q) {
@@ -283,7 +285,6 @@ __device__ void block_top_k(int n, int k, Cand cand, Key key, Store store, TopKS
         if (lane + off < 32) suffix += y;
       }
       unsigned int above = suffix - lane_sum;  // candidates in higher buckets
-      const unsigned int need = static_cast<unsigned int>(s.k_rem);
 #pragma unroll
       for (int q = 7; q >= 0; --q) {
         if (above < need && need <= above + h[q]) {

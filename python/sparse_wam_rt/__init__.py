@@ -9,12 +9,18 @@ Public surface:
     ops (also at top level): action_future_scores, layer_quality,
         select_tokens, query_weights, pack_tokens, scatter_merge
     reference: the pure-PyTorch spec of every op
+    enable(model, config) -> SparseWAMPolicy: the one-line switch
+    SparseConfig: budgets, informative layers, CV penalty, schedule, backend
+    models: reference WAMs and presets; adapters: how a WAM describes itself
 """
 
 import torch  # noqa: F401  (must be imported before the compiled extension)
 
 from . import reference
 from . import ops
+from . import adapters, models, pilot
+from .adapters import Segment, TokenLayout, WAMAdapter
+from .pilot import PolicyOutput, SamplerConfig, SparseConfig, SparseWAMPolicy, enable
 from .ops import (
     action_future_scores,
     cuda_kernels_built,
@@ -37,4 +43,15 @@ __all__ = [
     "pack_tokens",
     "scatter_merge",
     "cuda_kernels_built",
+    "enable",
+    "SparseConfig",
+    "SamplerConfig",
+    "SparseWAMPolicy",
+    "PolicyOutput",
+    "WAMAdapter",
+    "TokenLayout",
+    "Segment",
+    "adapters",
+    "models",
+    "pilot",
 ]

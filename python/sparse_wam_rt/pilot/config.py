@@ -8,6 +8,7 @@ import torch
 
 from .. import ops
 from ..adapters.layout import TokenLayout
+from .graphs import BACKENDS
 
 __all__ = ["SparseConfig", "PAPER_SETTINGS"]
 
@@ -44,6 +45,11 @@ class SparseConfig:
             G weights (shared by every frame) or (F, G); rows are normalised.
         full_steps: denoising steps that run dense and refresh the selection
             and the velocity cache; must contain 0. Default ``(0,)``.
+        backend: how fixed-shape steps execute, for the sparse steps and the
+            dense baseline alike: ``"eager"``, ``"graphs"`` (CUDA graphs),
+            ``"compile"`` (``torch.compile(fullgraph=True)``),
+            ``"compile+graphs"``, or ``"auto"`` (default: CUDA graphs on a
+            GPU, eager on the CPU).
     """
 
     core: int
@@ -52,6 +58,7 @@ class SparseConfig:
     cv_penalty: float = 1.0
     query_weights: object = "central"
     full_steps: tuple[int, ...] = (0,)
+    backend: str = "auto"
 
     def __post_init__(self):
         _positive_int("core", self.core, 0)
@@ -78,6 +85,8 @@ class SparseConfig:
             raise ValueError(f"SparseConfig.full_steps must contain step 0 (the first step builds the "
                              f"selection), got {steps}")
         object.__setattr__(self, "full_steps", tuple(sorted(set(steps))))
+        if self.backend not in BACKENDS:
+            raise ValueError(f"SparseConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
 
     @property
     def kept_per_frame(self) -> int:

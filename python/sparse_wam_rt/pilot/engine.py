@@ -13,8 +13,9 @@ One action chunk, T flow-matching steps:
 Selections and caches live for one chunk. A sparse step is a
 :class:`SparseStep`: a function of tensors (the packed inputs plus the
 prebuilt index and context buffers) with static shapes, no ``.item()`` and
-no data-dependent Python branches, ready for CUDA-graph capture
-(``pilot.graphs.StaticStep(step.fn, step.inputs(...))``).
+no data-dependent Python branches: the :class:`StepRunner` of the chosen
+backend (``SparseConfig.backend``) runs it eagerly, compiled, or replayed as
+a CUDA graph; the dense baseline's steps go through the same runners.
 """
 
 from __future__ import annotations
@@ -29,11 +30,12 @@ from .. import ops
 from ..adapters.base import TokenContext, WAMAdapter
 from .attention import LayoutAttention
 from .config import SparseConfig
+from .graphs import StaticStep, compile_step, resolve_backend
 from .packing import PackPlan, check_context
 from .profiling import ScoreProfiler
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
 
-__all__ = ["PilotEngine", "SparseStep", "ChunkResult", "StepRecord", "MODES"]
+__all__ = ["PilotEngine", "StepFunction", "DenseStep", "SparseStep", "StepRunner", "ChunkResult", "StepRecord", "MODES"]
 
 #: ``sparse``: Pilot. ``dense``: every step dense, nothing profiled (the
 #: baseline). ``profile``: every step dense *and* profiled (diagnostics:
@@ -102,25 +104,20 @@ def _guide(v: torch.Tensor, branches: int, scale: float) -> torch.Tensor:
     return uncond + scale * (cond - uncond)
 
 
-class SparseStep:
-    """One packed denoising step, as a function of tensors.
+class StepFunction:
+    """One denoising step of every branch, as a function of tensors.
 
-    Built once per selection. ``step(x_future, x_action, sigma, cached)``
-    with x_future (B, F*Ns, C) float32, x_action (B, H, A) float32, sigma a
-    0-dim float32 tensor and cached (B, F*Ns, C) float32 returns
-    ``(v_future (B, F*Ns, C), v_action (B, H, A))`` float32: the packed
-    forward of every branch, guidance, and the merge with the cache.
-
-    ``fn(*inputs(...))`` is the same computation with every tensor it reads
-    passed explicitly (sample inputs, the future index, the packed context's
-    tensors): what CUDA-graph capture and ``torch.compile`` need. It returns
-    ``(v_future, v_action, v_future_packed (B, F*K, C))``.
+    Subclasses define ``inputs(...)`` (the flat tensor list) and
+    ``fn(*inputs)``; every tensor ``fn`` reads is an argument, which is what
+    CUDA-graph capture and ``torch.compile`` need. The non-tensor structure
+    (adapter, attention plan, context layout, guidance) is fixed per policy,
+    so the first step object of a policy can run later chunks' inputs too
+    (see :class:`StepRunner`).
     """
 
-    def __init__(self, adapter: WAMAdapter, plan: PackPlan, context: TokenContext,
-                 attention: LayoutAttention, sampler: SamplerConfig):
+    def __init__(self, adapter: WAMAdapter, context: TokenContext, attention: LayoutAttention,
+                 sampler: SamplerConfig):
         self.adapter = adapter
-        self.plan = plan
         self.context = context
         self.attention = attention
         self.branches = sampler.branches
@@ -130,10 +127,9 @@ class SparseStep:
         self._tensor_slots = [i for i, leaf in enumerate(leaves) if isinstance(leaf, torch.Tensor)]
         self._leaves = leaves
 
-    def inputs(self, x_future, x_action, sigma, cached) -> list[torch.Tensor]:
-        """The flat tensor inputs of :meth:`fn`."""
-        return [x_future, x_action, sigma, cached, self.plan.future_index,
-                *(self._leaves[i] for i in self._tensor_slots)]
+    def context_tensors(self) -> list[torch.Tensor]:
+        """The context's tensors, in the order :meth:`fn` takes them."""
+        return [self._leaves[i] for i in self._tensor_slots]
 
     def _context(self, tensors) -> TokenContext:
         leaves = list(self._leaves)
@@ -143,21 +139,109 @@ class SparseStep:
         tokens = {k: type(tt)(token_data[k], tt.span) for k, tt in self.context.tokens.items()}
         return TokenContext(tokens=tokens, extras=extras, batch=self.context.batch)
 
+    def _velocities(self, ctx, x_future, x_action, sigma):
+        """Guided float32 velocities of the forward over every branch."""
+        x_future, x_action = _rows(x_future, self.branches), _rows(x_action, self.branches)
+        v_future, v_action = self.adapter.forward(ctx, x_future, x_action, sigma.expand(ctx.batch),
+                                                  self.attention)
+        if v_future.shape != x_future.shape or v_action.shape != x_action.shape:
+            raise ValueError(f"{type(self.adapter).__name__}.forward returned velocities of shapes "
+                             f"{tuple(v_future.shape)} and {tuple(v_action.shape)}, expected "
+                             f"{tuple(x_future.shape)} and {tuple(x_action.shape)}")
+        return (_guide(v_future, self.branches, self.guidance_scale),
+                _guide(v_action, self.branches, self.guidance_scale))
+
+
+class DenseStep(StepFunction):
+    """A dense step (the baseline): ``fn(x_future, x_action, sigma, *context)``
+    returns ``(v_future (B, F*Ns, C), v_action (B, H, A))`` float32."""
+
+    def inputs(self, x_future, x_action, sigma) -> list[torch.Tensor]:
+        """The flat tensor inputs of :meth:`fn`."""
+        return [x_future, x_action, sigma, *self.context_tensors()]
+
+    def fn(self, x_future, x_action, sigma, *context_tensors):
+        """The step; every tensor it reads is an argument."""
+        return self._velocities(self._context(context_tensors), x_future, x_action, sigma)
+
+    def __call__(self, x_future, x_action, sigma):
+        return self.fn(*self.inputs(x_future, x_action, sigma))
+
+
+class SparseStep(StepFunction):
+    """One packed denoising step, built once per selection.
+
+    ``step(x_future, x_action, sigma, cached)`` with x_future (B, F*Ns, C)
+    float32, x_action (B, H, A) float32, sigma a 0-dim float32 tensor and
+    cached (B, F*Ns, C) float32 returns ``(v_future (B, F*Ns, C), v_action
+    (B, H, A))`` float32: the packed forward of every branch, guidance, and
+    the merge with the cache.
+
+    ``fn(*inputs(...))`` is the same computation with every tensor it reads
+    passed explicitly (sample inputs, the future index, the packed context's
+    tensors). It returns ``(v_future, v_action, v_future_packed (B, F*K, C))``.
+    """
+
+    def __init__(self, adapter: WAMAdapter, plan: PackPlan, context: TokenContext,
+                 attention: LayoutAttention, sampler: SamplerConfig):
+        super().__init__(adapter, context, attention, sampler)
+        self.plan = plan
+
+    def inputs(self, x_future, x_action, sigma, cached) -> list[torch.Tensor]:
+        """The flat tensor inputs of :meth:`fn`."""
+        return [x_future, x_action, sigma, cached, self.plan.future_index, *self.context_tensors()]
+
     def fn(self, x_future, x_action, sigma, cached, future_index, *context_tensors):
         """The step (see class docstring); every tensor it reads is an argument."""
         ctx = self._context(context_tensors)
-        rows = ctx.batch
         x_packed = ops.pack_tokens(x_future, future_index, check_index=False)
-        v_future, v_action = self.adapter.forward(
-            ctx, _rows(x_packed, self.branches), _rows(x_action, self.branches), sigma.expand(rows),
-            self.attention)
-        v_packed = _guide(v_future, self.branches, self.guidance_scale)
+        v_packed, v_action = self._velocities(ctx, x_packed, x_action, sigma)
         merged = ops.scatter_merge(v_packed, cached, future_index, check_index=False)
-        return merged, _guide(v_action, self.branches, self.guidance_scale), v_packed
+        return merged, v_action, v_packed
 
     def __call__(self, x_future, x_action, sigma, cached):
         merged, v_action, _ = self.fn(*self.inputs(x_future, x_action, sigma, cached))
         return merged, v_action
+
+
+class StepRunner:
+    """Runs steps with an execution backend, recording each step shape once.
+
+    The first step object of a given shape (step kind, batch rows and the
+    shapes/dtypes of its tensors) becomes that shape's *executor*: its ``fn``
+    is compiled (``compile``) and/or recorded as a CUDA graph (``graphs``)
+    once, and later steps of that shape, in this chunk or the next, only
+    supply their tensors. That is valid because a step's non-tensor structure
+    (adapter, attention plan, context layout, guidance) is fixed per policy
+    and shape.
+
+    Args:
+        backend: a concrete backend from :func:`~sparse_wam_rt.pilot.graphs.resolve_backend`.
+    """
+
+    def __init__(self, backend: str):
+        self.backend = backend
+        self._executors: dict[tuple, Any] = {}
+
+    @staticmethod
+    def _signature(step: StepFunction, inputs: list[torch.Tensor]) -> tuple:
+        return (type(step), step.context.batch,
+                tuple((tuple(t.shape), t.dtype, t.device) for t in inputs))
+
+    @property
+    def recorded(self) -> int:
+        """How many step shapes have been compiled/recorded so far."""
+        return len(self._executors)
+
+    def __call__(self, step: StepFunction, inputs: list[torch.Tensor]):
+        key = self._signature(step, inputs)
+        run = self._executors.get(key)
+        if run is None:
+            run = compile_step(step.fn) if "compile" in self.backend else step.fn
+            if "graphs" in self.backend:
+                run = StaticStep(run, inputs, capture=True)
+            self._executors[key] = run
+        return run(*inputs)
 
 
 class PilotEngine:
@@ -193,6 +277,22 @@ class PilotEngine:
         self._alpha_cpu = config.query_weight_matrix(f, self.layout.action_horizon // f)
         self._alpha: dict[torch.device, torch.Tensor] = {}
         self._sigmas: dict[torch.device, torch.Tensor] = {}
+        # One runner per step kind, kept across chunks: a CUDA graph or a
+        # compiled step is recorded once per policy and shape, then replayed.
+        # Built for the model's device at the first chunk (a model may move
+        # to the GPU after enable()).
+        self.runners: dict[str, StepRunner] = {}
+
+    @property
+    def backend(self) -> str:
+        """The concrete execution backend for the model's current device."""
+        return resolve_backend(self.config.backend, self.adapter.device)
+
+    def _runner(self, kind: str) -> StepRunner:
+        backend = self.backend
+        if kind not in self.runners or self.runners[kind].backend != backend:
+            self.runners[kind] = StepRunner(backend)
+        return self.runners[kind]
 
     # -- helpers -------------------------------------------------------------
 
@@ -231,18 +331,6 @@ class PilotEngine:
         device = self.adapter.device
         return x_f.to(device, torch.float32), x_a.to(device, torch.float32)
 
-    def _dense_forward(self, ctx, x_f, x_a, sigma, profiler):
-        branches = self.sampler.branches
-        attention = self.dense_attention.with_profiler(profiler)
-        v_f, v_a = self.adapter.forward(ctx, _rows(x_f, branches), _rows(x_a, branches),
-                                        sigma.expand(ctx.batch), attention)
-        if tuple(v_f.shape) != (ctx.batch, *x_f.shape[1:]) or tuple(v_a.shape) != (ctx.batch, *x_a.shape[1:]):
-            raise ValueError(f"{type(self.adapter).__name__}.forward returned velocities of shapes "
-                             f"{tuple(v_f.shape)} and {tuple(v_a.shape)}, expected {(ctx.batch, *x_f.shape[1:])} "
-                             f"and {(ctx.batch, *x_a.shape[1:])}")
-        w = self.sampler.guidance_scale
-        return _guide(v_f, branches, w), _guide(v_a, branches, w)
-
     def select(self, scores: torch.Tensor) -> torch.Tensor:
         """Kept positions (B, F, Kc+Ks) from scores (B, L, F, Ns)."""
         c = self.config
@@ -274,6 +362,7 @@ class PilotEngine:
         """
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        resolve_backend(self.config.backend, self.adapter.device)  # fail before any compute
         batch = self.adapter.batch_size(conditions)
         x_f, x_a = self._check_noise(noise if noise is not None else self.initial_noise(batch, generator), batch)
         branches = self.sampler.branches
@@ -284,29 +373,32 @@ class PilotEngine:
                              f"B * branches = {batch} * {branches}")
         sigmas = self.sigmas(x_f.device)
         result = ChunkResult(actions=x_a, future=x_f)
+        dense_step = DenseStep(self.adapter, ctx, self.dense_attention, self.sampler)
         full_steps, step, cached = [], None, None
         for k in range(self.sampler.num_steps):
             sigma, sigma_next = sigmas[k], sigmas[k + 1]
             full = mode != "sparse" or self.schedule.is_full(k)
             v_packed = None
-            if full:
-                profiler = None
-                if mode != "dense":
-                    profiler = ScoreProfiler(self.alpha(x_f.device), self.spec.num_layers, batch, capture=capture)
-                v_f, v_a = self._dense_forward(ctx, x_f, x_a, sigma, profiler)
+            if full and mode == "dense":
+                v_f, v_a = self._runner("dense")(dense_step, dense_step.inputs(x_f, x_a, sigma))
                 full_steps.append(k)
-                if profiler is not None:
-                    result.scores = profiler.scores()
-                    if mode == "profile":
-                        result.step_scores.append(result.scores)
-                    if capture:
-                        result.captures.append(profiler.captured)
+            elif full:
+                # Profiled dense forward: eager, since the scorer runs inside every layer.
+                profiler = ScoreProfiler(self.alpha(x_f.device), self.spec.num_layers, batch, capture=capture)
+                profiled = DenseStep(self.adapter, ctx, self.dense_attention.with_profiler(profiler), self.sampler)
+                v_f, v_a = profiled(x_f, x_a, sigma)
+                full_steps.append(k)
+                result.scores = profiler.scores()
+                if mode == "profile":
+                    result.step_scores.append(result.scores)
+                if capture:
+                    result.captures.append(profiler.captured)
                 if mode == "sparse":
                     result.selection = self.select(result.scores)
                     step = self.build_sparse_step(ctx, result.selection)
                     cached = v_f
             else:
-                v_f, v_a, v_packed = step.fn(*step.inputs(x_f, x_a, sigma, cached))
+                v_f, v_a, v_packed = self._runner("sparse")(step, step.inputs(x_f, x_a, sigma, cached))
             if trace:
                 result.records.append(StepRecord(k, "full" if full else "sparse", float(sigma), v_f.clone(),
                                                  v_a.clone(), v_packed, None if full else cached))

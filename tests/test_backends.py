@@ -1,0 +1,77 @@
+"""Execution backends of the engine: eager, torch.compile, CUDA graphs.
+
+CPU: backend selection and validation, one recorded executor per step shape
+reused across chunks, and a torch.compile(fullgraph=True) sparse chunk of the
+tiny preset matching eager. GPU: graph replay and compiled graphs matching
+eager sparse inference.
+"""
+
+import pytest
+import torch
+
+from sparse_wam_rt.models.wam import WAMInputs
+from sparse_wam_rt.pilot import SparseConfig
+
+from pilot_helpers import inputs_and_noise, make_policy, rel_err
+
+
+def test_backend_is_validated_and_auto_resolves_per_device():
+    with pytest.raises(ValueError, match="SparseConfig.backend must be one of"):
+        SparseConfig(core=4, anchors=2, backend="turbo")
+    assert make_policy("tiny").engine.backend == "eager"  # auto on the CPU
+    policy = make_policy("tiny", backend="graphs")  # fine until it runs: the model may move to a GPU
+    conditions, noise = inputs_and_noise(policy, batch=1)
+    with pytest.raises(ValueError, match="backend 'graphs' needs a CUDA device, got cpu"):
+        policy.sample(conditions, noise=noise)
+
+
+def test_one_executor_per_step_shape_reused_across_chunks():
+    policy = make_policy("tiny", backend="eager")
+    conditions, noise = inputs_and_noise(policy, batch=2)
+    first = policy.sample(conditions, noise=noise)
+    second = policy.sample(conditions, noise=noise)
+    runners = policy.engine.runners
+    assert runners["sparse"].recorded == 1 and "dense" not in runners
+    assert torch.equal(first.actions, second.actions)
+    # A new batch size is a new shape: a second executor, not a silent reuse.
+    conditions1, noise1 = inputs_and_noise(policy, batch=1, seed=3)
+    policy.sample(conditions1, noise=noise1)
+    assert runners["sparse"].recorded == 2
+    policy.sample_dense(conditions, noise=noise)
+    assert runners["dense"].recorded == 1
+
+
+def test_compiled_sparse_chunk_matches_eager_on_cpu():
+    torch._dynamo.reset()
+    eager = make_policy("tiny", backend="eager", num_steps=3)
+    compiled = make_policy("tiny", backend="compile", num_steps=3)
+    conditions, noise = inputs_and_noise(eager, batch=1)
+    want = eager.sample(conditions, noise=noise)
+    got = compiled.sample(conditions, noise=noise)
+    assert torch.equal(got.selection, want.selection)
+    assert rel_err(got.actions, want.actions) < 1e-5
+    assert rel_err(got.future_latents, want.future_latents) < 1e-5
+    # The compiled step is reused by the next chunk: no recompilation.
+    again = compiled.sample(conditions, noise=noise)
+    assert torch.equal(again.actions, got.actions)
+    assert compiled.engine.runners["sparse"].recorded == 1
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("backend", ["graphs", "compile+graphs"])
+def test_cuda_graph_backends_match_eager(backend):
+    torch._dynamo.reset()
+    eager = make_policy("fastwam-joint", backend="eager")
+    fast = make_policy("fastwam-joint", backend=backend)
+    for p in (eager, fast):
+        p.model.cuda()
+    conditions, noise = inputs_and_noise(eager, batch=2)
+    conditions = WAMInputs(conditions.observation.cuda(),
+                           None if conditions.text is None else conditions.text.cuda())
+    noise = tuple(n.cuda() for n in noise)
+    want = eager.sample(conditions, noise=noise)
+    for _ in range(2):  # the second chunk replays the graph recorded by the first
+        got = fast.sample(conditions, noise=noise)
+        assert torch.equal(got.selection, want.selection)
+        assert rel_err(got.actions, want.actions) < 1e-4
+    assert fast.engine.runners["sparse"].recorded == 1
