@@ -21,6 +21,8 @@ import time
 
 import torch
 
+from .timing import timed
+
 __all__ = ["main", "build_parser", "run_demo", "Progress"]
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
@@ -113,21 +115,6 @@ def list_presets(args) -> dict:
     return {}
 
 
-def _timed(fn, device: torch.device):
-    """(result, milliseconds), synchronised at both ends (CUDA events on a GPU)."""
-    if device.type == "cuda":
-        start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-        torch.cuda.synchronize(device)
-        start.record()
-        out = fn()
-        end.record()
-        torch.cuda.synchronize(device)
-        return out, start.elapsed_time(end)
-    t0 = time.perf_counter()
-    out = fn()
-    return out, (time.perf_counter() - t0) * 1e3
-
-
 def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30))
 
@@ -195,9 +182,9 @@ def run_demo(args) -> dict:
         bar.step("warm-up")
     dense_ms, sparse_ms, act_err, lat_err, first_sparse = [], [], [], [], None
     for inputs, noise in chunks:
-        dense, t_dense = _timed(lambda: policy.sample_dense(inputs, noise=noise), device)
+        dense, t_dense = timed(lambda: policy.sample_dense(inputs, noise=noise), device)
         bar.step("dense")
-        sparse_out, t_sparse = _timed(lambda: policy.sample(inputs, noise=noise), device)
+        sparse_out, t_sparse = timed(lambda: policy.sample(inputs, noise=noise), device)
         bar.step("sparse")
         dense_ms.append(t_dense)
         sparse_ms.append(t_sparse)

@@ -1,0 +1,229 @@
+#!/usr/bin/env python
+"""End-to-end latency per action chunk: dense vs Sparse-WAM, per backend.
+
+    python bench/e2e.py --json e2e.json                       # the three paper presets on CUDA
+    python bench/e2e.py --presets fastwam-joint --runs 10
+    python bench/e2e.py --device cpu --presets tiny --runs 3 --warmup 1 --dtype float32   # smoke run
+
+Protocol (ALGORITHM.md section 5): batch 1, bf16, the same recorded inputs and
+seeds for every variant, ``--warmup`` (5) untimed chunks, ``--runs`` (30)
+timed chunks with CUDA events synchronised at both ends, median. A chunk
+includes profiling, scoring, selection, packing, merging and the sampler;
+model building and compile/graph warm-up are excluded (they happen in the
+warm-up chunks).
+
+Variants: dense eager; dense optimised (CUDA graphs, and CUDA graphs +
+torch.compile); Sparse-WAM eager, + CUDA graphs, + compile (+ graphs). The
+matched speedup compares Sparse-WAM with the dense baseline of the same
+backend. The FLOPs-ideal speedup is dense FLOPs / sparse FLOPs, efficiency =
+matched speedup / ideal.
+
+Pilot's own overhead per chunk (scoring of every layer, selection, packing:
+the index map, the packed context and one pack per sparse step, and the
+merge of every sparse step) is timed by running those pieces alone on the
+chunk's own tensors, and reported as % of the Sparse-WAM chunk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+
+import torch
+
+import sparse_wam_rt as swr
+from sparse_wam_rt import ops
+from sparse_wam_rt.models import build_model, example_inputs, get_preset
+from sparse_wam_rt.models.flops import chunk_flops
+from sparse_wam_rt.pilot import SparseConfig, enable
+from sparse_wam_rt.timing import median_ms
+
+DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
+#: (label, sparse?, backend)
+VARIANTS = [
+    ("dense eager", False, "eager"),
+    ("dense graphs", False, "graphs"),
+    ("dense compile+graphs", False, "compile+graphs"),
+    ("sparse eager", True, "eager"),
+    ("sparse graphs", True, "graphs"),
+    ("sparse compile", True, "compile"),
+    ("sparse compile+graphs", True, "compile+graphs"),
+]
+
+
+def log(msg: str) -> None:
+    print(f"[e2e {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
+    """Median ms of Pilot's pieces of one chunk, each run alone on the chunk's tensors."""
+    engine = policy.engine
+    with torch.inference_mode():
+        chunk = engine.run_chunk(inputs, noise, mode="sparse", capture=True)
+        layers = chunk.captures[0]
+        alpha = engine.alpha(device)
+        ctx = engine.adapter.prepare(inputs, unconditional=engine.sampler.branches == 2)
+        selection = chunk.selection
+        step = engine.build_sparse_step(ctx, selection)
+        index = step.plan.future_index
+        x_f = noise[0]
+        v_packed = ops.pack_tokens(x_f, index, check_index=False)
+        sparse_steps = len(engine.schedule.sparse_steps)
+
+        def scoring():
+            for cap in layers.values():
+                ops.action_future_scores(cap["q_act"], cap["k_fut"], cap["lse"], alpha, scale=cap["scale"])
+
+        def packing():
+            engine.build_sparse_step(ctx, selection)
+            for _ in range(sparse_steps):
+                ops.pack_tokens(x_f, index, check_index=False)
+
+        def merging():
+            for _ in range(sparse_steps):
+                ops.scatter_merge(v_packed, x_f, index, check_index=False)
+
+        parts = {"scoring": scoring, "selection": lambda: engine.select(chunk.scores),
+                 "packing": packing, "merging": merging}
+        return {name: median_ms(fn, device, warmup=3, runs=runs)[0] for name, fn in parts.items()}
+
+
+def bench_preset(name: str, args, device, dtype) -> dict:
+    cfg = get_preset(name)
+    log(f"{name}: building the model ({cfg.num_layers} layers) on {device} in {args.dtype}")
+    model = build_model(cfg, seed=args.seed, device=device, dtype=dtype).eval()
+    g = torch.Generator().manual_seed(args.seed + 1)
+    inputs = example_inputs(cfg, 1, generator=g, device=device)
+    base = SparseConfig.for_preset(name)
+    variants = [v for v in VARIANTS if v[2] in args.backends]
+    results, policies = {}, {}
+    for label, sparse, backend in variants:
+        torch._dynamo.reset()
+        policy = enable(model, base.replace(backend=backend))
+        noise = policy.engine.initial_noise(1, torch.Generator().manual_seed(args.seed + 2))
+        run = (lambda p=policy, n=noise: p.sample(inputs, noise=n)) if sparse else \
+              (lambda p=policy, n=noise: p.sample_dense(inputs, noise=n))
+        torch.cuda.empty_cache() if device.type == "cuda" else None
+        log(f"{name}: {label}: {args.warmup} warm-up + {args.runs} timed chunks")
+        try:
+            for _ in range(args.warmup):
+                run()
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+                torch.cuda.reset_peak_memory_stats()
+            ms, samples = median_ms(run, device, warmup=0, runs=args.runs)
+            peak = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else None
+            out = run()
+            results[label] = dict(median_ms=ms, min_ms=min(samples), max_ms=max(samples), peak_gib=peak,
+                                  actions=out.actions.float().cpu())
+            policies[label] = (policy, noise)
+        except Exception as err:  # record and go on: one failing backend must not hide the rest
+            log(f"{name}: {label} FAILED: {type(err).__name__}: {err}")
+            results[label] = dict(error=f"{type(err).__name__}: {err}")
+        log(f"{name}: {label}: {results[label].get('median_ms', float('nan')):.2f} ms")
+
+    kept = base.kept_per_frame
+    flops_dense = chunk_flops(cfg, batch=1)["total"]
+    flops_sparse = chunk_flops(cfg, kept_per_frame=kept, full_steps=base.full_steps, batch=1)["total"]
+    ideal = flops_dense / flops_sparse
+    row = dict(preset=name, layers=cfg.num_layers, tokens_per_frame=cfg.tokens_per_frame, kept_per_frame=kept,
+               steps=cfg.num_steps, guidance_scale=cfg.guidance_scale, flops_pct=100.0 * flops_sparse / flops_dense,
+               ideal_speedup=ideal, variants={})
+    dense_eager = results.get("dense eager", {}).get("median_ms")
+    dense_best = min((r["median_ms"] for k, r in results.items() if k.startswith("dense") and "median_ms" in r),
+                     default=None)
+    for label, r in results.items():
+        entry = {k: v for k, v in r.items() if k != "actions"}
+        if "median_ms" in r and label.startswith("sparse"):
+            backend = label.split(" ", 1)[1]
+            matched = results.get(f"dense {backend}", {}).get("median_ms")
+            if backend == "compile":
+                matched = results.get("dense compile+graphs", {}).get("median_ms") or matched
+            entry["speedup_vs_dense_eager"] = dense_eager / r["median_ms"] if dense_eager else None
+            entry["speedup_vs_dense_best"] = dense_best / r["median_ms"] if dense_best else None
+            entry["speedup_vs_matched_dense"] = matched / r["median_ms"] if matched else None
+            entry["efficiency_vs_ideal"] = (entry["speedup_vs_matched_dense"] / ideal
+                                            if entry["speedup_vs_matched_dense"] else None)
+            if "dense eager" in results and "actions" in results["dense eager"]:
+                a, b = r["actions"].double(), results["dense eager"]["actions"].double()
+                entry["action_rel_err_vs_dense"] = float((a - b).norm() / b.norm())
+        row["variants"][label] = entry
+
+    sparse_done = [k for k in results if k.startswith("sparse") and "median_ms" in results[k]]
+    if sparse_done:
+        best = min(sparse_done, key=lambda k: results[k]["median_ms"])
+        policy, noise = policies[best]
+        parts = pilot_overhead_ms(policy, inputs, noise, device, runs=max(5, args.runs // 3))
+        chunk_ms = results[best]["median_ms"]
+        row["pilot_overhead"] = dict(reference_variant=best, chunk_ms=chunk_ms, parts_ms=parts,
+                                     parts_pct={k: 100.0 * v / chunk_ms for k, v in parts.items()},
+                                     total_pct=100.0 * sum(parts.values()) / chunk_ms)
+    del model, policies
+    if device.type == "cuda":
+        torch.cuda.empty_cache()
+    return row
+
+
+def _fmt(x, width: int, spec: str, suffix: str = "") -> str:
+    text = "-" if x is None else format(x, spec) + suffix
+    return f"{text:>{width}}"
+
+
+def print_table(rows) -> None:
+    print(f"{'preset':<15} {'variant':<22} {'ms/chunk':>9} {'vs eager':>8} {'vs matched':>10} "
+          f"{'ideal':>6} {'eff':>5} {'peak GiB':>8} {'rel err':>8}")
+    for row in rows:
+        for label, v in row["variants"].items():
+            if "error" in v:
+                print(f"{row['preset']:<15} {label:<22} FAILED {v['error'][:60]}")
+                continue
+            sparse = label.startswith("sparse")
+            print(f"{row['preset']:<15} {label:<22} {v['median_ms']:>9.2f} "
+                  f"{_fmt(v.get('speedup_vs_dense_eager'), 8, '.2f', 'x')} "
+                  f"{_fmt(v.get('speedup_vs_matched_dense'), 10, '.2f', 'x')} "
+                  f"{_fmt(row['ideal_speedup'] if sparse else None, 6, '.2f')} "
+                  f"{_fmt(v.get('efficiency_vs_ideal'), 5, '.2f')} {_fmt(v.get('peak_gib'), 8, '.2f')} "
+                  f"{_fmt(v.get('action_rel_err_vs_dense'), 8, '.1e')}")
+        if "pilot_overhead" in row:
+            o = row["pilot_overhead"]
+            parts = ", ".join(f"{k} {v:.2f}%" for k, v in o["parts_pct"].items())
+            print(f"{row['preset']:<15} Pilot overhead ({o['reference_variant']}): {o['total_pct']:.2f}% "
+                  f"of the chunk ({parts}); FLOPs {row['flops_pct']:.1f}% of dense")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--presets", default="cosmos3-edge,cosmos3-nano,fastwam-joint")
+    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--dtype", default="bfloat16", choices=list(DTYPES))
+    parser.add_argument("--backends", default="eager,graphs,compile,compile+graphs",
+                        help="comma-separated subset of eager,graphs,compile,compile+graphs")
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--runs", type=int, default=30)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", default=None, help="write the figures here")
+    args = parser.parse_args(argv)
+    args.backends = tuple(b.strip() for b in args.backends.split(","))
+    device = torch.device(args.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda but no GPU is visible; use --device cpu for a smoke run")
+    if device.type != "cuda":
+        args.backends = tuple(b for b in args.backends if "graphs" not in b)
+    rows = [bench_preset(name.strip(), args, device, DTYPES[args.dtype]) for name in args.presets.split(",")]
+    print_table(rows)
+    if args.json:
+        meta = dict(date=time.strftime("%Y-%m-%d"), torch=torch.__version__, sparse_wam_rt=swr.__version__,
+                    device=torch.cuda.get_device_name() if device.type == "cuda" else platform.processor() or "cpu",
+                    dtype=args.dtype, warmup=args.warmup, runs=args.runs, command=" ".join(sys.argv),
+                    cuda_kernels=ops.cuda_kernels_built())
+        with open(args.json, "w") as fh:
+            json.dump(dict(meta=meta, presets=rows), fh, indent=2)
+        log(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
