@@ -15,7 +15,9 @@ warm-up chunks).
 Variants: dense eager; dense optimised (CUDA graphs, and CUDA graphs +
 torch.compile); Sparse-WAM eager, + CUDA graphs, + compile (+ graphs). The
 matched speedup compares Sparse-WAM with the dense baseline of the same
-backend. The FLOPs-ideal speedup is dense FLOPs / sparse FLOPs, efficiency =
+backend. ``err/dns`` is the relative error of the action chunk against dense
+eager, ``err/eag`` against Sparse-WAM eager (graph replay and compiled steps
+must reproduce eager sparse inference). The FLOPs-ideal speedup is dense FLOPs / sparse FLOPs, efficiency =
 matched speedup / ideal.
 
 Pilot's own overhead per chunk (scoring of every layer, selection, packing:
@@ -43,14 +45,16 @@ from sparse_wam_rt.timing import median_ms
 
 DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
 #: (label, sparse?, backend)
+#: Cheap backends first: a run cut short still has the eager and graph figures.
 VARIANTS = [
     ("dense eager", False, "eager"),
-    ("dense graphs", False, "graphs"),
-    ("dense compile+graphs", False, "compile+graphs"),
     ("sparse eager", True, "eager"),
+    ("dense graphs", False, "graphs"),
     ("sparse graphs", True, "graphs"),
-    ("sparse compile", True, "compile"),
+    ("dense compile+graphs", False, "compile+graphs"),
     ("sparse compile+graphs", True, "compile+graphs"),
+    ("dense compile", False, "compile"),
+    ("sparse compile", True, "compile"),
 ]
 
 
@@ -91,7 +95,39 @@ def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
         return {name: median_ms(fn, device, warmup=3, runs=runs)[0] for name, fn in parts.items()}
 
 
-def bench_preset(name: str, args, device, dtype) -> dict:
+def summarise(name, cfg, base, results) -> dict:
+    """The preset's row from the variants measured so far."""
+    kept = base.kept_per_frame
+    flops_dense = chunk_flops(cfg, batch=1)["total"]
+    flops_sparse = chunk_flops(cfg, kept_per_frame=kept, full_steps=base.full_steps, batch=1)["total"]
+    ideal = flops_dense / flops_sparse
+    row = dict(preset=name, layers=cfg.num_layers, tokens_per_frame=cfg.tokens_per_frame, kept_per_frame=kept,
+               steps=cfg.num_steps, guidance_scale=cfg.guidance_scale, flops_pct=100.0 * flops_sparse / flops_dense,
+               ideal_speedup=ideal, variants={})
+    dense_eager = results.get("dense eager", {}).get("median_ms")
+    dense_best = min((r["median_ms"] for k, r in results.items() if k.startswith("dense") and "median_ms" in r),
+                     default=None)
+    for label, r in results.items():
+        entry = {k: v for k, v in r.items() if k != "actions"}
+        if "median_ms" in r and label.startswith("sparse"):
+            backend = label.split(" ", 1)[1]
+            matched = results.get(f"dense {backend}", {}).get("median_ms")
+            entry["speedup_vs_dense_eager"] = dense_eager / r["median_ms"] if dense_eager else None
+            entry["speedup_vs_dense_best"] = dense_best / r["median_ms"] if dense_best else None
+            entry["speedup_vs_matched_dense"] = matched / r["median_ms"] if matched else None
+            entry["efficiency_vs_ideal"] = (entry["speedup_vs_matched_dense"] / ideal
+                                            if entry["speedup_vs_matched_dense"] else None)
+            for ref_label, key in (("dense eager", "action_rel_err_vs_dense"),
+                                   ("sparse eager", "action_rel_err_vs_sparse_eager")):
+                if "actions" in results.get(ref_label, {}):
+                    a, b = r["actions"].double(), results[ref_label]["actions"].double()
+                    entry[key] = float((a - b).norm() / b.norm())
+        row["variants"][label] = entry
+
+    return row
+
+
+def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> dict:
     cfg = get_preset(name)
     log(f"{name}: building the model ({cfg.num_layers} layers) on {device} in {args.dtype}")
     model = build_model(cfg, seed=args.seed, device=device, dtype=dtype).eval()
@@ -125,33 +161,8 @@ def bench_preset(name: str, args, device, dtype) -> dict:
             results[label] = dict(error=f"{type(err).__name__}: {err}")
         log(f"{name}: {label}: {results[label].get('median_ms', float('nan')):.2f} ms")
 
-    kept = base.kept_per_frame
-    flops_dense = chunk_flops(cfg, batch=1)["total"]
-    flops_sparse = chunk_flops(cfg, kept_per_frame=kept, full_steps=base.full_steps, batch=1)["total"]
-    ideal = flops_dense / flops_sparse
-    row = dict(preset=name, layers=cfg.num_layers, tokens_per_frame=cfg.tokens_per_frame, kept_per_frame=kept,
-               steps=cfg.num_steps, guidance_scale=cfg.guidance_scale, flops_pct=100.0 * flops_sparse / flops_dense,
-               ideal_speedup=ideal, variants={})
-    dense_eager = results.get("dense eager", {}).get("median_ms")
-    dense_best = min((r["median_ms"] for k, r in results.items() if k.startswith("dense") and "median_ms" in r),
-                     default=None)
-    for label, r in results.items():
-        entry = {k: v for k, v in r.items() if k != "actions"}
-        if "median_ms" in r and label.startswith("sparse"):
-            backend = label.split(" ", 1)[1]
-            matched = results.get(f"dense {backend}", {}).get("median_ms")
-            if backend == "compile":
-                matched = results.get("dense compile+graphs", {}).get("median_ms") or matched
-            entry["speedup_vs_dense_eager"] = dense_eager / r["median_ms"] if dense_eager else None
-            entry["speedup_vs_dense_best"] = dense_best / r["median_ms"] if dense_best else None
-            entry["speedup_vs_matched_dense"] = matched / r["median_ms"] if matched else None
-            entry["efficiency_vs_ideal"] = (entry["speedup_vs_matched_dense"] / ideal
-                                            if entry["speedup_vs_matched_dense"] else None)
-            if "dense eager" in results and "actions" in results["dense eager"]:
-                a, b = r["actions"].double(), results["dense eager"]["actions"].double()
-                entry["action_rel_err_vs_dense"] = float((a - b).norm() / b.norm())
-        row["variants"][label] = entry
-
+        on_update(summarise(name, cfg, base, results))
+    row = summarise(name, cfg, base, results)
     sparse_done = [k for k in results if k.startswith("sparse") and "median_ms" in results[k]]
     if sparse_done:
         best = min(sparse_done, key=lambda k: results[k]["median_ms"])
@@ -174,7 +185,7 @@ def _fmt(x, width: int, spec: str, suffix: str = "") -> str:
 
 def print_table(rows) -> None:
     print(f"{'preset':<15} {'variant':<22} {'ms/chunk':>9} {'vs eager':>8} {'vs matched':>10} "
-          f"{'ideal':>6} {'eff':>5} {'peak GiB':>8} {'rel err':>8}")
+          f"{'ideal':>6} {'eff':>5} {'peak GiB':>8} {'err/dns':>8} {'err/eag':>8}")
     for row in rows:
         for label, v in row["variants"].items():
             if "error" in v:
@@ -186,7 +197,8 @@ def print_table(rows) -> None:
                   f"{_fmt(v.get('speedup_vs_matched_dense'), 10, '.2f', 'x')} "
                   f"{_fmt(row['ideal_speedup'] if sparse else None, 6, '.2f')} "
                   f"{_fmt(v.get('efficiency_vs_ideal'), 5, '.2f')} {_fmt(v.get('peak_gib'), 8, '.2f')} "
-                  f"{_fmt(v.get('action_rel_err_vs_dense'), 8, '.1e')}")
+                  f"{_fmt(v.get('action_rel_err_vs_dense'), 8, '.1e')} "
+                  f"{_fmt(v.get('action_rel_err_vs_sparse_eager'), 8, '.1e')}")
         if "pilot_overhead" in row:
             o = row["pilot_overhead"]
             parts = ", ".join(f"{k} {v:.2f}%" for k, v in o["parts_pct"].items())
@@ -212,15 +224,23 @@ def main(argv=None) -> int:
         parser.error("--device cuda but no GPU is visible; use --device cpu for a smoke run")
     if device.type != "cuda":
         args.backends = tuple(b for b in args.backends if "graphs" not in b)
-    rows = [bench_preset(name.strip(), args, device, DTYPES[args.dtype]) for name in args.presets.split(",")]
+    meta = dict(date=time.strftime("%Y-%m-%d"), torch=torch.__version__, sparse_wam_rt=swr.__version__,
+                device=torch.cuda.get_device_name() if device.type == "cuda" else platform.processor() or "cpu",
+                dtype=args.dtype, warmup=args.warmup, runs=args.runs, command=" ".join(sys.argv),
+                cuda_kernels=ops.cuda_kernels_built())
+    rows = []
+
+    def save(partial=None):
+        # Written after every variant: a run stopped at its time limit keeps what it measured.
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(dict(meta=meta, presets=rows + ([partial] if partial else [])), fh, indent=2)
+
+    for name in args.presets.split(","):
+        rows.append(bench_preset(name.strip(), args, device, DTYPES[args.dtype], on_update=save))
+        save()
     print_table(rows)
     if args.json:
-        meta = dict(date=time.strftime("%Y-%m-%d"), torch=torch.__version__, sparse_wam_rt=swr.__version__,
-                    device=torch.cuda.get_device_name() if device.type == "cuda" else platform.processor() or "cpu",
-                    dtype=args.dtype, warmup=args.warmup, runs=args.runs, command=" ".join(sys.argv),
-                    cuda_kernels=ops.cuda_kernels_built())
-        with open(args.json, "w") as fh:
-            json.dump(dict(meta=meta, presets=rows), fh, indent=2)
         log(f"wrote {args.json}")
     return 0
 
