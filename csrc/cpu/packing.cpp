@@ -7,6 +7,7 @@
 #include <ATen/Parallel.h>
 
 #include <cstring>
+#include <vector>
 
 #include "checks.h"
 #include "ops.h"
@@ -60,17 +61,29 @@ at::Tensor scatter_merge_cpu(const at::Tensor& packed, const at::Tensor& cached,
                              const at::Tensor& index) {
   check_merge_args(packed, cached, index);
   const at::Tensor src = packed.contiguous();
+  const at::Tensor old = cached.contiguous();
   const at::Tensor idx = index.contiguous();
   const int64_t B = cached.size(0), N = cached.size(1), D = cached.size(2), M = index.size(1);
-  at::Tensor out = cached.clone(at::MemoryFormat::Contiguous);
+  at::Tensor out = at::empty({B, N, D}, cached.options());
   const int64_t row_bytes = D * cached.element_size();
+  // One pass over the output: each row comes from packed (if some m maps to
+  // it) or from cached, so every output byte is written exactly once.
+  std::vector<int64_t> source(B * N, -1);
   AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_merge_cpu", [&] {
     check_rows_in_range<index_t>(idx, N);
     const index_t* ip = idx.data_ptr<index_t>();
-    copy_rows<index_t>(
-        static_cast<const char*>(src.data_ptr()), M, static_cast<char*>(out.data_ptr()), N, B, M,
-        row_bytes, [](int64_t, int64_t m) { return m; },
-        [&](int64_t b, int64_t m) { return static_cast<int64_t>(ip[b * M + m]); });
+    for (int64_t b = 0; b < B; ++b)
+      for (int64_t m = 0; m < M; ++m) source[b * N + ip[b * M + m]] = m;
+  });
+  const char* packed_rows = static_cast<const char*>(src.data_ptr());
+  const char* cached_rows = static_cast<const char*>(old.data_ptr());
+  char* out_rows = static_cast<char*>(out.data_ptr());
+  at::parallel_for(0, B * N, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t i = begin; i < end; ++i) {
+      const int64_t b = i / N, m = source[i];
+      const char* from = m >= 0 ? packed_rows + (b * M + m) * row_bytes : cached_rows + i * row_bytes;
+      std::memcpy(out_rows + i * row_bytes, from, row_bytes);
+    }
   });
   return out;
 }
