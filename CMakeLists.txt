@@ -87,7 +87,8 @@ set_target_properties(_C PROPERTIES
 target_include_directories(_C PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/csrc)
 target_include_directories(_C SYSTEM PRIVATE ${TORCH_INCLUDE_DIRS})
 target_compile_definitions(_C PRIVATE _GLIBCXX_USE_CXX11_ABI=${TORCH_CXX11_ABI})
-target_compile_options(_C PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -Wall -Wno-unused-function>)
+# No FMA contraction: selection must round like the reference, term by term.
+target_compile_options(_C PRIVATE $<$<COMPILE_LANGUAGE:CXX>:-O3 -Wall -Wno-unused-function -ffp-contract=off>)
 target_link_directories(_C PRIVATE ${TORCH_LIB_DIR})
 target_link_libraries(_C PRIVATE c10 torch_cpu)
 

@@ -224,6 +224,18 @@ def test_select_ties_break_to_smaller_index(device, gen):
     assert sel.tolist() == [[[0, 1, 7]]]
 
 
+@pytest.mark.parametrize("Ns", [57, 97, 340])
+def test_select_identical_columns_tie_to_smallest_indices(device, gen, Ns):
+    # Every position has the same scores in every layer and frame: all keys tie
+    # exactly, whatever the summation's vector width, so the selection is the
+    # first core + anchors indices (the reference once broke this for tails).
+    column = torch.rand(2, 6, 4, 1, generator=gen)
+    scores = column.expand(2, 6, 4, Ns).contiguous()
+    want = torch.arange(11).expand(2, 4, 11)
+    assert torch.equal(ref.select_tokens(scores, core=5, anchors=6), want)
+    assert torch.equal(swr.select_tokens(scores.to(device), core=5, anchors=6).cpu(), want)
+
+
 def test_select_nan_inf_negative_count_as_zero(device, gen):
     scores = torch.rand(2, 5, 4, 33, generator=gen)
     bad = scores.clone()

@@ -65,40 +65,17 @@ __device__ __forceinline__ unsigned long long order_key(double x) {
   return (u >> 63) ? ~u : (u | 0x8000000000000000ull);
 }
 
-// ---- float64 sums in torch's CPU order -------------------------------------------
-// torch's CPU sum over an outer (non-contiguous) dimension (`t.sum(0)` of a
-// (K, ...) tensor) adds the K rows in a fixed cascade (aten/src/ATen/native/cpu/
-// SumKernel.cpp, multi_row_sum: chunks of 2^max(4, ceil_log2(K)/4) rows summed
-// in order, chunk sums carried through up to 4 levels). The reference computes
-// V, V_all and mu that way; summing in the same order keeps equal inputs equal
-// and matches it bit for bit where the terms are the same.
-__device__ __forceinline__ int ceil_log2(long long x) {
-  return x <= 1 ? 0 : 64 - __clzll(static_cast<unsigned long long>(x - 1));
-}
-
+// ---- float64 sums in the reference's order ------------------------------------------
+// Every sum in selection adds its terms one by one, first to last, without FMA
+// contraction (python/sparse_wam_rt/reference.py, _ordered_sum): equal inputs
+// give bit-equal sums, so exact ties stay exact, and the CPU kernel and the
+// reference round the same way.
 template <class Get>
-__device__ __forceinline__ double torch_outer_sum(int size, Get get) {
-  const int lp = max(4, ceil_log2(size) / 4);
-  const long long step = 1ll << lp;
-  const long long mask = step - 1;
-  double a0 = 0.0, a1 = 0.0, a2 = 0.0, a3 = 0.0;
-  long long i = 0;
-  while (i + step <= size) {
-    for (long long j = 0; j < step; ++j, ++i) a0 = __dadd_rn(a0, get(static_cast<int>(i)));
-    a1 = __dadd_rn(a1, a0);
-    a0 = 0.0;
-    if ((i & (mask << lp)) != 0) continue;
-    a2 = __dadd_rn(a2, a1);
-    a1 = 0.0;
-    if ((i & (mask << (2 * lp))) != 0) continue;
-    a3 = __dadd_rn(a3, a2);
-    a2 = 0.0;
-  }
-  for (; i < size; ++i) a0 = __dadd_rn(a0, get(static_cast<int>(i)));
-  a0 = __dadd_rn(a0, a1);
-  a0 = __dadd_rn(a0, a2);
-  a0 = __dadd_rn(a0, a3);
-  return a0;
+__device__ __forceinline__ double ordered_sum(int size, Get get) {
+  double acc = 0.0;
+#pragma unroll 1
+  for (int i = 0; i < size; ++i) acc = __dadd_rn(acc, get(i));
+  return acc;
 }
 
 }  // namespace cuda

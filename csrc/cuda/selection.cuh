@@ -131,23 +131,23 @@ __global__ void __launch_bounds__(256) values_kernel(const T* __restrict__ score
     // reference: (q_sel[:, None, None] * s_sel).sum(0) / q_sel.sum(), or s_sel.mean(0)
     double v, va;
     if (tc != 0.0) {
-      v = torch_outer_sum(k_layers, [&](int r) {
+      v = ordered_sum(k_layers, [&](int r) {
         const int l = order[r];
         return __dmul_rn(Qs[l], load_sanitised(col + l * layer_stride));
       });
       v = __ddiv_rn(v, tc);
     } else {
-      v = torch_outer_sum(k_layers,
+      v = ordered_sum(k_layers,
                           [&](int r) { return load_sanitised(col + order[r] * layer_stride); });
       v = __ddiv_rn(v, static_cast<double>(k_layers));
     }
     if (ta != 0.0) {
-      va = torch_outer_sum(L, [&](int l) {
+      va = ordered_sum(L, [&](int l) {
         return __dmul_rn(Qs[l], load_sanitised(col + l * layer_stride));
       });
       va = __ddiv_rn(va, ta);
     } else {
-      va = torch_outer_sum(L, [&](int l) { return load_sanitised(col + l * layer_stride); });
+      va = ordered_sum(L, [&](int l) { return load_sanitised(col + l * layer_stride); });
       va = __ddiv_rn(va, static_cast<double>(L));
     }
     const unsigned long long key = order_key(v);
@@ -161,16 +161,13 @@ __global__ void __launch_bounds__(256) values_kernel(const T* __restrict__ score
     if (j >= Ns) continue;
     unsigned long long mk = 0ull;
     for (int f = 0; f < F; ++f) mk = max(mk, vk[f * TJ + jl]);
-    // mu = V_all.mean(0); std = V_all.std(0, unbiased=False) (torch: Welford).
-    const double mu = __ddiv_rn(torch_outer_sum(F, [&](int f) { return vall[f * TJ + jl]; }),
+    // mu = mean over frames; std = population std, two passes (as the reference).
+    const double mu = __ddiv_rn(ordered_sum(F, [&](int f) { return vall[f * TJ + jl]; }),
                                 static_cast<double>(F));
-    double mean = 0.0, m2 = 0.0;
-    for (int f = 0; f < F; ++f) {
-      const double x = vall[f * TJ + jl];
-      const double delta = __dsub_rn(x, mean);
-      mean = __dadd_rn(mean, __ddiv_rn(delta, static_cast<double>(f + 1)));
-      m2 = __dadd_rn(m2, __dmul_rn(delta, __dsub_rn(x, mean)));
-    }
+    const double m2 = ordered_sum(F, [&](int f) {
+      const double dev = __dsub_rn(vall[f * TJ + jl], mu);
+      return __dmul_rn(dev, dev);
+    });
     const double sd = __dsqrt_rn(__ddiv_rn(m2, static_cast<double>(F)));
     const double cv = mu > 0.0 ? __ddiv_rn(sd, mu) : 0.0;
     const double stab = __ddiv_rn(mu, __dadd_rn(1.0, __dmul_rn(lam, cv)));

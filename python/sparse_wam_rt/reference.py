@@ -14,9 +14,13 @@ Conventions shared by all implementations
   construction); the rule keeps a corrupted profile from producing an
   invalid selection and avoids a host-side check (which would need a device
   synchronisation on the GPU).
-* Selection arithmetic is float64, so that the reference and the kernels
-  rank identically on inputs without near-ties; ``layer_quality`` returns
-  float32.
+* Selection arithmetic is float64, and every sum in it runs in a fixed,
+  sequential order (``_ordered_sum``): over j within a frame, then over
+  frames; over layers in the order given (rank order for the core layers,
+  index order for all layers); population std in two passes. Positions with
+  identical inputs therefore get bit-identical keys, so the tie rule is exact,
+  and the kernels rank like the reference on inputs without near-ties.
+  ``layer_quality`` returns float32.
 """
 
 from __future__ import annotations
@@ -108,17 +112,27 @@ def _sanitise(scores: torch.Tensor) -> torch.Tensor:
     return torch.where(torch.isfinite(s) & (s > 0), s, torch.zeros_like(s))
 
 
+def _ordered_sum(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sum over ``dim`` adding the terms one by one, first to last.
+
+    ``torch.sum`` may add the tail of a row in another order than its body
+    (vectorised blocks), which would make equal inputs unequal; a cumulative
+    sum on the CPU is strictly sequential.
+    """
+    return x.cpu().cumsum(dim).select(dim, -1).to(x.device)
+
+
 def _layer_quality64(scores: torch.Tensor):
     """(R, E, Q) in float64 from sanitised scores (..., L, F, Ns)."""
     s = _sanitise(scores)
     F, Ns = s.shape[-2], s.shape[-1]
-    R = s.sum(dim=(-1, -2)) / F
-    mass = s.sum(dim=-1, keepdim=True)
-    sbar = torch.where(mass > 0, s / mass.clamp_min(1e-300), torch.zeros_like(s))
+    mass = _ordered_sum(s, -1)  # (..., F)
+    R = _ordered_sum(mass, -1) / F
+    sbar = torch.where(mass[..., None] > 0, s / mass[..., None].clamp_min(1e-300), torch.zeros_like(s))
     plogp = torch.where(sbar > 0, sbar * torch.log(sbar.clamp_min(1e-300)), torch.zeros_like(sbar))
     # With Ns == 1 there is a single position: the entropy is 0 by definition.
     norm = F * math.log(Ns) if Ns > 1 else 1.0
-    E = -plogp.sum(dim=(-1, -2)) / norm
+    E = -_ordered_sum(plogp.flatten(-2), -1) / norm
     Q = R * (1.0 - E)
     return R, E, Q
 
@@ -143,12 +157,12 @@ def topk_indices(keys: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def _weighted_layer_mean(s: torch.Tensor, q: torch.Tensor, layers: torch.Tensor) -> torch.Tensor:
-    """sum_l q_l s_l / sum_l q_l over ``layers``; the plain mean if sum q_l == 0."""
+    """sum_l q_l s_l / sum_l q_l over ``layers`` (in that order); the plain mean if sum q_l == 0."""
     s_sel, q_sel = s[layers], q[layers]
-    total = q_sel.sum()
+    total = _ordered_sum(q_sel, 0)
     if total != 0:
-        return (q_sel[:, None, None] * s_sel).sum(0) / total
-    return s_sel.mean(0)
+        return _ordered_sum(q_sel[:, None, None] * s_sel, 0) / total
+    return _ordered_sum(s_sel, 0) / len(layers)
 
 
 def select_tokens(
@@ -172,6 +186,7 @@ def select_tokens(
         int64 (B, F, core + anchors): each frame's kept positions, ascending.
     """
     B, L, F, Ns = scores.shape
+    device, scores = scores.device, scores.detach().cpu()  # a plain per-sample loop: CPU
     _, _, Q_all = _layer_quality64(scores)
     s_all = _sanitise(scores)
     out = torch.empty(B, F, core + anchors, dtype=torch.int64)
@@ -190,15 +205,16 @@ def select_tokens(
         for c in core_sets:
             taken[c] = True
         free = torch.nonzero(~taken).flatten()  # ascending, so ties keep index order
-        mu = V_all.mean(dim=0)
-        std = V_all.std(dim=0, unbiased=False)
+        mu = _ordered_sum(V_all, 0) / F
+        dev = V_all - mu
+        std = torch.sqrt(_ordered_sum(dev * dev, 0) / F)  # population std, two passes
         cv = torch.where(mu > 0, std / mu.clamp_min(1e-300), torch.zeros_like(mu))
         stability = mu / (1.0 + cv_penalty * cv)
         shared = free[topk_indices(stability[free], anchors)]
 
         for f in range(F):
             out[b, f] = torch.cat([core_sets[f], shared]).sort().values
-    return out.to(scores.device)
+    return out.to(device)
 
 
 def pack_tokens(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
