@@ -10,7 +10,7 @@
 #
 # Expects (as on the lent machine): python with a CUDA torch, nvcc,
 # scikit-build-core, ninja, pytest, hypothesis, triton; no network.
-# SWR_DEADLINE (default 510 s) bounds the whole run: each step's time limit is
+# SWR_DEADLINE (default 500 s) bounds the whole run: each step's time limit is
 # cut to what is left, and steps that would start with < 20 s left are skipped.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -18,7 +18,7 @@ export PYTHONUNBUFFERED=1
 OUT="${OUT:-$PWD/out}"
 mkdir -p "$OUT"
 LOG="$OUT/gpu_check.log"
-DEADLINE="${SWR_DEADLINE:-510}"
+DEADLINE="${SWR_DEADLINE:-500}"
 
 PY="${PYTHON:-python}"
 TARGET="${SWR_TARGET:-/tmp/swr_target}"
@@ -68,8 +68,26 @@ if [ -n "$WHEEL" ]; then
 else
   echo "no wheel built"
 fi
-export PYTHONPATH="$TARGET${PYTHONPATH:+:$PYTHONPATH}"
-step import 30 "$PY" -c "import sparse_wam_rt as s, torch; print(s.__file__); assert s.cuda_kernels_built(), 'no CUDA kernels in this build'; print('cuda kernels built')"
+# Everything below runs the wheel's copy: an interpreter in a bare venv (no site
+# .pth hooks, so an editable install of sparse_wam_rt elsewhere on the machine
+# cannot shadow the target) with the target first and the base site-packages
+# (torch, pytest, triton, ...) after it on PYTHONPATH.
+SITE=$("$PY" -c "import site; print(':'.join(site.getsitepackages()))")
+WVENV=/tmp/swr_wheel_venv
+rm -rf "$WVENV"
+if "$PY" -m venv --without-pip "$WVENV"; then
+  PYW="$WVENV/bin/python"
+else
+  echo "venv creation failed: falling back to $PY (an editable install could shadow the wheel)"
+  PYW="$PY"
+fi
+export PYTHONPATH="$TARGET:$SITE"
+step import 30 "$PYW" -c "
+import os, sparse_wam_rt as s, torch
+print('sparse_wam_rt from', s.__file__, '| _C from', s._C.__file__)
+assert os.path.realpath(s.__file__).startswith(os.path.realpath('$TARGET')), 'not the wheel in the target dir'
+assert s.cuda_kernels_built(), 'no CUDA kernels in this build'
+print('the wheel in $TARGET, with CUDA kernels')"
 
 # SASS sanity of the hot kernels: tensor-core (HMMA) and 16-byte loads, no local memory.
 SO=$(ls "$TARGET"/sparse_wam_rt/_C*.so 2>/dev/null | head -1)
@@ -89,21 +107,25 @@ EOF
   rm -f "$OUT/sass.txt"
 fi
 
-# ---- tests (against the installed wheel; test_cuda_kernels.py runs first) ---------------------
-XDIST=$("$PY" -c "import xdist" 2>/dev/null && echo "-n 6" || true)
-step tests 220 "$PY" -m pytest tests -x -q -p no:cacheprovider --durations=12 $XDIST
-step bench 200 "$PY" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json"
+# ---- tests and benchmark, most important first (all against the installed wheel) -------------
+XDIST=$("$PYW" -c "import xdist" 2>/dev/null && echo "-n 6" || true)
+step cuda-tests 150 "$PYW" -m pytest tests/test_cuda_kernels.py -x -q -p no:cacheprovider --durations=8 $XDIST
+step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
 
-# ---- compute-sanitizer ----------------------------------------------------------------------
+# ---- compute-sanitizer, then the whole suite (pytest tests -x -q; the CUDA file ran above) ------
 SAN=$(command -v compute-sanitizer || echo /usr/local/cuda/bin/compute-sanitizer)
 if [ -x "$SAN" ]; then
   step memcheck 120 "$SAN" --tool memcheck --error-exitcode 3 --report-api-errors no --print-limit 20 \
-    "$PY" scripts/sanitize_kernels.py
-  step racecheck 120 "$SAN" --tool racecheck --error-exitcode 3 --report-api-errors no --print-limit 20 \
-    "$PY" scripts/sanitize_kernels.py
+    "$PYW" scripts/sanitize_kernels.py
 else
   echo "compute-sanitizer not found"
   NAMES+=(sanitizer); RESULTS+=("MISSING"); SECS+=(0)
+fi
+step all-tests 200 "$PYW" -m pytest tests -x -q -p no:cacheprovider --durations=8 $XDIST \
+  --ignore=tests/test_cuda_kernels.py
+if [ -x "$SAN" ]; then
+  step racecheck 120 "$SAN" --tool racecheck --error-exitcode 3 --report-api-errors no --print-limit 20 \
+    "$PYW" scripts/sanitize_kernels.py
 fi
 
 # ---- summary ----------------------------------------------------------------------------------
