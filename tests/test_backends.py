@@ -75,3 +75,33 @@ def test_cuda_graph_backends_match_eager(backend):
         assert torch.equal(got.selection, want.selection)
         assert rel_err(got.actions, want.actions) < 1e-4
     assert fast.engine.runners["sparse"].recorded == 1
+
+
+def test_graph_runner_copies_per_chunk_tensors_once_per_chunk():
+    """The static-buffer logic of the graph backend, run on the CPU (no capture):
+    after a step object's first call, only its per-step inputs are copied."""
+    from sparse_wam_rt.pilot.engine import StepRunner
+
+    policy = make_policy("tiny", backend="eager")
+    engine = policy.engine
+    conditions, noise = inputs_and_noise(policy, batch=1)
+    chunk = policy.sample(conditions, noise=noise)
+    runner = StepRunner("graphs")  # CPU tensors: the same buffers, without capture
+    with torch.inference_mode():
+        ctx = engine.adapter.prepare(conditions, unconditional=engine.sampler.branches == 2)
+        x_f, x_a = noise
+        sigma = engine.sigmas("cpu")[1]
+        cached = torch.randn_like(x_f)
+        step = engine.build_sparse_step(ctx, chunk.selection)
+        want = step.fn(*step.inputs(x_f, x_a, sigma, cached))
+        for _ in range(3):
+            got = runner(step, step.inputs(x_f, x_a, sigma, cached))
+            assert all(torch.equal(g, w) for g, w in zip(got, want))
+        (static,) = runner._executors.values()
+        n_inputs, per_step = len(static.static_inputs()), step.per_step_inputs
+        assert n_inputs > per_step
+        assert static.copies == n_inputs + 2 * per_step
+        # The next chunk's step: its per-chunk tensors are copied once more.
+        step2 = engine.build_sparse_step(ctx, chunk.selection)
+        runner(step2, step2.inputs(x_f, x_a, sigma, cached))
+        assert static.copies == 2 * n_inputs + 2 * per_step

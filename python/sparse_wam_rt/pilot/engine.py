@@ -156,6 +156,9 @@ class DenseStep(StepFunction):
     """A dense step (the baseline): ``fn(x_future, x_action, sigma, *context)``
     returns ``(v_future (B, F*Ns, C), v_action (B, H, A))`` float32."""
 
+    #: Leading inputs that change from step to step; the rest change per chunk.
+    per_step_inputs = 3
+
     def inputs(self, x_future, x_action, sigma) -> list[torch.Tensor]:
         """The flat tensor inputs of :meth:`fn`."""
         return [x_future, x_action, sigma, *self.context_tensors()]
@@ -181,6 +184,10 @@ class SparseStep(StepFunction):
     passed explicitly (sample inputs, the future index, the packed context's
     tensors). It returns ``(v_future, v_action, v_future_packed (B, F*K, C))``.
     """
+
+    #: Leading inputs that change from step to step (x_future, x_action, sigma,
+    #: cached); the index and the packed context change once per chunk.
+    per_step_inputs = 4
 
     def __init__(self, adapter: WAMAdapter, plan: PackPlan, context: TokenContext,
                  attention: LayoutAttention, sampler: SamplerConfig):
@@ -222,6 +229,7 @@ class StepRunner:
     def __init__(self, backend: str):
         self.backend = backend
         self._executors: dict[tuple, Any] = {}
+        self._refreshed: dict[tuple, StepFunction] = {}  # the step whose tensors the buffers hold
 
     @staticmethod
     def _signature(step: StepFunction, inputs: list[torch.Tensor]) -> tuple:
@@ -239,8 +247,15 @@ class StepRunner:
         if run is None:
             run = compile_step(step.fn) if "compile" in self.backend else step.fn
             if "graphs" in self.backend:
-                run = StaticStep(run, inputs, capture=True)
+                run = StaticStep(run, inputs, capture=inputs[0].is_cuda)
             self._executors[key] = run
+        if isinstance(run, StaticStep):
+            if self._refreshed.get(key) is step:
+                # Same step object as the last call: its per-chunk tensors are
+                # already in the static buffers; copy only what changes per step.
+                n = step.per_step_inputs
+                inputs = inputs[:n] + run.static_inputs()[n:]
+            self._refreshed[key] = step
         return run(*inputs)
 
 

@@ -89,6 +89,7 @@ class StaticStep:
         self._static = [t.detach().clone() for t in inputs]
         self.captured = bool(capture)
         self.replays = 0
+        self.copies = 0  # input tensors copied into the static buffers so far
         self._graph = None
         self._outputs = None
         if not self.captured:
@@ -123,6 +124,7 @@ class StaticStep:
         for buf, t in zip(self._static, inputs):
             if buf.data_ptr() != t.data_ptr():
                 buf.copy_(t)
+                self.copies += 1
 
     def __call__(self, *inputs: torch.Tensor):
         self.refresh(*inputs)
@@ -134,5 +136,5 @@ class StaticStep:
         return self._outputs
 
     def static_inputs(self) -> list[torch.Tensor]:
-        """The static input buffers (write into them directly to skip a copy)."""
+        """The static input buffers; passing one back as its own input skips its copy."""
         return list(self._static)
