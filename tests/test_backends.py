@@ -57,24 +57,59 @@ def test_compiled_sparse_chunk_matches_eager_on_cpu():
     assert compiled.engine.runners["sparse"].recorded == 1
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
-@pytest.mark.parametrize("backend", ["graphs", "compile+graphs"])
-def test_cuda_graph_backends_match_eager(backend):
-    torch._dynamo.reset()
-    eager = make_policy("fastwam-joint", backend="eager")
-    fast = make_policy("fastwam-joint", backend=backend)
-    for p in (eager, fast):
-        p.model.cuda()
-    conditions, noise = inputs_and_noise(eager, batch=2)
+def _cuda_policy_and_inputs():
+    policy = make_policy("fastwam-joint", backend="eager")
+    policy.model.cuda()
+    conditions, noise = inputs_and_noise(policy, batch=2)
     conditions = WAMInputs(conditions.observation.cuda(),
                            None if conditions.text is None else conditions.text.cuda())
-    noise = tuple(n.cuda() for n in noise)
-    want = eager.sample(conditions, noise=noise)
-    for _ in range(2):  # the second chunk replays the graph recorded by the first
-        got = fast.sample(conditions, noise=noise)
+    return policy, conditions, tuple(n.cuda() for n in noise)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("backend", ["graphs", "compile+graphs"])
+def test_cuda_graph_step_replay_matches_eager_step(backend):
+    """One sparse step, same selection and inputs: the recorded step (replayed
+    with fresh per-step inputs) computes what the eager step function does."""
+    from sparse_wam_rt.pilot.engine import StepRunner
+
+    torch._dynamo.reset()
+    policy, conditions, noise = _cuda_policy_and_inputs()
+    engine = policy.engine
+    with torch.inference_mode():
+        selection = policy.sample(conditions, noise=noise).selection
+        ctx = engine.adapter.prepare(conditions, unconditional=engine.sampler.branches == 2)
+        step = engine.build_sparse_step(ctx, selection)
+        runner = StepRunner(backend)
+        g = torch.Generator(device="cuda").manual_seed(7)
+        for k in (1, 2, 3):
+            x_f = torch.randn(noise[0].shape, device="cuda", generator=g)
+            x_a = torch.randn(noise[1].shape, device="cuda", generator=g)
+            cached = torch.randn(noise[0].shape, device="cuda", generator=g)
+            inputs = step.inputs(x_f, x_a, engine.sigmas("cuda")[k], cached)
+            want = step.fn(*inputs)
+            got = runner(step, inputs)
+            for w, o in zip(want, got):
+                assert rel_err(o, w) < 1e-5
+    assert runner.recorded == 1
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("backend", ["graphs", "compile+graphs"])
+def test_cuda_graph_backends_match_eager_chunks(backend):
+    """Whole chunks on one model: a backend's chunks (the second replays the
+    graph recorded by the first) match eager Sparse-WAM."""
+    torch._dynamo.reset()
+    policy, conditions, noise = _cuda_policy_and_inputs()
+    want = policy.sample(conditions, noise=noise)
+    policy.engine.config = policy.engine.config.replace(backend=backend)
+    for _ in range(2):
+        got = policy.sample(conditions, noise=noise)
+        # The full step runs the same eager code on the same model and inputs.
         assert torch.equal(got.selection, want.selection)
         assert rel_err(got.actions, want.actions) < 1e-4
-    assert fast.engine.runners["sparse"].recorded == 1
+        assert rel_err(got.future_latents, want.future_latents) < 1e-4
+    assert policy.engine.runners["sparse"].recorded == 1
 
 
 def test_graph_runner_copies_per_chunk_tensors_once_per_chunk():
