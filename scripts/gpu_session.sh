@@ -15,7 +15,11 @@ PY="${PYTHON:-python}"
   t0=$SECONDS
   "$PY" -m pip install -q --no-build-isolation --no-deps --no-index -e . || { echo "BUILD FAILED"; exit 1; }
   echo "build: $((SECONDS - t0)) s"
-  timeout 130 "$PY" -m pytest tests -q -p no:cacheprovider -rfE --durations=5; echo "tests rc=$?"
+  # The engine's CUDA cases first, on their own, so that their report survives a later time-out.
+  timeout 60 "$PY" -m pytest tests/test_backends.py tests/test_engine.py -q -p no:cacheprovider -rfE -k cuda
+  echo "engine cuda tests rc=$?"
+  timeout 110 "$PY" -m pytest tests -q -p no:cacheprovider -rfE --durations=5 --deselect tests/test_backends.py
+  echo "tests rc=$?"
   timeout 80 "$PY" bench/kernels.py --device cuda --json "$OUT/bench_kernels.json"; echo "kernels rc=$?"
   export SWR_E2E_PRESETS="${SWR_E2E_PRESETS:-fastwam-joint:eager,graphs:60 cosmos3-edge:eager,graphs:80 cosmos3-nano:eager,graphs:90}"
   for item in $SWR_E2E_PRESETS; do
