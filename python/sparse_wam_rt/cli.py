@@ -21,6 +21,7 @@ import time
 
 import torch
 
+from .pilot.graphs import BACKENDS
 from .timing import timed
 
 __all__ = ["main", "build_parser", "run_demo", "Progress"]
@@ -93,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--heatmap", metavar="PATH", default=None,
                       help="write a PNG of each future frame's core scores with the kept tokens framed "
                            "(first sample of the first timed chunk)")
+    demo.add_argument("--backend", choices=BACKENDS, default="auto",
+                      help="execution of the fixed-shape steps, dense and sparse alike (default: auto, "
+                           "CUDA graphs on a GPU, eager on the CPU)")
     demo.add_argument("--progress", choices=("auto", "on", "off"), default="auto",
                       help="progress bar on stderr (auto: when stderr is a terminal)")
     demo.set_defaults(handler=run_demo)
@@ -136,6 +140,7 @@ def _sparse_config(args, cfg, base_name):
         paper["anchors"] = args.anchors
     if args.full_steps is not None:
         paper["full_steps"] = args.full_steps
+    paper["backend"] = args.backend
     return SparseConfig(**paper)
 
 
@@ -205,7 +210,7 @@ def run_demo(args) -> dict:
         "preset": cfg.name, "device": str(device), "dtype": args.dtype, "batch": args.batch,
         "chunks": args.chunks, "warmup": args.warmup, "seed": args.seed,
         "num_steps": sampler.num_steps, "guidance_scale": sampler.guidance_scale,
-        "full_steps": list(sparse.full_steps),
+        "full_steps": list(sparse.full_steps), "backend": policy.engine.backend,
         "core": sparse.core, "anchors": sparse.anchors, "informative_layers": k_layers,
         "tokens_per_frame": kept, "tokens_per_frame_dense": ns,
         "pruning_ratio": 1.0 - kept / ns,
