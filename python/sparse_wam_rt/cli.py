@@ -253,7 +253,7 @@ def format_table(r: dict) -> str:
     ]
     head = (f"Sparse-WAM demo | preset {r['preset']} | {r['device']} {r['dtype']} | batch {r['batch']} | "
             f"{r['num_steps']} steps, guidance {r['guidance_scale']:g}, full steps {r['full_steps']} | "
-            f"{r['chunks']} timed chunks (+{r['warmup']} warm-up)")
+            f"{r['backend']} | {r['chunks']} timed chunks (+{r['warmup']} warm-up)")
     w0 = max(len(a) for a, _, _ in rows)
     w1 = max(10, max(len(b) for _, b, _ in rows))
     w2 = max(10, max(len(c) for _, _, c in rows))
