@@ -388,7 +388,9 @@ class PilotEngine:
                              f"B * branches = {batch} * {branches}")
         sigmas = self.sigmas(x_f.device)
         result = ChunkResult(actions=x_a, future=x_f)
-        dense_step = DenseStep(self.adapter, ctx, self.dense_attention, self.sampler)
+        # The dense baseline's step (its context is fixed for the chunk); Pilot's
+        # full steps build their own, profiled one.
+        dense_step = DenseStep(self.adapter, ctx, self.dense_attention, self.sampler) if mode == "dense" else None
         full_steps, step, cached = [], None, None
         for k in range(self.sampler.num_steps):
             sigma, sigma_next = sigmas[k], sigmas[k + 1]

@@ -114,14 +114,6 @@ class PackPlan:
             tokens[name] = TokenTensor(packed.reshape(rows, packed.shape[1], *data.shape[2:]), tt.span)
         return TokenContext(tokens=tokens, extras=ctx.extras, batch=ctx.batch)
 
-    def pack_future(self, x: torch.Tensor) -> torch.Tensor:
-        """Kept future tokens (B, F*K, C) of x (B, F*Ns, C)."""
-        return ops.pack_tokens(x, self.future_index, check_index=False)
-
-    def merge_future(self, packed: torch.Tensor, cached: torch.Tensor) -> torch.Tensor:
-        """``M * v_now + (1 - M) * v_cached``: (B, F*Ns, C) from packed (B, F*K, C)."""
-        return ops.scatter_merge(packed, cached, self.future_index, check_index=False)
-
     def kept_mask(self) -> torch.Tensor:
         """bool (B, F*Ns): the retained-position mask M."""
         mask = torch.zeros(self.batch, self.layout.future.length, dtype=torch.bool, device=self.future_index.device)
