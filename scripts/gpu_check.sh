@@ -112,7 +112,7 @@ XDIST=$("$PYW" -c "import xdist" 2>/dev/null && echo "-n 6" || true)
 step cuda-tests 150 "$PYW" -m pytest tests/test_cuda_kernels.py -x -q -p no:cacheprovider --durations=8 $XDIST
 step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
 
-# ---- compute-sanitizer, then the whole suite (pytest tests -x -q; the CUDA file ran above) ------
+# ---- compute-sanitizer (memcheck, racecheck), a forward profile, then the whole suite ------------
 SAN=$(command -v compute-sanitizer || echo /usr/local/cuda/bin/compute-sanitizer)
 if [ -x "$SAN" ]; then
   step memcheck 120 "$SAN" --tool memcheck --error-exitcode 3 --report-api-errors no --print-limit 20 \
@@ -121,12 +121,13 @@ else
   echo "compute-sanitizer not found"
   NAMES+=(sanitizer); RESULTS+=("MISSING"); SECS+=(0)
 fi
-step all-tests 200 "$PYW" -m pytest tests -x -q -p no:cacheprovider --durations=8 $XDIST \
-  --ignore=tests/test_cuda_kernels.py
 if [ -x "$SAN" ]; then
   step racecheck 120 "$SAN" --tool racecheck --error-exitcode 3 --report-api-errors no --print-limit 20 \
     "$PYW" scripts/sanitize_kernels.py
 fi
+step profile 60 "$PYW" scripts/profile_forward.py --preset cosmos3-edge
+step all-tests 200 "$PYW" -m pytest tests -x -q -p no:cacheprovider --durations=8 $XDIST \
+  --ignore=tests/test_cuda_kernels.py
 
 # ---- summary ----------------------------------------------------------------------------------
 echo
