@@ -29,6 +29,7 @@ chunk's own tensors, and reported as % of the Sparse-WAM chunk.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import platform
 import sys
@@ -135,47 +136,72 @@ def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> 
     inputs = example_inputs(cfg, 1, generator=g, device=device)
     base = SparseConfig.for_preset(name)
     variants = [v for v in VARIANTS if v[2] in args.backends]
-    results, policies = {}, {}
+    noise = None
+    results = {}
     for label, sparse, backend in variants:
         torch._dynamo.reset()
         policy = enable(model, base.replace(backend=backend))
         noise = policy.engine.initial_noise(1, torch.Generator().manual_seed(args.seed + 2))
         run = (lambda p=policy, n=noise: p.sample(inputs, noise=n)) if sparse else \
               (lambda p=policy, n=noise: p.sample_dense(inputs, noise=n))
-        torch.cuda.empty_cache() if device.type == "cuda" else None
         log(f"{name}: {label}: {args.warmup} warm-up + {args.runs} timed chunks")
         try:
             for _ in range(args.warmup):
                 run()
-            if device.type == "cuda":
-                torch.cuda.synchronize()
-                torch.cuda.reset_peak_memory_stats()
+            memory = _memory_window(device)
             ms, samples = median_ms(run, device, warmup=0, runs=args.runs)
-            peak = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else None
             out = run()
-            results[label] = dict(median_ms=ms, min_ms=min(samples), max_ms=max(samples), peak_gib=peak,
+            results[label] = dict(median_ms=ms, min_ms=min(samples), max_ms=max(samples), **memory(),
                                   actions=out.actions.float().cpu())
-            policies[label] = (policy, noise)
         except Exception as err:  # record and go on: one failing backend must not hide the rest
             log(f"{name}: {label} FAILED: {type(err).__name__}: {err}")
             results[label] = dict(error=f"{type(err).__name__}: {err}")
-        log(f"{name}: {label}: {results[label].get('median_ms', float('nan')):.2f} ms")
-
+        log(f"{name}: {label}: {results[label].get('median_ms', float('nan')):.2f} ms, "
+            f"peak reserved {results[label].get('peak_reserved_gib') or float('nan'):.3f} GiB")
+        # Each variant is measured alone: the last one's graphs and caches are gone before the next.
+        del policy, run
+        _release(device)
         on_update(summarise(name, cfg, base, results))
     row = summarise(name, cfg, base, results)
     sparse_done = [k for k in results if k.startswith("sparse") and "median_ms" in results[k]]
     if sparse_done:
         best = min(sparse_done, key=lambda k: results[k]["median_ms"])
-        policy, noise = policies[best]
+        # The pieces run eagerly, one by one, on a fresh eager policy's tensors.
+        policy = enable(model, base.replace(backend="eager"))
         parts = pilot_overhead_ms(policy, inputs, noise, device, runs=max(5, args.runs // 3))
         chunk_ms = results[best]["median_ms"]
         row["pilot_overhead"] = dict(reference_variant=best, chunk_ms=chunk_ms, parts_ms=parts,
                                      parts_pct={k: 100.0 * v / chunk_ms for k, v in parts.items()},
                                      total_pct=100.0 * sum(parts.values()) / chunk_ms)
-    del model, policies
+    del model
+    _release(device)
+    return row
+
+
+def _release(device) -> None:
+    gc.collect()
     if device.type == "cuda":
         torch.cuda.empty_cache()
-    return row
+
+
+def _memory_window(device):
+    """Starts a peak-memory window; the returned callable reads it.
+
+    ``peak_gib``: the most memory held by live tensors (torch's
+    ``max_memory_allocated``); replayed CUDA graphs allocate nothing, so their
+    intermediates don't show there. ``peak_reserved_gib``: the most memory the
+    caching allocator held, graph pools included: the process's footprint,
+    and the figure the sparse <= dense memory target is read on. Cached blocks
+    left by the warm-up are released first, so the window sees only what the
+    timed chunks need (weights included).
+    """
+    if device.type != "cuda":
+        return lambda: dict(peak_gib=None, peak_reserved_gib=None)
+    torch.cuda.synchronize()
+    _release(device)
+    torch.cuda.reset_peak_memory_stats()
+    return lambda: dict(peak_gib=torch.cuda.max_memory_allocated() / 2**30,
+                        peak_reserved_gib=torch.cuda.max_memory_reserved() / 2**30)
 
 
 def _fmt(x, width: int, spec: str, suffix: str = "") -> str:
@@ -185,7 +211,7 @@ def _fmt(x, width: int, spec: str, suffix: str = "") -> str:
 
 def print_table(rows) -> None:
     print(f"{'preset':<15} {'variant':<22} {'ms/chunk':>9} {'vs eager':>8} {'vs matched':>10} "
-          f"{'ideal':>6} {'eff':>5} {'peak GiB':>8} {'err/dns':>8} {'err/eag':>8}")
+          f"{'ideal':>6} {'eff':>5} {'peak GiB':>8} {'rsv GiB':>8} {'err/dns':>8} {'err/eag':>8}")
     for row in rows:
         for label, v in row["variants"].items():
             if "error" in v:
@@ -196,7 +222,8 @@ def print_table(rows) -> None:
                   f"{_fmt(v.get('speedup_vs_dense_eager'), 8, '.2f', 'x')} "
                   f"{_fmt(v.get('speedup_vs_matched_dense'), 10, '.2f', 'x')} "
                   f"{_fmt(row['ideal_speedup'] if sparse else None, 6, '.2f')} "
-                  f"{_fmt(v.get('efficiency_vs_ideal'), 5, '.2f')} {_fmt(v.get('peak_gib'), 8, '.2f')} "
+                  f"{_fmt(v.get('efficiency_vs_ideal'), 5, '.2f')} {_fmt(v.get('peak_gib'), 8, '.3f')} "
+                  f"{_fmt(v.get('peak_reserved_gib'), 8, '.3f')} "
                   f"{_fmt(v.get('action_rel_err_vs_dense'), 8, '.1e')} "
                   f"{_fmt(v.get('action_rel_err_vs_sparse_eager'), 8, '.1e')}")
         if "pilot_overhead" in row:

@@ -31,7 +31,7 @@ def test_one_executor_per_step_shape_reused_across_chunks():
     first = policy.sample(conditions, noise=noise)
     second = policy.sample(conditions, noise=noise)
     runners = policy.engine.runners
-    assert runners["sparse"].recorded == 1 and "dense" not in runners
+    assert runners["sparse"].recorded == 1 and runners["full"].recorded == 1 and "dense" not in runners
     assert torch.equal(first.actions, second.actions)
     # A new batch size is a new shape: a second executor, not a silent reuse.
     conditions1, noise1 = inputs_and_noise(policy, batch=1, seed=3)
@@ -67,11 +67,12 @@ def _cuda_policy_and_inputs():
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("kind", ["full", "sparse", "dense"])
 @pytest.mark.parametrize("backend", ["graphs", "compile+graphs"])
-def test_cuda_graph_step_replay_matches_eager_step(backend):
-    """One sparse step, same selection and inputs: the recorded step (replayed
-    with fresh per-step inputs) computes what the eager step function does."""
-    from sparse_wam_rt.pilot.engine import StepRunner
+def test_cuda_graph_step_replay_matches_eager_step(backend, kind):
+    """One step of each kind on fixed inputs: the recorded step (replayed with
+    fresh per-step inputs) computes what the eager step function does."""
+    from sparse_wam_rt.pilot.engine import DenseStep, ProfiledStep, StepRunner
 
     torch._dynamo.reset()
     policy, conditions, noise = _cuda_policy_and_inputs()
@@ -79,16 +80,24 @@ def test_cuda_graph_step_replay_matches_eager_step(backend):
     with torch.inference_mode():
         selection = policy.sample(conditions, noise=noise).selection
         ctx = engine.adapter.prepare(conditions, unconditional=engine.sampler.branches == 2)
-        step = engine.build_sparse_step(ctx, selection)
-        runner = StepRunner(backend)
+        if kind == "sparse":
+            step = engine.build_sparse_step(ctx, selection)
+        elif kind == "full":
+            step = ProfiledStep(engine.adapter, ctx, engine.dense_attention, engine.sampler,
+                                engine.spec.num_layers, noise[0].shape[0])
+        else:
+            step = DenseStep(engine.adapter, ctx, engine.dense_attention, engine.sampler)
+        runner = StepRunner(backend, pool=engine.graph_pool)
         g = torch.Generator(device="cuda").manual_seed(7)
         for k in (1, 2, 3):
             x_f = torch.randn(noise[0].shape, device="cuda", generator=g)
             x_a = torch.randn(noise[1].shape, device="cuda", generator=g)
-            cached = torch.randn(noise[0].shape, device="cuda", generator=g)
-            inputs = step.inputs(x_f, x_a, engine.sigmas("cuda")[k], cached)
+            extra = {"sparse": [torch.randn(noise[0].shape, device="cuda", generator=g)],
+                     "full": [engine.alpha("cuda")], "dense": []}[kind]
+            inputs = step.inputs(x_f, x_a, engine.sigmas("cuda")[k], *extra)
             want = step.fn(*inputs)
             got = runner(step, inputs)
+            assert len(got) == len(want)
             for w, o in zip(want, got):
                 assert rel_err(o, w) < 1e-5
     assert runner.recorded == 1
@@ -105,11 +114,16 @@ def test_cuda_graph_backends_match_eager_chunks(backend):
     policy.engine.config = policy.engine.config.replace(backend=backend)
     for _ in range(2):
         got = policy.sample(conditions, noise=noise)
-        # The full step runs the same eager code on the same model and inputs.
+        # The full step runs the same kernels (graphs) or a compiled float32
+        # copy of them on the same model and inputs: the same selection.
         assert torch.equal(got.selection, want.selection)
         assert rel_err(got.actions, want.actions) < 1e-4
         assert rel_err(got.future_latents, want.future_latents) < 1e-4
-    assert policy.engine.runners["sparse"].recorded == 1
+    runners = policy.engine.runners
+    assert runners["sparse"].recorded == 1 and runners["full"].recorded == 1
+    # Both graphs record into the engine's one memory pool.
+    pools = {run.pool for r in (runners["sparse"], runners["full"]) for run in r._executors.values()}
+    assert pools == {policy.engine.graph_pool()}
 
 
 def test_graph_runner_copies_per_chunk_tensors_once_per_chunk():

@@ -106,7 +106,7 @@ def test_pack_plan_indices_and_context():
     # guidance branches share the conditional branch's selection
     assert torch.equal(plan.row_future_index[:B], plan.row_future_index[B:])
     rope = step.context.tokens["rope"].data
-    assert rope.shape == (2 * B, eng.packed_layout.total, rope.shape[-1])
+    assert rope.shape == (2 * B, eng.packed_layout.total, *rope.shape[2:])
     full = ctx.tokens["rope"].data[0]
     obs = eng.layout.bounds("obs")[1]
     for b in range(2 * B):

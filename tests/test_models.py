@@ -9,6 +9,7 @@ from sparse_wam_rt.models import (JointWAM, WAMConfig, WAMInputs, build_model, c
                                   forward_flops, get_preset, prepare_flops, scaled_down)
 from sparse_wam_rt.models.flops import attention_pairs, scoring_flops
 from sparse_wam_rt.models.rope import apply_rope, rope_angles_1d, rope_table
+from sparse_wam_rt.models.wam import Modulation
 from sparse_wam_rt.pilot.attention import attention_pairs as layout_pairs
 
 from pilot_helpers import PRESET_CASES, small_config
@@ -103,16 +104,44 @@ def test_visibility_rules_match_the_paper():
                                              for n in ("obs", "future", "action"))
 
 
-def test_observation_and_text_are_clean_tokens():
+def test_modulation_applies_clean_terms_to_the_leading_tokens_only():
+    g = torch.Generator().manual_seed(5)
+    B, n, D, n_clean = 3, 11, 8, 4
+    terms = torch.randn(B, 2, 3, D, generator=g)
+    h, x, y = (torch.randn(B, n, D, generator=g) for _ in range(3))
+    def per_token(slot, clean):  # the per-token tensor the modulation avoids building
+        noisy = (torch.arange(n) >= clean)[None, :, None]
+        return torch.where(noisy, terms[:, 1, slot, None], terms[:, 0, slot, None])
+    for clean in (0, n_clean, n):
+        mod = Modulation(terms, clean, n)
+        assert torch.allclose(mod.affine(h.clone(), 1, 0), h * per_token(1, clean) + per_token(0, clean))
+        assert torch.allclose(mod.gated_add(x.clone(), y, 2), x + y * per_token(2, clean))
+
+
+def test_time_terms_of_clean_tokens_do_not_depend_on_sigma():
     cfg = small_config("cosmos3-nano")
-    noisy = build_model(cfg).noisy_mask()[0, :, 0]
+    model = build_model(cfg).eval()
+    g = torch.Generator().manual_seed(3)
+    inputs = example_inputs(cfg, 1, generator=g)
+    ctx = model.prepare(inputs)
+    x_f = torch.randn(1, cfg.future_frames * cfg.tokens_per_frame, cfg.latent_channels, generator=g)
+    x_a = torch.randn(1, cfg.action_horizon, cfg.action_dim, generator=g)
+    seen = {}
+    def attend(layer, q, k, v):  # records layer 0's keys (B, Nkv, N, d)
+        seen.setdefault(len(seen), k.clone())
+        return torch.nn.functional.scaled_dot_product_attention(q, k, v, enable_gqa=True)
+    with torch.no_grad():
+        model.forward_tokens(ctx, x_f, x_a, torch.tensor(0.3), attend=attend)
+        model.forward_tokens(ctx, x_f, x_a, torch.tensor(0.8), attend=attend)
     t, ns = cfg.text_tokens, cfg.tokens_per_frame
-    assert noisy[:t + ns].eq(0).all() and noisy[t + ns:].eq(1).all()
+    k03, k08 = seen[0], seen[cfg.num_layers]
+    assert torch.equal(k03[:, :, :t + ns], k08[:, :, :t + ns])  # text + observation: clean
+    assert not torch.allclose(k03[:, :, t + ns:], k08[:, :, t + ns:])  # future + actions: noisy
 
 
 def test_rope_is_relative_and_norm_preserving():
     d = 16
-    q, k = torch.randn(2, 1, 1, 1, d)
+    q, k = torch.randn(2, 1, 1, 1, d)  # (B, N, heads, d) each
     def rotated(x, pos):
         return apply_rope(x, rope_table(rope_angles_1d(torch.tensor([float(pos)]), d))[None])
     dots = [(rotated(q, p + 3) * rotated(k, p)).sum() for p in (0, 5, 11)]

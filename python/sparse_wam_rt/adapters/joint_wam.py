@@ -4,8 +4,8 @@ The model already splits its forward into ``prepare`` (once per chunk) and
 ``forward_tokens`` (one step, lengths from its inputs, attention through an
 ``attend(layer, q, k, v)`` argument), so the adapter only translates between
 its :class:`~sparse_wam_rt.models.WAMContext` and the engine's
-:class:`TokenContext`: the rotary table and the clean/noisy flags are the
-per-token tensors the engine packs; everything else passes through.
+:class:`TokenContext`: the rotary table is the per-token tensor the engine
+packs; everything else passes through.
 """
 
 from __future__ import annotations
@@ -53,13 +53,12 @@ class JointWAMAdapter(WAMAdapter):
         ctx = self.model.prepare(conditions, unconditional=unconditional)
         everything = tuple(name for name, _ in self.config.segments())
         return TokenContext(
-            tokens={"rope": TokenTensor(ctx.rope, everything), "noisy": TokenTensor(ctx.noisy, everything)},
+            tokens={"rope": TokenTensor(ctx.rope, everything)},
             extras={"observation": ctx.observation, "text_prefix": ctx.text_prefix, "text_kv": ctx.text_kv},
             batch=ctx.batch)
 
     def forward(self, context, x_future, x_action, sigma, attention):
         e = context.extras
-        ctx = WAMContext(rope=context.tokens["rope"].data, noisy=context.tokens["noisy"].data,
-                         observation=e["observation"], text_prefix=e["text_prefix"], text_kv=e["text_kv"],
+        ctx = WAMContext(rope=context.tokens["rope"].data, observation=e["observation"], text_prefix=e["text_prefix"], text_kv=e["text_kv"],
                          batch=context.batch)
         return self.model.forward_tokens(ctx, x_future, x_action, sigma, attend=attention)

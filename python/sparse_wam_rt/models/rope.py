@@ -1,8 +1,11 @@
 """Rotary position embeddings: 3D (frame, row, column) for video, 1D for actions.
 
-Tables are per token: ``(N, d)`` float32 holding ``[cos | sin]`` of the ``d/2``
-rotation angles, so that a packed sequence gets its positions by gathering
-rows. Rotation uses the rotate-half convention.
+Tables are per token: ``(N, 2, d)`` holding ``[cos | cos]`` and ``[-sin | sin]``
+of the ``d/2`` rotation angles (rotate-half convention), so that a packed
+sequence gets its positions by gathering rows and a rotation is three
+elementwise kernels: ``x * cos + rotate_half(x) * sin``. The angles are
+float64; the table is stored in the model's dtype (as most bf16 inference
+stacks do), which keeps the rotation in the activations' precision.
 
 3D RoPE splits the ``d/2`` frequency pairs into three sections like Wan2.x:
 columns and rows get ``floor(d/6)`` pairs each, frames get the rest; each
@@ -52,17 +55,22 @@ def rope_angles_1d(positions: torch.Tensor, head_dim: int, theta: float = 10000.
     return positions.double()[:, None] * _ladder(head_dim // 2, theta)[None]
 
 
-def rope_table(angles: torch.Tensor) -> torch.Tensor:
-    """``[cos | sin]`` (N, d) float32 from angles (N, d/2)."""
-    return torch.cat([angles.cos(), angles.sin()], dim=-1).float()
+def rope_table(angles: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """``(N, 2, d)`` table in ``dtype`` from angles (N, d/2): row 0 ``[cos | cos]``, row 1 ``[-sin | sin]``."""
+    cos, sin = angles.cos(), angles.sin()
+    return torch.stack([torch.cat([cos, cos], dim=-1), torch.cat([-sin, sin], dim=-1)], dim=1).to(dtype)
 
 
 def apply_rope(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-    """Rotates ``x`` (B, heads, N, d) by ``table`` (1 or B, N, d) ``[cos | sin]``.
+    """Rotates ``x`` (B, N, heads, d) by ``table`` (1 or B, N, 2, d) from :func:`rope_table`.
 
-    Computed in float32, returned in ``x.dtype``.
+    Tokens on dim 1, heads on dim 2 (the layout the QKV projection produces,
+    so no transpose is needed). Returns a new tensor in ``x.dtype``.
     """
+    if table.dim() != 4 or table.shape[2] != 2 or table.shape[-1] != x.shape[-1] or table.shape[1] != x.shape[1]:
+        raise ValueError(f"apply_rope: table must be (1 or B, N, 2, d) = (., {x.shape[1]}, 2, {x.shape[-1]}), "
+                         f"got {tuple(table.shape)}")
     half = x.shape[-1] // 2
-    cos, sin = table[:, None, :, :half], table[:, None, :, half:]
-    x1, x2 = x[..., :half].float(), x[..., half:].float()
-    return torch.cat([x1 * cos - x2 * sin, x1 * sin + x2 * cos], dim=-1).to(x.dtype)
+    cos, sin = table[:, :, None, 0], table[:, :, None, 1]
+    rotated = torch.cat([x[..., half:], x[..., :half]], dim=-1)
+    return torch.addcmul(x * cos, rotated, sin)

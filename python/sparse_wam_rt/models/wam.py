@@ -20,7 +20,9 @@ with, depending on the configuration:
 * 3D RoPE on video tokens (frame, row, column; camera views side by side) and
   1D RoPE on actions and text;
 * per-token timestep modulation (adaLN, Wan-style): the observation and the
-  text are clean (sigma = 0), future and action tokens carry the step's sigma;
+  text are clean (sigma = 0), future and action tokens carry the step's sigma.
+  Clean tokens lead every stream, so the modulation is applied per segment
+  with broadcast vectors (:class:`Modulation`), never as a per-token tensor;
 * RMS q/k normalisation per head;
 * optional text conditioning, by per-expert cross-attention (``"cross"``;
   text K/V computed once per chunk) or as a prefix of the joint sequence
@@ -190,10 +192,8 @@ class WAMContext:
     """Step-invariant inputs of one chunk (what ``JointWAM.prepare`` returns).
 
     Attributes:
-        rope: (1 or B', N, d) float32 rotary table ``[cos | sin]`` per token of
-            the joint sequence.
-        noisy: (1 or B', N, 1) float, 1 where the token carries the step's
-            sigma (future, action), 0 where it is clean (text, observation).
+        rope: (1 or B', N, 2, d) rotary table (see :func:`~.rope.rope_table`)
+            per token of the joint sequence, in the model dtype.
         observation: (B', Ns, Dv) embedded observation tokens.
         text_prefix: (B', T, Dv) embedded text prefix, or ``None``.
         text_kv: per layer, per stream ``(k, v)`` (B', Nh, T, d) of the text
@@ -202,7 +202,6 @@ class WAMContext:
     """
 
     rope: torch.Tensor
-    noisy: torch.Tensor
     observation: torch.Tensor
     text_prefix: torch.Tensor | None
     text_kv: list | None
@@ -215,6 +214,45 @@ def _sinusoid(t: torch.Tensor, dim: int) -> torch.Tensor:
     freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
     args = t.float()[:, None] * freqs[None]
     return torch.cat([args.cos(), args.sin()], dim=-1)
+
+
+class Modulation:
+    """adaLN terms of one stream for one layer (or the output head), per segment.
+
+    A stream's tokens are ``n_clean`` clean tokens (text, observation: sigma
+    0) followed by noisy ones (future, actions: the step's sigma), so each
+    term is one vector per (row, segment) and is applied to the two segment
+    views in place by broadcasting: no (B', n, terms, D) tensor is built.
+
+    Args:
+        terms: (B', 2, k, D): ``[:, 0]`` clean, ``[:, 1]`` noisy; the scale
+            terms already include the ``1 +``.
+        n_clean: clean tokens at the start of the stream (a Python int: the
+            split is static, which CUDA graphs and torch.compile need).
+        n_tokens: tokens in the stream.
+    """
+
+    def __init__(self, terms: torch.Tensor, n_clean: int, n_tokens: int):
+        self.terms = terms
+        self.parts = [(which, slice(a, b)) for which, (a, b) in enumerate(((0, n_clean), (n_clean, n_tokens)))
+                      if b > a]
+
+    def affine(self, h: torch.Tensor, scale: int, shift: int) -> torch.Tensor:
+        """``h = h * terms[scale] + terms[shift]`` per segment, in place; returns ``h``."""
+        for which, rows in self.parts:
+            h[:, rows].mul_(self.terms[:, which, scale, None]).add_(self.terms[:, which, shift, None])
+        return h
+
+    def gated_add(self, x: torch.Tensor, y: torch.Tensor, gate: int) -> torch.Tensor:
+        """``x += y * terms[gate]`` per segment, in place; returns ``x``."""
+        for which, rows in self.parts:
+            x[:, rows].addcmul_(y[:, rows], self.terms[:, which, gate, None])
+        return x
+
+
+#: Slots of the eight per-stream time terms: attention shift/scale/gate, FFN
+#: shift/scale/gate, head shift/scale. Scales get their ``1 +`` once per forward.
+_SCALE_SLOTS = (1, 4, 7)
 
 
 class FeedForward(nn.Module):
@@ -279,23 +317,22 @@ class ExpertLayer(nn.Module):
         # Per-layer offset of the six adaLN terms (shift/scale/gate for attention and FFN).
         self.modulation = nn.Parameter(torch.randn(1, 6, hidden) / hidden ** 0.5)
 
-    def qkv_heads(self, x, mod):
-        """q (B, Nh, n, d), k and v (B, Nkv, n, d) after q/k norm, before RoPE."""
-        shift, scale = mod[:, :, 0], mod[:, :, 1]
-        h = self.norm_attn(x) * (1 + scale) + shift
+    def qkv_heads(self, x, mod: Modulation):
+        """q (B, n, Nh, d), k and v (B, n, Nkv, d) after q/k norm, before RoPE (tokens on dim 1)."""
+        h = mod.affine(self.norm_attn(x), 1, 0)
         q, k, v = self.qkv(h).split([self.heads * self.head_dim, self.kv_heads * self.head_dim,
                                      self.kv_heads * self.head_dim], dim=-1)
         def heads(t):
-            return t.unflatten(-1, (-1, self.head_dim)).transpose(1, 2)
+            return t.unflatten(-1, (-1, self.head_dim))
         return self.q_norm(heads(q)), self.k_norm(heads(k)), heads(v)
 
-    def finish(self, x, attn, mod, text_kv):
-        """Residual updates after the joint attention; ``attn`` is (B, n, Nh*d)."""
-        x = x + mod[:, :, 2] * self.out(attn)
+    def finish(self, x, attn, mod: Modulation, text_kv):
+        """Residual updates after the joint attention, in place on ``x``; ``attn`` is (B, n, Nh*d)."""
+        mod.gated_add(x, self.out(attn), 2)
         if self.cross is not None:
-            x = x + self.cross(x, text_kv)
-        h = self.norm_ffn(x) * (1 + mod[:, :, 4]) + mod[:, :, 3]
-        return x + mod[:, :, 5] * self.ffn(h)
+            x.add_(self.cross(x, text_kv))
+        h = mod.affine(self.norm_ffn(x), 4, 3)
+        return mod.gated_add(x, self.ffn(h), 5)
 
 
 class JointBlock(nn.Module):
@@ -310,13 +347,22 @@ class JointBlock(nn.Module):
         """The experts of the model's streams: [video, action] with MoT, else [shared]."""
         return [self.video] if self.action is None else [self.video, self.action]
 
-    def forward(self, streams, stream_mods, rope, text_kv, attend, layer: int):
+    def forward(self, streams, stream_terms, clean_tokens, rope, text_kv, attend, layer: int):
+        """One layer over the streams (updated in place and returned).
+
+        ``stream_terms[s]`` is (B', 2, 6, D_s) time terms (clean, noisy) with
+        the scales' ``1 +``; the layer adds its own offset. ``clean_tokens[s]``:
+        clean tokens leading stream s.
+        """
         experts = self.experts()
-        mods = [expert.modulation[None] + m for expert, m in zip(experts, stream_mods)]
+        mods = [Modulation(t + expert.modulation, c, x.shape[1])
+                for expert, t, c, x in zip(experts, stream_terms, clean_tokens, streams)]
         parts = [expert.qkv_heads(x, m) for expert, x, m in zip(experts, streams, mods)]
-        q, k, v = (torch.cat(t, dim=2) for t in zip(*parts))  # joint sequence, layout order
+        # Joint sequence in layout order, tokens on dim 1; one stream needs no copy.
+        q, k, v = (t[0] if len(t) == 1 else torch.cat(t, dim=1) for t in zip(*parts))
         q, k = apply_rope(q, rope), apply_rope(k, rope)
-        out = attend(layer, q, k, v).transpose(1, 2).flatten(2)  # (B, N, Nh*d)
+        out = attend(layer, q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
+        out = out.transpose(1, 2).flatten(2)  # (B, N, Nh*d)
         outs = out.split([x.shape[1] for x in streams], dim=1)
         kv = text_kv if text_kv is not None else [None] * len(streams)
         return [expert.finish(x, o, m, c) for expert, x, o, m, c in zip(experts, streams, outs, mods, kv)]
@@ -345,12 +391,17 @@ class JointWAM(nn.Module):
         self.head_norms = nn.ModuleList(nn.LayerNorm(h, elementwise_affine=False, eps=1e-6) for h in hiddens)
         self.video_head = nn.Linear(dv, cfg.latent_channels)
         self.action_head = nn.Linear(da, cfg.action_dim)
-        self._tables: dict = {}  # per-device rotary table and clean/noisy flags (not weights)
+        self._tables: dict = {}  # rotary tables per (device, dtype) (not weights)
+        # (8, 1): 1 in the scale slots, added once per forward; a buffer so that
+        # it follows .to() and never needs a host-to-device copy inside a graph.
+        ones = torch.zeros(8, 1)
+        ones[list(_SCALE_SLOTS)] = 1.0
+        self.register_buffer("scale_ones", ones, persistent=False)
 
     # -- once per chunk ------------------------------------------------------
 
-    def rope_table(self) -> torch.Tensor:
-        """(1, N, d) float32 rotary table of the full joint sequence, layout order (CPU)."""
+    def rope_table(self, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """(1, N, 2, d) rotary table of the full joint sequence in ``dtype``, layout order (CPU)."""
         cfg = self.config
         parts = []
         if cfg.text_mode == "prefix":
@@ -359,18 +410,13 @@ class JointWAM(nn.Module):
         pos = video_positions(cfg.frame_grid, 1 + cfg.future_frames)
         parts.append(rope_angles_3d(pos, cfg.head_dim, cfg.rope_theta))
         parts.append(rope_angles_1d(torch.arange(cfg.action_horizon), cfg.head_dim, cfg.rope_theta))
-        return rope_table(torch.cat(parts))[None]
+        return rope_table(torch.cat(parts), dtype)[None]
 
-    def noisy_mask(self) -> torch.Tensor:
-        """(1, N, 1) float32 (CPU): 1 for future and action tokens, 0 for the clean text and observation."""
-        flags = [torch.full((n,), 0.0 if name in ("text", "obs") else 1.0) for name, n in self.config.segments()]
-        return torch.cat(flags)[None, :, None]
-
-    def _position_tables(self, device) -> tuple[torch.Tensor, torch.Tensor]:
-        """(rope, noisy) on ``device``, built once per device (float32 whatever the model dtype)."""
-        key = str(device)
+    def _rope_on(self, device, dtype) -> torch.Tensor:
+        """The rotary table on ``device`` in ``dtype``, built once per (device, dtype)."""
+        key = (str(device), dtype)
         if key not in self._tables:
-            self._tables[key] = (self.rope_table().to(device), self.noisy_mask().to(device))
+            self._tables[key] = self.rope_table(dtype).to(device)
         return self._tables[key]
 
     def prepare(self, inputs: WAMInputs, *, unconditional: bool = False) -> WAMContext:
@@ -394,10 +440,8 @@ class JointWAM(nn.Module):
         text_kv = None
         if cfg.text_mode == "cross":
             text_kv = [[expert.cross.text_kv(text) for expert in block.experts()] for block in self.blocks]
-        rope, noisy = self._position_tables(device)
         return WAMContext(
-            rope=rope,
-            noisy=noisy,
+            rope=self._rope_on(device, dtype),
             observation=self.patch_embed(obs.to(device, dtype)),
             text_prefix=self.text_embed(text) if cfg.text_mode == "prefix" else None,
             text_kv=text_kv,
@@ -425,7 +469,7 @@ class JointWAM(nn.Module):
         """One denoiser forward on a full or packed context.
 
         Args:
-            ctx: from :meth:`prepare`, or its packed version (rope and noisy
+            ctx: from :meth:`prepare`, or its packed version (rope
                 rows gathered to the packed sequence).
             x_future: (B', n_fut, C) noisy future tokens (n_fut = F*Ns dense).
             x_action: (B', H, A) noisy actions.
@@ -438,33 +482,34 @@ class JointWAM(nn.Module):
         """
         cfg = self.config
         B, dtype = ctx.batch, self.patch_embed.weight.dtype
-        video = [ctx.text_prefix] if ctx.text_prefix is not None else []
-        video += [ctx.observation, self.patch_embed(x_future.to(dtype))]
-        video = torch.cat(video, dim=1)
+        clean = [ctx.text_prefix] if ctx.text_prefix is not None else []
+        clean.append(ctx.observation)
+        n_clean = sum(t.shape[1] for t in clean)
+        future = self.patch_embed(x_future.to(dtype))
         action = self.action_embed(x_action.to(dtype))
-        n_future, n_video = x_future.shape[1], video.shape[1]
-        streams = [video, action] if cfg.mixture_of_transformers else [torch.cat([video, action], dim=1)]
+        n_future, n_video = x_future.shape[1], n_clean + x_future.shape[1]
+        if cfg.mixture_of_transformers:
+            streams, clean_tokens = [torch.cat(clean + [future], dim=1), action], [n_clean, 0]
+        else:
+            streams, clean_tokens = [torch.cat(clean + [future, action], dim=1)], [n_clean]
         if attend is None:
             attend = self._own_attention(ctx, n_future)
 
-        # Per-token modulation: the clean embedding where noisy == 0, the step's elsewhere.
-        sigma = torch.as_tensor(sigma, device=video.device, dtype=torch.float32).reshape(-1).expand(B)
-        t_noisy = self.time_embed(_sinusoid(sigma * 1000.0, self.time_freq_dim).to(dtype))
-        t_clean = self.time_embed(_sinusoid(torch.zeros_like(sigma), self.time_freq_dim).to(dtype))
-        noisy = (ctx.noisy > 0.5).expand(B, -1, -1).split([x.shape[1] for x in streams], dim=1)
-        stream_mods, head_mods = [], []
-        for proj, flag, x in zip(self.time_proj, noisy, streams):
-            hidden = x.shape[-1]
-            e = torch.where(flag[..., None], proj(t_noisy)[:, None].unflatten(-1, (8, hidden)),
-                            proj(t_clean)[:, None].unflatten(-1, (8, hidden)))  # (B', n, 8, D)
-            stream_mods.append(e[:, :, :6])
-            head_mods.append(e[:, :, 6:])
+        # Time terms per stream, (B', 2, 8, D): clean (sigma 0) and this step's sigma.
+        sigma = torch.as_tensor(sigma, device=future.device, dtype=torch.float32).reshape(-1).expand(B)
+        t = self.time_embed(_sinusoid(torch.cat([torch.zeros_like(sigma), sigma * 1000.0]),
+                                      self.time_freq_dim).to(dtype))  # (2B', Dv)
+        stream_terms, head_mods = [], []
+        for proj, x, c in zip(self.time_proj, streams, clean_tokens):
+            e = proj(t).unflatten(0, (2, B)).transpose(0, 1).unflatten(-1, (8, x.shape[-1])) + self.scale_ones
+            stream_terms.append(e[:, :, :6])
+            head_mods.append(Modulation(e[:, :, 6:], c, x.shape[1]))
 
         for i, block in enumerate(self.blocks):
             kv = ctx.text_kv[i] if ctx.text_kv is not None else None
-            streams = block(streams, stream_mods, ctx.rope, kv, attend, i)
+            streams = block(streams, stream_terms, clean_tokens, ctx.rope, kv, attend, i)
 
-        outs = [norm(x) * (1 + m[:, :, 1]) + m[:, :, 0] for norm, x, m in zip(self.head_norms, streams, head_mods)]
+        outs = [m.affine(norm(x), 1, 0) for norm, x, m in zip(self.head_norms, streams, head_mods)]
         if cfg.mixture_of_transformers:
             video_out, action_out = outs[0], outs[1]
         else:

@@ -3,19 +3,21 @@
 One action chunk, T flow-matching steps:
 
     full step  : dense forward of every branch; the conditional branch is
-                 profiled in every layer -> scores (B, L, F, Ns)
+                 profiled in every layer -> scores (B, L, F, Ns)   [ProfiledStep]
                  -> select_tokens -> PackPlan -> packed context (once)
                  -> cache the future velocity
     sparse step: pack the future latents, forward the packed sequence,
                  merge: kept rows from this step, the others from the cache
     every step : Euler update of all future latents and of the actions
 
-Selections and caches live for one chunk. A sparse step is a
-:class:`SparseStep`: a function of tensors (the packed inputs plus the
-prebuilt index and context buffers) with static shapes, no ``.item()`` and
-no data-dependent Python branches: the :class:`StepRunner` of the chosen
-backend (``SparseConfig.backend``) runs it eagerly, compiled, or replayed as
-a CUDA graph; the dense baseline's steps go through the same runners.
+Selections and caches live for one chunk. Every step is a function of
+tensors with static shapes, no ``.item()`` and no data-dependent Python
+branches (:class:`ProfiledStep` for full steps, :class:`SparseStep` for the
+packed ones, :class:`DenseStep` for the baseline): the :class:`StepRunner`
+of the chosen backend (``SparseConfig.backend``) runs it eagerly, compiled,
+or replayed as a CUDA graph. All the graphs of one engine share one memory
+pool (they never run concurrently), so a Sparse-WAM chunk holds one pool the
+size of its largest step, as the dense baseline does.
 """
 
 from __future__ import annotations
@@ -35,7 +37,8 @@ from .packing import PackPlan, check_context
 from .profiling import ScoreProfiler
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
 
-__all__ = ["PilotEngine", "StepFunction", "DenseStep", "SparseStep", "StepRunner", "ChunkResult", "StepRecord", "MODES"]
+__all__ = ["PilotEngine", "StepFunction", "DenseStep", "ProfiledStep", "SparseStep", "StepRunner", "ChunkResult",
+           "StepRecord", "MODES"]
 
 #: ``sparse``: Pilot. ``dense``: every step dense, nothing profiled (the
 #: baseline). ``profile``: every step dense *and* profiled (diagnostics:
@@ -139,11 +142,11 @@ class StepFunction:
         tokens = {k: type(tt)(token_data[k], tt.span) for k, tt in self.context.tokens.items()}
         return TokenContext(tokens=tokens, extras=extras, batch=self.context.batch)
 
-    def _velocities(self, ctx, x_future, x_action, sigma):
+    def _velocities(self, ctx, x_future, x_action, sigma, attention=None):
         """Guided float32 velocities of the forward over every branch."""
         x_future, x_action = _rows(x_future, self.branches), _rows(x_action, self.branches)
         v_future, v_action = self.adapter.forward(ctx, x_future, x_action, sigma.expand(ctx.batch),
-                                                  self.attention)
+                                                  self.attention if attention is None else attention)
         if v_future.shape != x_future.shape or v_action.shape != x_action.shape:
             raise ValueError(f"{type(self.adapter).__name__}.forward returned velocities of shapes "
                              f"{tuple(v_future.shape)} and {tuple(v_action.shape)}, expected "
@@ -169,6 +172,38 @@ class DenseStep(StepFunction):
 
     def __call__(self, x_future, x_action, sigma):
         return self.fn(*self.inputs(x_future, x_action, sigma))
+
+
+class ProfiledStep(StepFunction):
+    """A Pilot full step: the dense forward of every branch, with the
+    conditional branch scored in every layer (ALGORITHM.md section 1).
+
+    ``fn(x_future, x_action, sigma, alpha, *context)`` with alpha the (F, G)
+    float32 query weights returns ``(v_future (B, F*Ns, C), v_action (B, H,
+    A), scores (B, L, F, Ns))`` float32. The profiler lives inside ``fn``, so
+    the scores are an output like the velocities (a CUDA graph or a compiled
+    step returns them too).
+    """
+
+    #: Leading inputs that change from step to step; alpha and the context change per chunk at most.
+    per_step_inputs = 3
+
+    def __init__(self, adapter: WAMAdapter, context: TokenContext, attention: LayoutAttention,
+                 sampler: SamplerConfig, num_layers: int, cond_rows: int):
+        super().__init__(adapter, context, attention, sampler)
+        self.num_layers = num_layers
+        self.cond_rows = cond_rows
+
+    def inputs(self, x_future, x_action, sigma, alpha) -> list[torch.Tensor]:
+        """The flat tensor inputs of :meth:`fn`."""
+        return [x_future, x_action, sigma, alpha, *self.context_tensors()]
+
+    def fn(self, x_future, x_action, sigma, alpha, *context_tensors):
+        """The step (see class docstring); every tensor it reads is an argument."""
+        profiler = ScoreProfiler(alpha, self.num_layers, self.cond_rows)
+        v_future, v_action = self._velocities(self._context(context_tensors), x_future, x_action, sigma,
+                                              self.attention.with_profiler(profiler))
+        return v_future, v_action, profiler.scores()
 
 
 class SparseStep(StepFunction):
@@ -224,10 +259,14 @@ class StepRunner:
 
     Args:
         backend: a concrete backend from :func:`~sparse_wam_rt.pilot.graphs.resolve_backend`.
+        pool: a callable returning the CUDA graph memory pool to record into
+            (shared by the runners of one engine), or ``None`` for a private
+            pool per graph.
     """
 
-    def __init__(self, backend: str):
+    def __init__(self, backend: str, pool=None):
         self.backend = backend
+        self._pool = pool
         self._executors: dict[tuple, Any] = {}
         self._refreshed: dict[tuple, StepFunction] = {}  # the step whose tensors the buffers hold
 
@@ -247,7 +286,9 @@ class StepRunner:
         if run is None:
             run = compile_step(step.fn) if "compile" in self.backend else step.fn
             if "graphs" in self.backend:
-                run = StaticStep(run, inputs, capture=inputs[0].is_cuda)
+                capture = inputs[0].is_cuda
+                pool = self._pool() if capture and self._pool is not None else None
+                run = StaticStep(run, inputs, capture=capture, pool=pool)
             self._executors[key] = run
         if isinstance(run, StaticStep):
             if self._refreshed.get(key) is step:
@@ -297,6 +338,7 @@ class PilotEngine:
         # Built for the model's device at the first chunk (a model may move
         # to the GPU after enable()).
         self.runners: dict[str, StepRunner] = {}
+        self._graph_pool = None
 
     @property
     def backend(self) -> str:
@@ -306,8 +348,14 @@ class PilotEngine:
     def _runner(self, kind: str) -> StepRunner:
         backend = self.backend
         if kind not in self.runners or self.runners[kind].backend != backend:
-            self.runners[kind] = StepRunner(backend)
+            self.runners[kind] = StepRunner(backend, pool=self.graph_pool)
         return self.runners[kind]
+
+    def graph_pool(self):
+        """The CUDA graph memory pool every graph of this engine records into (made on first use)."""
+        if self._graph_pool is None:
+            self._graph_pool = torch.cuda.graph_pool_handle()
+        return self._graph_pool
 
     # -- helpers -------------------------------------------------------------
 
@@ -391,7 +439,7 @@ class PilotEngine:
         # The dense baseline's step (its context is fixed for the chunk); Pilot's
         # full steps build their own, profiled one.
         dense_step = DenseStep(self.adapter, ctx, self.dense_attention, self.sampler) if mode == "dense" else None
-        full_steps, step, cached = [], None, None
+        full_steps, step, cached, profiled = [], None, None, None
         for k in range(self.sampler.num_steps):
             sigma, sigma_next = sigmas[k], sigmas[k + 1]
             full = mode != "sparse" or self.schedule.is_full(k)
@@ -399,23 +447,31 @@ class PilotEngine:
             if full and mode == "dense":
                 v_f, v_a = self._runner("dense")(dense_step, dense_step.inputs(x_f, x_a, sigma))
                 full_steps.append(k)
-            elif full:
-                # Profiled dense forward: eager, since the scorer runs inside every layer.
-                profiler = ScoreProfiler(self.alpha(x_f.device), self.spec.num_layers, batch, capture=capture)
-                profiled = DenseStep(self.adapter, ctx, self.dense_attention.with_profiler(profiler), self.sampler)
-                v_f, v_a = profiled(x_f, x_a, sigma)
-                full_steps.append(k)
+            elif full and capture:
+                # Diagnostics: an eager profiled forward that keeps every layer's q/k/LSE.
+                profiler = ScoreProfiler(self.alpha(x_f.device), self.spec.num_layers, batch, capture=True)
+                v_f, v_a = DenseStep(self.adapter, ctx, self.dense_attention.with_profiler(profiler),
+                                     self.sampler)(x_f, x_a, sigma)
+                result.captures.append(profiler.captured)
                 result.scores = profiler.scores()
+            elif full:
+                if profiled is None:  # one per chunk: a refresh step reuses its context buffers
+                    profiled = ProfiledStep(self.adapter, ctx, self.dense_attention, self.sampler,
+                                            self.spec.num_layers, batch)
+                v_f, v_a, scores = self._runner("full")(profiled, profiled.inputs(x_f, x_a, sigma,
+                                                                                  self.alpha(x_f.device)))
+                # A replayed graph overwrites its outputs at the next replay: keep a copy.
+                result.scores = scores.clone()
+            else:
+                v_f, v_a, v_packed = self._runner("sparse")(step, step.inputs(x_f, x_a, sigma, cached))
+            if full and mode != "dense":
+                full_steps.append(k)
                 if mode == "profile":
                     result.step_scores.append(result.scores)
-                if capture:
-                    result.captures.append(profiler.captured)
                 if mode == "sparse":
                     result.selection = self.select(result.scores)
                     step = self.build_sparse_step(ctx, result.selection)
                     cached = v_f
-            else:
-                v_f, v_a, v_packed = self._runner("sparse")(step, step.inputs(x_f, x_a, sigma, cached))
             if trace:
                 result.records.append(StepRecord(k, "full" if full else "sparse", float(sigma), v_f.clone(),
                                                  v_a.clone(), v_packed, None if full else cached))

@@ -52,6 +52,16 @@ def action_logsumexp(q_act: torch.Tensor, keys: torch.Tensor, scale: float) -> t
 
 
 _flash_failed = False
+#: The flash op takes fewer kv heads than query heads (GQA) where the build
+#: supports it; the first failure switches to repeating k/v per query head.
+_flash_native_gqa = True
+
+
+def _flash_with_lse(q, k, v, scale, cond_rows, a0, a1):
+    """Flash attention and the float32 LSE (B, Nh, H) of the conditional branch's action rows."""
+    out, lse = torch.ops.aten._scaled_dot_product_flash_attention(
+        q, k, v, 0.0, False, return_debug_mask=False, scale=scale)[:2]
+    return out, lse[:cond_rows, :, a0:a1].float()
 
 
 def _flash_capable(q: torch.Tensor) -> bool:
@@ -73,16 +83,24 @@ def attention_with_action_lse(q, k, v, *, scale: float, action_rows: tuple[int, 
     Returns:
         ``(out (B', Nh, n_q, d), lse float32 (B, Nh, H))``.
     """
-    global _flash_failed
+    global _flash_failed, _flash_native_gqa
     a0, a1 = action_rows
     if _flash_capable(q):
         rep = q.shape[1] // k.shape[1]
-        kf = k.repeat_interleave(rep, dim=1) if rep > 1 else k
-        vf = v.repeat_interleave(rep, dim=1) if rep > 1 else v
+        if torch.compiler.is_compiling():  # traced: no try/except, the eager warm-up settled the flags
+            if rep > 1 and not _flash_native_gqa:
+                k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
+            return _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
         try:
-            out, lse = torch.ops.aten._scaled_dot_product_flash_attention(
-                q, kf, vf, 0.0, False, return_debug_mask=False, scale=scale)[:2]
-            return out, lse[:cond_rows, :, a0:a1].float()
+            if rep == 1 or _flash_native_gqa:
+                try:  # GQA: the flash kernel reads each kv head for its group, no repeated copies
+                    return _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
+                except RuntimeError:
+                    if rep == 1:
+                        raise
+                    _flash_native_gqa = False
+            return _flash_with_lse(q, k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1),
+                                   scale, cond_rows, a0, a1)
         except RuntimeError as err:  # e.g. an unsupported head dim on this GPU
             _flash_failed = True
             warnings.warn(f"flash SDPA with log-sum-exp failed ({err}); computing the action-row LSE "
