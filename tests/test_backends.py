@@ -126,31 +126,48 @@ def test_cuda_graph_backends_match_eager_chunks(backend):
     assert pools == {policy.engine.graph_pool()}
 
 
-def test_graph_runner_copies_per_chunk_tensors_once_per_chunk():
+def test_graph_runners_fill_shared_buffers_once_per_chunk():
     """The static-buffer logic of the graph backend, run on the CPU (no capture):
-    after a step object's first call, only its per-step inputs are copied."""
-    from sparse_wam_rt.pilot.engine import StepRunner
+    per-step inputs are copied at every call, per-chunk ones once per chunk,
+    and the full and the sparse step read the chunk's context from one buffer."""
+    from sparse_wam_rt.pilot.engine import ProfiledStep, StepRunner
+    from sparse_wam_rt.pilot.graphs import StaticBuffers
 
     policy = make_policy("tiny", backend="eager")
     engine = policy.engine
     conditions, noise = inputs_and_noise(policy, batch=1)
     chunk = policy.sample(conditions, noise=noise)
-    runner = StepRunner("graphs")  # CPU tensors: the same buffers, without capture
+    bank = StaticBuffers()
+    runners = {kind: StepRunner("graphs", buffers=bank) for kind in ("full", "sparse")}  # CPU: no capture
     with torch.inference_mode():
         ctx = engine.adapter.prepare(conditions, unconditional=engine.sampler.branches == 2)
         x_f, x_a = noise
-        sigma = engine.sigmas("cpu")[1]
-        cached = torch.randn_like(x_f)
+        sigmas, alpha = engine.sigmas("cpu"), engine.alpha("cpu")
+        full = ProfiledStep(engine.adapter, ctx, engine.dense_attention, engine.sampler, engine.spec.num_layers, 1)
+        want_full = full.fn(*full.inputs(x_f, x_a, sigmas[0], alpha))
+        got_full = runners["full"](full, full.inputs(x_f, x_a, sigmas[0], alpha))
+        assert all(torch.equal(g, w) for g, w in zip(got_full, want_full))
+        assert bank.copies == full.per_step_inputs
         step = engine.build_sparse_step(ctx, chunk.selection)
-        want = step.fn(*step.inputs(x_f, x_a, sigma, cached))
-        for _ in range(3):
-            got = runner(step, step.inputs(x_f, x_a, sigma, cached))
-            assert all(torch.equal(g, w) for g, w in zip(got, want))
-        (static,) = runner._executors.values()
-        n_inputs, per_step = len(static.static_inputs()), step.per_step_inputs
-        assert n_inputs > per_step
-        assert static.copies == n_inputs + 2 * per_step
-        # The next chunk's step: its per-chunk tensors are copied once more.
+        cached = torch.randn_like(x_f)
+        want = step.fn(*step.inputs(x_f, x_a, sigmas[1], cached))
+        for k in (1, 2, 3):
+            got = runners["sparse"](step, step.inputs(x_f, x_a, sigmas[k], cached))
+            if k == 1:
+                assert all(torch.equal(g, w) for g, w in zip(got, want))
+        assert bank.copies == full.per_step_inputs + 3 * step.per_step_inputs
+        # The observation embedding (an extra both contexts share) has one buffer.
+        (full_exec,), (sparse_exec,) = (r._executors.values() for r in runners.values())
+        obs = ctx.extras["observation"]
+        slot = lambda s, tensors: next(i for i, t in enumerate(tensors) if t is obs)
+        assert (full_exec.static_inputs()[slot(full, full.inputs(x_f, x_a, sigmas[0], alpha))]
+                is sparse_exec.static_inputs()[slot(step, step.inputs(x_f, x_a, sigmas[1], cached))])
+        # The next chunk: a new selection's index and packed rows are copied once,
+        # shared extras that did not change are not.
+        before = bank.copies
         step2 = engine.build_sparse_step(ctx, chunk.selection)
-        runner(step2, step2.inputs(x_f, x_a, sigma, cached))
-        assert static.copies == 2 * n_inputs + 2 * per_step
+        runners["sparse"](step2, step2.inputs(x_f, x_a, sigmas[1], cached))
+        new_objects = sum(1 for a, b in zip(step2.inputs(x_f, x_a, sigmas[1], cached)[4:],
+                                            step.inputs(x_f, x_a, sigmas[1], cached)[4:]) if a is not b)
+        assert 0 < new_objects < len(step2.context_tensors()) + 1
+        assert bank.copies - before == step.per_step_inputs + new_objects

@@ -4,7 +4,7 @@ the CPU; capture and replay run where a GPU is present."""
 import pytest
 import torch
 
-from sparse_wam_rt.pilot.graphs import StaticStep, resolve_backend
+from sparse_wam_rt.pilot.graphs import StaticBuffers, StaticStep, resolve_backend
 
 
 def affine(x, index):
@@ -40,6 +40,35 @@ def test_static_step_refreshes_buffers_and_checks_shapes():
         step(x1)
     with pytest.raises(TypeError, match=r"inputs\[1\] must be a tensor"):
         step(x1, 3)
+
+
+def test_static_buffers_copy_only_what_they_do_not_hold():
+    bank = StaticBuffers()
+    a, b = torch.randn(4, 3), torch.randn(4, 3)
+    buf = bank.adopt(a)
+    assert bank.adopt(a) is buf and bank.adopt(b) is not buf  # one buffer per seeding tensor
+    bank.fill(buf, a)
+    assert bank.copies == 0 and torch.equal(buf, a)  # holds a already
+    bank.fill(buf, b)
+    assert bank.copies == 1 and torch.equal(buf, b)
+    bank.fill(buf, b)
+    assert bank.copies == 1
+    bank.fill(buf, b, always=True)
+    assert bank.copies == 2
+    b.add_(1.0)
+    bank.new_epoch()  # what a buffer holds is forgotten: b is copied again
+    bank.fill(buf, b)
+    assert bank.copies == 3 and torch.equal(buf, b)
+    bank.fill(buf, buf)  # its own buffer: nothing to copy
+    assert bank.copies == 3
+
+
+def test_static_step_copies_every_input_by_default():
+    x, i = torch.randn(2, 5, 3), torch.randint(0, 9, (2, 5))
+    step = StaticStep(affine, [x, i], capture=False)
+    x.mul_(3.0)  # modified in place: a standalone step must not trust identity
+    torch.testing.assert_close(step(x, i)[0], affine(x, i)[0])
+    assert step.buffers.copies == 2
 
 
 def test_static_step_capture_needs_cuda_tensors():

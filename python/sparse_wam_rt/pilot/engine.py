@@ -32,7 +32,7 @@ from .. import ops
 from ..adapters.base import TokenContext, WAMAdapter
 from .attention import LayoutAttention
 from .config import SparseConfig
-from .graphs import StaticStep, compile_step, resolve_backend
+from .graphs import StaticBuffers, StaticStep, compile_step, resolve_backend
 from .packing import PackPlan, check_context
 from .profiling import ScoreProfiler
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
@@ -262,13 +262,17 @@ class StepRunner:
         pool: a callable returning the CUDA graph memory pool to record into
             (shared by the runners of one engine), or ``None`` for a private
             pool per graph.
+        buffers: the :class:`~sparse_wam_rt.pilot.graphs.StaticBuffers` bank
+            of the recorded steps (shared by the runners of one engine: the
+            full and the sparse step then read the chunk's context from the
+            same buffers, each filled once per chunk).
     """
 
-    def __init__(self, backend: str, pool=None):
+    def __init__(self, backend: str, pool=None, buffers: StaticBuffers | None = None):
         self.backend = backend
         self._pool = pool
+        self.buffers = StaticBuffers() if buffers is None else buffers
         self._executors: dict[tuple, Any] = {}
-        self._refreshed: dict[tuple, StepFunction] = {}  # the step whose tensors the buffers hold
 
     @staticmethod
     def _signature(step: StepFunction, inputs: list[torch.Tensor]) -> tuple:
@@ -288,15 +292,9 @@ class StepRunner:
             if "graphs" in self.backend:
                 capture = inputs[0].is_cuda
                 pool = self._pool() if capture and self._pool is not None else None
-                run = StaticStep(run, inputs, capture=capture, pool=pool)
+                run = StaticStep(run, inputs, capture=capture, pool=pool, buffers=self.buffers,
+                                 per_call_inputs=step.per_step_inputs)
             self._executors[key] = run
-        if isinstance(run, StaticStep):
-            if self._refreshed.get(key) is step:
-                # Same step object as the last call: its per-chunk tensors are
-                # already in the static buffers; copy only what changes per step.
-                n = step.per_step_inputs
-                inputs = inputs[:n] + run.static_inputs()[n:]
-            self._refreshed[key] = step
         return run(*inputs)
 
 
@@ -339,6 +337,7 @@ class PilotEngine:
         # to the GPU after enable()).
         self.runners: dict[str, StepRunner] = {}
         self._graph_pool = None
+        self.static_buffers = StaticBuffers()
 
     @property
     def backend(self) -> str:
@@ -348,7 +347,7 @@ class PilotEngine:
     def _runner(self, kind: str) -> StepRunner:
         backend = self.backend
         if kind not in self.runners or self.runners[kind].backend != backend:
-            self.runners[kind] = StepRunner(backend, pool=self.graph_pool)
+            self.runners[kind] = StepRunner(backend, pool=self.graph_pool, buffers=self.static_buffers)
         return self.runners[kind]
 
     def graph_pool(self):
@@ -435,6 +434,7 @@ class PilotEngine:
             raise ValueError(f"{type(self.adapter).__name__}.prepare() returned batch {ctx.batch}, expected "
                              f"B * branches = {batch} * {branches}")
         sigmas = self.sigmas(x_f.device)
+        self.static_buffers.new_epoch()  # a new chunk: its context is copied in once
         result = ChunkResult(actions=x_a, future=x_f)
         # The dense baseline's step (its context is fixed for the chunk); Pilot's
         # full steps build their own, profiled one.

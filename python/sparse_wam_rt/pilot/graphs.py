@@ -6,22 +6,31 @@ launches the whole forward with one call, which matters most where an H100 is
 under-used (a few hundred tokens). The dense baseline gets the same treatment,
 so that speedups compare like with like.
 
-``StaticStep`` wraps a function of tensors. It owns static input buffers of
-the shapes seen at construction; each call checks the new inputs against them
-(shape, dtype, device: a mismatch is an error, never a silent re-record),
-copies them in, and replays. On the CPU (or with ``capture=False``) it runs the
-function directly but keeps the same checks and buffer refresh, so that the
-logic is testable without a GPU.
+``StaticStep`` wraps a function of tensors. It reads its inputs from static
+buffers with the shapes seen at construction; each call checks the new
+inputs against them (shape, dtype, device: a mismatch is an error, never a
+silent re-record), copies them in, and replays. On the CPU (or with
+``capture=False``) it runs the function directly but keeps the same checks and
+buffer refresh, so that the logic is testable without a GPU.
+
+The buffers come from a :class:`StaticBuffers` bank, which several steps can
+share: a tensor that seeds the buffers of two steps (the chunk's context, fed
+to the full step and to the sparse step) gets one buffer, and a buffer that
+already holds a given tensor is not copied into again. That is how a chunk
+copies its per-chunk tensors once and its per-step tensors once per step,
+without the steps knowing which inputs are which.
 """
 
 from __future__ import annotations
+
+import weakref
 
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import torch
 
-__all__ = ["BACKENDS", "resolve_backend", "StaticStep", "compile_step"]
+__all__ = ["BACKENDS", "resolve_backend", "StaticBuffers", "StaticStep", "compile_step"]
 
 #: Execution backends a user can ask for. ``"auto"`` picks the fastest that
 #: works on the device: CUDA graphs on a GPU, eager on the CPU.
@@ -63,6 +72,56 @@ def _flat_tensors(name: str, values: Sequence) -> list[torch.Tensor]:
     return list(values)
 
 
+class StaticBuffers:
+    """Static input buffers, shared by the :class:`StaticStep` s of one engine.
+
+    ``adopt(t)`` gives the buffer for an example input: a new clone, or the
+    buffer that ``t`` itself (the same tensor object) seeded before.
+    ``fill(buf, t)`` copies ``t`` into ``buf`` unless ``buf`` already holds
+    it: the last tensor copied in (or adopted) was this very object, in the
+    current *epoch*. The owner promises that a tensor passed as a skippable
+    input is not modified within an epoch (the engine starts one per chunk:
+    the chunk's context is fixed for its steps); inputs that change at every
+    call are filled with ``always=True``. Steps that share buffers must be
+    replayed one after the other, each after its own ``fill``: that is what the
+    engine does on one stream.
+    """
+
+    def __init__(self):
+        self._seeded: list[tuple[weakref.ref, torch.Tensor]] = []
+        self._holds: dict[int, tuple[weakref.ref, int]] = {}  # id(buffer) -> (source, epoch)
+        self.epoch = 0
+        self.copies = 0  # tensors copied into buffers so far
+
+    def new_epoch(self) -> None:
+        """Forgets what the buffers hold: the next fill of every buffer copies."""
+        self.epoch += 1
+
+    def adopt(self, t: torch.Tensor) -> torch.Tensor:
+        """The static buffer for example input ``t`` (shared if ``t`` seeded one before)."""
+        for source, buf in self._seeded:
+            if source() is t:
+                return buf
+        buf = t.detach().clone()
+        self._seeded.append((weakref.ref(t), buf))
+        self._holds[id(buf)] = (weakref.ref(t), self.epoch)
+        return buf
+
+    def fill(self, buf: torch.Tensor, t: torch.Tensor, *, always: bool = False) -> None:
+        """Makes ``buf`` hold ``t``'s values (shapes checked by the caller).
+
+        ``always``: copy even if ``buf`` holds ``t`` from this epoch already.
+        """
+        if buf.data_ptr() == t.data_ptr():
+            return
+        held = self._holds.get(id(buf))
+        if not always and held is not None and held[0]() is t and held[1] == self.epoch:
+            return
+        buf.copy_(t)
+        self._holds[id(buf)] = (weakref.ref(t), self.epoch)
+        self.copies += 1
+
+
 class StaticStep:
     """A fixed-shape step ``fn(*inputs) -> tensor or tuple of tensors``, replayed.
 
@@ -76,20 +135,28 @@ class StaticStep:
         warmup: eager runs before capture (lets lazy initialisation, cuBLAS
             handles and torch.compile's first call happen outside the graph).
         pool: optional graph memory pool shared with other StaticSteps.
+        buffers: a :class:`StaticBuffers` bank shared with other StaticSteps
+            (default: a bank of its own).
+        per_call_inputs: how many leading inputs change at every call: always
+            copied in; the rest are skipped when their buffer holds them in
+            the bank's current epoch (see :class:`StaticBuffers`). Default:
+            every input is copied at every call.
 
     Outputs of a captured step live in static buffers that the next replay
     overwrites: clone them if they must outlive it.
     """
 
     def __init__(self, fn: Callable, example_inputs: Sequence[torch.Tensor], *, capture: bool,
-                 warmup: int = 2, pool=None):
+                 warmup: int = 2, pool=None, buffers: StaticBuffers | None = None,
+                 per_call_inputs: int | None = None):
         inputs = _flat_tensors("example_inputs", example_inputs)
         self._fn = fn
         self._specs = [_Spec(tuple(t.shape), t.dtype, t.device) for t in inputs]
-        self._static = [t.detach().clone() for t in inputs]
+        self.buffers = StaticBuffers() if buffers is None else buffers
+        self._static = [self.buffers.adopt(t) for t in inputs]
+        self._per_call = len(inputs) if per_call_inputs is None else int(per_call_inputs)
         self.captured = bool(capture)
         self.replays = 0
-        self.copies = 0  # input tensors copied into the static buffers so far
         self._graph = None
         self._outputs = None
         if not self.captured:
@@ -121,10 +188,8 @@ class StaticStep:
                 raise ValueError(
                     f"input {i} must be {spec.shape} {spec.dtype} on {spec.device} as at capture, "
                     f"got {tuple(t.shape)} {t.dtype} on {t.device}")
-        for buf, t in zip(self._static, inputs):
-            if buf.data_ptr() != t.data_ptr():
-                buf.copy_(t)
-                self.copies += 1
+        for i, (buf, t) in enumerate(zip(self._static, inputs)):
+            self.buffers.fill(buf, t, always=i < self._per_call)
 
     def __call__(self, *inputs: torch.Tensor):
         self.refresh(*inputs)
@@ -136,5 +201,5 @@ class StaticStep:
         return self._outputs
 
     def static_inputs(self) -> list[torch.Tensor]:
-        """The static input buffers; passing one back as its own input skips its copy."""
+        """The static input buffers (passing one back as its own input skips its copy)."""
         return list(self._static)
