@@ -334,18 +334,63 @@ def main(argv=None):
                ref_fn, note)
 
     # ---- pack / merge ---------------------------------------------------------------
+    # Context rows (not targets): a torch copy of the same bytes (pack: B*M rows,
+    # merge: B*N rows) timed the same way, and each of these timed once more with
+    # a read-only L2 flush. do_bench's flush writes 256 MB (zero_), which leaves
+    # L2 full of dirty lines: a kernel whose traffic fits in L2 then pays their
+    # write-back too (up to one extra DRAM write per line it allocates), while
+    # the large copy of the target's denominator amortises it. The read-only
+    # flush (a sum over 256 MiB) leaves only clean lines.
+    clean_buf = torch.ones(64 << 20, dtype=torch.float32, device=device) if device.type == "cuda" else None
+
+    def clean_l2_us(fn):
+        if clean_buf is None:
+            return None
+        fn()
+        torch.cuda.synchronize()
+        n = 10 if args.quick else 50
+        ev = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(n)]
+        for a, b in ev:
+            clean_buf.sum()
+            a.record()
+            fn()
+            b.record()
+        torch.cuda.synchronize()
+        return 1000.0 * statistics.median(a.elapsed_time(b) for a, b in ev)
+
+    def add_clean(row, fn):
+        us = clean_l2_us(fn)
+        if us is not None:
+            gbps = row["bytes"] / (us * 1e-6) / 1e9
+            row.update(clean_l2_us=us, clean_l2_pct_copy=100.0 * gbps / copy_gbps)
+            row["note"] = (row["note"] + "; " if row["note"] else "") + \
+                f"read-only L2 flush: {us:.1f} us, {100.0 * gbps / copy_gbps:.1f} % copy"
+        return row
+
     def pack_merge(B, N, D, M, label, with_ref=True):
         g = torch.Generator().manual_seed(1)
         x = torch.randn(B, N, D, device=device, dtype=torch.bfloat16)
         idx = torch.stack([torch.randperm(N, generator=g)[:M].sort().values for _ in range(B)]).to(device)
         packed = torch.randn(B, M, D, device=device, dtype=torch.bfloat16)
         esz = x.element_size()
+        pack_fn = lambda: swr.pack_tokens(x, idx, check_index=False)  # noqa: E731
+        merge_fn = lambda: swr.scatter_merge(packed, x, idx, check_index=False)  # noqa: E731
+        # bytes: each kept row read once and written once (+ the index); merge: each
+        # output row read once (from packed or cached) and written once (+ the index)
         r1 = record("pack_tokens", f"{label} B{B} N{N} M{M} D{D} bf16", 2 * B * M * D * esz + idx.numel() * 8,
-                    lambda: swr.pack_tokens(x, idx, check_index=False),
-                    (lambda: ref.pack_tokens(x, idx)) if with_ref else None)
+                    pack_fn, (lambda: ref.pack_tokens(x, idx)) if with_ref else None)
+        add_clean(r1, pack_fn)
         r2 = record("scatter_merge", f"{label} B{B} N{N} M{M} D{D} bf16", 2 * B * N * D * esz + idx.numel() * 8,
-                    lambda: swr.scatter_merge(packed, x, idx, check_index=False),
-                    (lambda: ref.scatter_merge(packed, x, idx)) if with_ref else None)
+                    merge_fn, (lambda: ref.scatter_merge(packed, x, idx)) if with_ref else None)
+        add_clean(r2, merge_fn)
+        for rows_, what in ((M, "pack"), (N, "merge")):
+            src = torch.randn(B, rows_, D, device=device, dtype=torch.bfloat16)
+            dst = torch.empty_like(src)
+            copy_fn = lambda src=src, dst=dst: dst.copy_(src)  # noqa: E731
+            rc = record("copy_same_size", f"{label} {what}'s bytes: B{B} rows{rows_} D{D} bf16",
+                        2 * src.numel() * esz, copy_fn, graph=False)
+            add_clean(rc, copy_fn)
+            del src, dst
         return r1, r2
 
     pack_row, merge_row = pack_merge(PACK["B"], PACK["N"], PACK["D"], int(PACK["N"] * PACK["frac"]), "bench")

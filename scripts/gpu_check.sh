@@ -120,8 +120,10 @@ EOF
 fi
 
 # ---- tests and benchmark, most important first (all against the installed wheel) -------------
-XDIST=$("$PYW" -c "import xdist" 2>/dev/null && echo "-n 6" || true)
-step cuda-tests 150 "$PYW" -m pytest tests/test_cuda_kernels.py -x -q -p no:cacheprovider --durations=8 $XDIST
+XDIST=$("$PYW" -c "import xdist" 2>/dev/null && echo "-n 8" || true)
+# The kernel tests: the CUDA-specific file and the device-parametrised op tests (CUDA cases).
+step cuda-tests 200 "$PYW" -m pytest tests/test_cuda_kernels.py tests/test_ops.py tests/test_selection_properties.py \
+  -q -p no:cacheprovider -rfE --durations=8 $XDIST
 step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py -k cuda -v -p no:cacheprovider \
   -rfE --durations=8
 step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
@@ -148,7 +150,7 @@ for item in ${SWR_E2E_PRESETS:-fastwam-joint:eager,graphs,compile+graphs:150 cos
 done
 # -v: each test's result is in the log as it finishes, even if the time limit cuts the run.
 step all-tests 300 "$PYW" -m pytest tests -q -v -p no:cacheprovider --durations=20 $XDIST \
-  --ignore=tests/test_cuda_kernels.py
+  --ignore=tests/test_cuda_kernels.py --ignore=tests/test_ops.py --ignore=tests/test_selection_properties.py
 
 # ---- summary ----------------------------------------------------------------------------------
 echo

@@ -273,6 +273,66 @@ def test_select_is_deterministic_and_strided_input_ok(g):
     assert torch.equal(a, swr.select_tokens(s.to(CUDA), core=50, anchors=40))
 
 
+# One cluster of 8 CTAs per sample (csrc/cuda/selection.cuh): quality row r
+# lives in CTA r % 8, positions are split in 8 ranges of ceil(Ns/8), frame f
+# is selected by CTA f % 8; stage B loads 16 layers per register chunk (two
+# before the first barrier), a quality row 512 positions per lane chunk.
+@pytest.mark.parametrize("shape,core,anchors,k_layer", [
+    ((3, 1, 1, 97), 10, 7, 6),           # L = F = 1: one quality row, 7 CTAs without frames
+    ((2, 5, 3, 5), 2, 2, 2),             # Ns < 8: CTAs without positions
+    ((2, 3, 2, 9), 4, 3, 1),             # Ns = 8 + 1: one position in the last range
+    ((2, 17, 9, 131), 11, 13, 9),        # F = 9: CTA 0 selects two frames; 2nd layer chunk
+    ((1, 40, 16, 601), 37, 41, 20),      # F = 16, 3rd layer chunk, 2 row chunks, 3 V chunks
+    ((2, 33, 12, 250), 0, 250, 6),       # core = 0, anchors = Ns
+    ((2, 33, 12, 250), 250, 0, 33),      # anchors = 0, core = Ns, all layers
+    ((2, 6, 7, 97), 0, 0, 3),            # nothing kept
+    ((1, 64, 16, 4096), 1000, 3096, 64),  # largest L, F, Ns; core + anchors == Ns
+    ((1, 64, 16, 4096), 300, 200, 6),
+])
+def test_select_cluster_paths(g, shape, core, anchors, k_layer):
+    s = (torch.rand(*shape, generator=g) ** 3 * 1e-2)
+    got, expected = select_both(s, core=core, anchors=anchors, informative_layers=k_layer)
+    check_rows(got, shape[3], core + anchors)
+    assert torch.equal(got, expected)
+
+
+def test_select_at_every_range_limit_vs_cpu_kernel(g):
+    # B = 16, L = 64, F = 16, Ns = 4096 at once (16 clusters, the largest
+    # shared memory layout); the CPU kernel matches the reference bit for bit.
+    s = (torch.rand(16, 64, 16, 4096, generator=g) ** 3).to(torch.bfloat16)
+    kw = dict(core=700, anchors=900, informative_layers=6, cv_penalty=0.7)
+    poison_allocator(8 * 16 * 16 * 1600)
+    got = swr.select_tokens(s.to(CUDA), **kw).cpu()
+    check_rows(got, 4096, 1600)
+    assert torch.equal(got, swr.select_tokens(s, **kw))
+    Rg, Eg, Qg = (t.cpu() for t in swr.layer_quality(s[:2].to(CUDA)))
+    for a, e in zip((Rg, Eg, Qg), swr.layer_quality(s[:2])):
+        torch.testing.assert_close(a, e, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("shape", [(2, 3, 17, 50), (1, 2, 40, 33)])
+def test_layer_quality_more_frames_than_warps(g, shape):
+    s = torch.rand(*shape, generator=g) ** 4
+    poison_allocator(4 * shape[0] * shape[1])
+    for a, e in zip(swr.layer_quality(s.to(CUDA)), ref.layer_quality(s)):
+        torch.testing.assert_close(a.cpu(), e, rtol=1e-6, atol=1e-7)
+
+
+def test_select_on_a_side_stream_and_too_large_shapes(g):
+    s = torch.rand(2, 28, 8, 340, generator=g) ** 2
+    expected = ref.select_tokens(s, core=80, anchors=104)
+    side = torch.cuda.Stream()
+    x = s.to(CUDA)
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):
+        got = swr.select_tokens(x, core=80, anchors=104)
+    side.synchronize()
+    assert torch.equal(got.cpu(), expected)
+    # Beyond the covered ranges the shared-memory layout does not fit: a clear error.
+    with pytest.raises(RuntimeError, match="shared memory"):
+        swr.select_tokens(torch.zeros(1, 64, 16, 16384, device=CUDA), core=8, anchors=8)
+
+
 # --------------------------------------------------------------------------
 # pack_tokens / scatter_merge
 # --------------------------------------------------------------------------
@@ -316,6 +376,112 @@ def test_pack_merge_strided_and_misaligned(g):
         fresh_view = torch.cat([fresh, fresh[..., :1]], -1)[..., :D]  # strided packed too
         merged = swr.scatter_merge(fresh_view, view, idx.to(CUDA))
         assert torch.equal(merged, ref.scatter_merge(fresh_view, view, idx.to(CUDA)))
+
+
+# (dtype, D) -> the copy path packing.cu's copy_plan picks when the call has at
+# least 8 rows per SM ("many"); with fewer rows ("few") rows of more than 4
+# 16-byte vectors per lane are cut into K = 4 segments instead. R = row units.
+COPY_PATH_CASES = [
+    (torch.bfloat16, 8),     # 16 B units, R 1: K 2, lanes 1..31 idle
+    (torch.bfloat16, 72),    # R 9: K 2, partial segment
+    (torch.bfloat16, 512),   # R 64: K 2, full
+    (torch.float16, 1000),   # R 125: K 4, partial
+    (torch.bfloat16, 1024),  # R 128: K 4, full
+    (torch.float32, 1000),   # R 250: K 8, partial
+    (torch.bfloat16, 2048),  # R 256: K 8, full
+    (torch.bfloat16, 2056),  # R 257: K 12, partial
+    (torch.bfloat16, 3072),  # R 384: K 12, full (the benchmark's rows)
+    (torch.float16, 3080),   # R 385: K 16, partial
+    (torch.bfloat16, 4096),  # R 512: K 16, full
+    (torch.bfloat16, 4104),  # R 513: 3 segments of K 8 (256 + 256 + 1)
+    (torch.float32, 2052),   # R 513, float32
+    (torch.bfloat16, 3071),  # 2-byte units, R 3071: 12 segments of K 8
+    (torch.float16, 7),      # 2-byte units, R 7
+    (torch.bfloat16, 12),    # 8-byte units (24-byte rows)
+    (torch.float32, 6),      # 8-byte units
+    (torch.float32, 3),      # 4-byte units
+    (torch.float32, 1),      # one 4-byte unit per row
+    (torch.bfloat16, 1),     # one 2-byte unit per row
+]
+
+
+def _copy_path_sizes(rows):
+    if rows == "many":  # B*M and B*N >= 8 * SMs: one segment per row up to 16 vectors a lane
+        sms = torch.cuda.get_device_properties(CUDA).multi_processor_count
+        M = 4 * sms + 5
+        return 2, M + 37, M
+    return 1, 20, 7  # few rows: K = 4 segments for rows of more than 4 vectors a lane
+
+
+@pytest.mark.parametrize("rows", ["many", "few"])
+@pytest.mark.parametrize("dtype,D", COPY_PATH_CASES)
+def test_pack_merge_every_copy_path(g, dtype, D, rows):
+    B, N, M = _copy_path_sizes(rows)
+    x = torch.randn(B, N, D, generator=g).to(dtype).to(CUDA)
+    fresh = torch.randn(B, M, D, generator=g).to(dtype).to(CUDA)
+    for index_dtype in (torch.int64, torch.int32):
+        idx = rows_perm(g, B, N, M).to(index_dtype).to(CUDA)
+        poison_allocator(B * M * D * x.element_size())
+        packed = swr.pack_tokens(x, idx)
+        assert torch.equal(packed, ref.pack_tokens(x, idx.long()))
+        before = x.clone()
+        poison_allocator(B * N * D * x.element_size())
+        merged = swr.scatter_merge(fresh, x, idx)
+        assert torch.equal(x, before)
+        assert torch.equal(merged, ref.scatter_merge(fresh, x, idx.long()))
+
+
+@pytest.mark.parametrize("B,N,M", [(1, 1, 1), (3, 1, 1), (2, 5, 5), (2, 9, 0), (1, 2000, 2000), (2, 2, 1)])
+@pytest.mark.parametrize("dtype,D", [(torch.bfloat16, 3072), (torch.bfloat16, 72), (torch.float16, 3),
+                                     (torch.float32, 1)])
+def test_pack_merge_edge_sizes(g, B, N, M, dtype, D):
+    x = torch.randn(B, N, D, generator=g).to(dtype).to(CUDA)
+    idx = rows_perm(g, B, N, M).to(CUDA)
+    poison_allocator(B * M * D * x.element_size())
+    packed = swr.pack_tokens(x, idx)
+    assert packed.shape == (B, M, D)
+    assert torch.equal(packed, ref.pack_tokens(x, idx))
+    fresh = torch.randn(B, M, D, generator=g).to(dtype).to(CUDA)
+    poison_allocator(B * N * D * x.element_size())
+    merged = swr.scatter_merge(fresh, x, idx)
+    assert torch.equal(merged, ref.scatter_merge(fresh, x, idx))
+    assert torch.equal(swr.scatter_merge(packed, x, idx), x)  # round trip
+
+
+@pytest.mark.parametrize("rows", ["many", "few"])
+def test_pack_merge_strided_wide_rows(g, rows):
+    # 16-byte-multiple strides on the K = 12 path (many) and its K = 4 segments (few).
+    B, N, M = _copy_path_sizes(rows)
+    D = 3072
+    idx = rows_perm(g, B, N, M).to(CUDA)
+    padded = torch.randn(N, B, D + 8, generator=g).to(torch.bfloat16).to(CUDA)
+    view = padded[..., 8:].transpose(0, 1)  # strided batch and rows, base 16 bytes in
+    assert not view.is_contiguous()
+    poison_allocator(B * M * D * 2)
+    assert torch.equal(swr.pack_tokens(view, idx), ref.pack_tokens(view, idx))
+    fresh = torch.randn(B, M, D + 8, generator=g).to(torch.bfloat16).to(CUDA)[..., :D]
+    poison_allocator(B * N * D * 2)
+    assert torch.equal(swr.scatter_merge(fresh, view, idx), ref.scatter_merge(fresh, view, idx))
+
+
+@pytest.mark.parametrize("D", [3072, 4104, 7])
+def test_out_of_range_indices_on_wide_rows(g, D):
+    # Zero rows from pack and kept cached rows from merge on the wide-row paths.
+    for B, N, M in ((1, 20, 7), _copy_path_sizes("many")):
+        x = torch.randn(B, N, D, generator=g).to(torch.bfloat16).to(CUDA)
+        idx = rows_perm(g, B, N, M).to(CUDA)
+        idx[0, 0], idx[-1, -1] = N + 3, -1
+        ok = (idx >= 0) & (idx < N)
+        poison_allocator(B * M * D * 2)
+        packed = torch.ops.sparse_wam_rt.pack_tokens(x, idx)
+        bs = torch.arange(B, device=CUDA)[:, None].expand_as(idx)
+        assert torch.equal(packed[ok], x[bs[ok], idx[ok]])
+        assert (packed[~ok] == 0).all()
+        fresh = torch.randn(B, M, D, generator=g).to(torch.bfloat16).to(CUDA)
+        merged = torch.ops.sparse_wam_rt.scatter_merge(fresh, x, idx)
+        expect = x.clone()
+        expect[bs[ok], idx[ok]] = fresh[ok]
+        assert torch.equal(merged, expect)
 
 
 def test_out_of_range_indices_are_skipped_not_touched(g):

@@ -2,7 +2,9 @@
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
 
+#include <algorithm>
 #include <limits>
+#include <type_traits>
 
 #include "checks.h"
 #include "cuda/launch.h"
@@ -12,8 +14,8 @@
 namespace sparse_wam_rt {
 namespace {
 
-constexpr int kThreads = 256;
-constexpr int kRowsPerPackBlock = kThreads / 32;
+constexpr int kThreads = cuda::kPackThreads;
+constexpr int kWarps = cuda::kPackWarps;
 
 // Largest copy unit (16, 8, 4 or 2 bytes) dividing the row length, every used
 // stride (in bytes) and every base pointer.
@@ -30,15 +32,50 @@ int copy_unit(int64_t row_bytes, std::initializer_list<const at::Tensor*> tensor
   return 1;
 }
 
-template <typename F>
-void dispatch_unit(int unit, F&& fn) {
-  switch (unit) {
-    case 16: fn(uint4{}); break;
-    case 8: fn(uint2{}); break;
-    case 4: fn(uint32_t{}); break;
-    case 2: fn(uint16_t{}); break;
-    default: TORCH_CHECK(false, "internal error: copy unit ", unit);
+// How a warp copies a row: K units per lane in flight, `segs` segments of 32*K
+// units per row (packing.cuh). 16-byte units: the whole row in one segment when
+// it needs at most 16 vectors per lane (K = 2, 4, 8, 12 or 16, the smallest
+// that holds it; D = 3072 bf16 is 384 units, K = 12), else segments of K = 8.
+// When there are fewer rows than one block's worth of warps per SM, rows of
+// more than 4 vectors per lane are cut into K = 4 segments so that more warps
+// (and SMs) share them. Narrower units: segments of K = 8.
+struct CopyPlan {
+  int K;
+  int segs;
+};
+
+CopyPlan copy_plan(int64_t row_units, int unit, int64_t rows, int sms) {
+  const int64_t v = (row_units + 31) / 32;  // vectors per lane, one warp per row
+  int K = 8;
+  if (unit == 16 && v <= 16) {
+    if (v > 4 && rows < int64_t{kWarps} * sms)
+      K = 4;
+    else
+      K = v <= 2 ? 2 : v <= 4 ? 4 : v <= 8 ? 8 : v <= 12 ? 12 : 16;
   }
+  const int64_t segs = (row_units + 32 * K - 1) / (32 * K);
+  return CopyPlan{K, static_cast<int>(segs)};
+}
+
+// Calls fn(U{}, std::integral_constant<int, K>{}) for the unit and K of a plan.
+template <typename F>
+void dispatch_copy(int unit, int K, F&& fn) {
+  using std::integral_constant;
+  switch (unit) {
+    case 16:
+      switch (K) {
+        case 2: fn(uint4{}, integral_constant<int, 2>{}); return;
+        case 4: fn(uint4{}, integral_constant<int, 4>{}); return;
+        case 8: fn(uint4{}, integral_constant<int, 8>{}); return;
+        case 12: fn(uint4{}, integral_constant<int, 12>{}); return;
+        case 16: fn(uint4{}, integral_constant<int, 16>{}); return;
+      }
+      break;
+    case 8: if (K == 8) { fn(uint2{}, integral_constant<int, 8>{}); return; } break;
+    case 4: if (K == 8) { fn(uint32_t{}, integral_constant<int, 8>{}); return; } break;
+    case 2: if (K == 8) { fn(uint16_t{}, integral_constant<int, 8>{}); return; } break;
+  }
+  TORCH_CHECK(false, "internal error: copy unit ", unit, ", K ", K);
 }
 
 template <typename F>
@@ -64,16 +101,25 @@ at::Tensor pack_tokens_cuda(const at::Tensor& x, const at::Tensor& index) {
   const at::Tensor idx = index.contiguous();
   const int64_t elem = x.element_size();
   const int unit = copy_unit(D * elem, {&xs});
+  const int64_t row_units = D * elem / unit;
+  TORCH_CHECK(row_units <= std::numeric_limits<int>::max(), "pack_tokens (CUDA): rows too long");
+  const CopyPlan plan = copy_plan(row_units, unit, B * M, cuda::sm_count(x.get_device()));
+  const int64_t items = M * plan.segs;  // per sample
+  TORCH_CHECK(items <= std::numeric_limits<int>::max() - 32 * kWarps,
+              "pack_tokens (CUDA): too many rows");
+  const int64_t by = std::min<int64_t>(B, 65535), bz = (B + by - 1) / by;
+  TORCH_CHECK(bz <= 65535, "pack_tokens (CUDA): batch too large");
+  const dim3 grid(cuda::ceil_div(items, kWarps), static_cast<unsigned>(by), static_cast<unsigned>(bz));
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(x.get_device()).stream();
-  const unsigned grid = cuda::ceil_div(B * M, kRowsPerPackBlock);
-  dispatch_unit(unit, [&](auto u) {
+  dispatch_copy(unit, plan.K, [&](auto u, auto k) {
     using U = decltype(u);
+    constexpr int K = decltype(k)::value;
     const int64_t per = sizeof(U) / elem;  // elements per unit
     dispatch_index(idx, [&](auto* ip) {
-      cuda::pack_kernel<<<grid, kThreads, 0, stream>>>(
+      cuda::pack_kernel<U, K><<<grid, kThreads, 0, stream>>>(
           static_cast<const U*>(xs.data_ptr()), xs.stride(0) / per, xs.stride(1) / per, ip,
           static_cast<U*>(out.data_ptr()), static_cast<int>(B), static_cast<int>(N),
-          static_cast<int>(M), static_cast<int>(D / per));
+          static_cast<int>(M), static_cast<int>(row_units), plan.segs);
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
@@ -86,7 +132,9 @@ at::Tensor scatter_merge_cuda(const at::Tensor& packed, const at::Tensor& cached
   cuda::check_cuda_tensor("cached", cached);
   const c10::cuda::CUDAGuard guard(cached.device());
   const int64_t B = cached.size(0), N = cached.size(1), D = cached.size(2), M = index.size(1);
-  TORCH_CHECK(N <= std::numeric_limits<int>::max() && B <= 65535,
+  // The index scan steps m by kThreads * kScanUnroll in int arithmetic: keep M below that margin.
+  TORCH_CHECK(N <= std::numeric_limits<int>::max() &&
+                  M <= std::numeric_limits<int>::max() - 2 * kThreads * cuda::kScanUnroll && B <= 65535,
               "scatter_merge (CUDA): too many rows");
   at::Tensor out = at::empty({B, N, D}, cached.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
@@ -96,27 +144,33 @@ at::Tensor scatter_merge_cuda(const at::Tensor& packed, const at::Tensor& cached
   const int64_t elem = cached.element_size();
   const int64_t row_bytes = D * elem;
   const int unit = M > 0 ? copy_unit(row_bytes, {&ps, &cs}) : copy_unit(row_bytes, {&cs});
-
-  // Output rows per block: 16 by default; fewer where that leaves the chip
-  // under-filled, more where rows are so short that the per-block scan of the
-  // index row would dominate.
+  const int64_t row_units = row_bytes / unit;
+  TORCH_CHECK(row_units <= std::numeric_limits<int>::max(), "scatter_merge (CUDA): rows too long");
   const int sms = cuda::sm_count(cached.get_device());
+  const CopyPlan plan = copy_plan(row_units, unit, B * N, sms);
+
+  // Output rows per block: 16 by default (two rows per warp; at the bench shape
+  // one wave of blocks); fewer where that leaves the chip under-filled, more
+  // where rows are so short that the per-block scan of the index row would
+  // dominate. Each block scans all M indices once.
   auto blocks = [&](int64_t rb) { return B * ((N + rb - 1) / rb); };
   int64_t rb = 16;
-  while (rb > 1 && blocks(rb) < 4LL * sms) rb /= 2;
-  while (rb < 1024 && row_bytes * rb < 16 * M * index.element_size() && blocks(2 * rb) >= 4LL * sms)
+  while (rb > 1 && blocks(rb) < 2LL * sms) rb /= 2;
+  while (rb < 1024 && row_bytes * rb < 8 * M * index.element_size() && blocks(2 * rb) >= 2LL * sms)
     rb *= 2;
+  TORCH_CHECK(rb * plan.segs <= std::numeric_limits<int>::max(), "scatter_merge (CUDA): rows too long");
   const dim3 grid(cuda::ceil_div(N, rb), static_cast<unsigned>(B));
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(cached.get_device()).stream();
-  dispatch_unit(unit, [&](auto u) {
+  dispatch_copy(unit, plan.K, [&](auto u, auto k) {
     using U = decltype(u);
+    constexpr int K = decltype(k)::value;
     const int64_t per = sizeof(U) / elem;
     dispatch_index(idx, [&](auto* ip) {
-      cuda::merge_kernel<<<grid, kThreads, sizeof(int) * rb, stream>>>(
+      cuda::merge_kernel<U, K><<<grid, kThreads, sizeof(int) * rb, stream>>>(
           static_cast<const U*>(ps.data_ptr()), ps.stride(0) / per, ps.stride(1) / per,
           static_cast<const U*>(cs.data_ptr()), cs.stride(0) / per, cs.stride(1) / per, ip,
           static_cast<U*>(out.data_ptr()), static_cast<int>(N), static_cast<int>(M),
-          static_cast<int>(D / per), static_cast<int>(rb));
+          static_cast<int>(row_units), plan.segs, static_cast<int>(rb));
       C10_CUDA_KERNEL_LAUNCH_CHECK();
     });
   });
