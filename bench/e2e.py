@@ -191,7 +191,9 @@ def _memory_window(device):
     ``max_memory_allocated``); replayed CUDA graphs allocate nothing, so their
     intermediates don't show there. ``peak_reserved_gib``: the most memory the
     caching allocator held, graph pools included: the process's footprint,
-    and the figure the sparse <= dense memory target is read on. Cached blocks
+    and the figure the sparse <= dense memory target is read on.
+    ``live_between_chunks_gib``: what stays allocated between chunks (weights,
+    static buffers, graph outputs). Cached blocks
     left by the warm-up are released first, so the window sees only what the
     timed chunks need (weights included).
     """
@@ -201,7 +203,8 @@ def _memory_window(device):
     _release(device)
     torch.cuda.reset_peak_memory_stats()
     return lambda: dict(peak_gib=torch.cuda.max_memory_allocated() / 2**30,
-                        peak_reserved_gib=torch.cuda.max_memory_reserved() / 2**30)
+                        peak_reserved_gib=torch.cuda.max_memory_reserved() / 2**30,
+                        live_between_chunks_gib=torch.cuda.memory_allocated() / 2**30)
 
 
 def _fmt(x, width: int, spec: str, suffix: str = "") -> str:

@@ -124,7 +124,8 @@ XDIST=$("$PYW" -c "import xdist" 2>/dev/null && echo "-n 8" || true)
 # The kernel tests: the CUDA-specific file and the device-parametrised op tests (CUDA cases).
 step cuda-tests 200 "$PYW" -m pytest tests/test_cuda_kernels.py tests/test_ops.py tests/test_selection_properties.py \
   -q -p no:cacheprovider -rfE --durations=8 $XDIST
-step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py -k cuda -v -p no:cacheprovider \
+step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py -k cuda -v \
+  -p no:cacheprovider \
   -rfE --durations=8
 step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
 

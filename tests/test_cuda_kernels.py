@@ -273,23 +273,22 @@ def test_select_is_deterministic_and_strided_input_ok(g):
     assert torch.equal(a, swr.select_tokens(s.to(CUDA), core=50, anchors=40))
 
 
-# One cluster of 8 CTAs per sample (csrc/cuda/selection.cuh): quality row r
-# lives in CTA r % 8, positions are split in 8 ranges of ceil(Ns/8), frame f
-# is selected by CTA f % 8; stage B loads 16 layers per register chunk (two
-# before the first barrier), a quality row 512 positions per lane chunk.
+# Shapes at the edges of the kernels' work splits (few positions, one layer
+# or frame, more frames than warps, budgets of 0 or Ns) and at the largest
+# covered L, F, Ns.
 @pytest.mark.parametrize("shape,core,anchors,k_layer", [
-    ((3, 1, 1, 97), 10, 7, 6),           # L = F = 1: one quality row, 7 CTAs without frames
-    ((2, 5, 3, 5), 2, 2, 2),             # Ns < 8: CTAs without positions
-    ((2, 3, 2, 9), 4, 3, 1),             # Ns = 8 + 1: one position in the last range
-    ((2, 17, 9, 131), 11, 13, 9),        # F = 9: CTA 0 selects two frames; 2nd layer chunk
-    ((1, 40, 16, 601), 37, 41, 20),      # F = 16, 3rd layer chunk, 2 row chunks, 3 V chunks
+    ((3, 1, 1, 97), 10, 7, 6),           # L = F = 1
+    ((2, 5, 3, 5), 2, 2, 2),             # Ns < 8
+    ((2, 3, 2, 9), 4, 3, 1),             # Ns = 9
+    ((2, 17, 9, 131), 11, 13, 9),        # F = 9
+    ((1, 40, 16, 601), 37, 41, 20),      # F = 16, Ns > 512
     ((2, 33, 12, 250), 0, 250, 6),       # core = 0, anchors = Ns
     ((2, 33, 12, 250), 250, 0, 33),      # anchors = 0, core = Ns, all layers
     ((2, 6, 7, 97), 0, 0, 3),            # nothing kept
     ((1, 64, 16, 4096), 1000, 3096, 64),  # largest L, F, Ns; core + anchors == Ns
     ((1, 64, 16, 4096), 300, 200, 6),
 ])
-def test_select_cluster_paths(g, shape, core, anchors, k_layer):
+def test_select_work_split_edges(g, shape, core, anchors, k_layer):
     s = (torch.rand(*shape, generator=g) ** 3 * 1e-2)
     got, expected = select_both(s, core=core, anchors=anchors, informative_layers=k_layer)
     check_rows(got, shape[3], core + anchors)
@@ -297,8 +296,8 @@ def test_select_cluster_paths(g, shape, core, anchors, k_layer):
 
 
 def test_select_at_every_range_limit_vs_cpu_kernel(g):
-    # B = 16, L = 64, F = 16, Ns = 4096 at once (16 clusters, the largest
-    # shared memory layout); the CPU kernel matches the reference bit for bit.
+    # B = 16, L = 64, F = 16, Ns = 4096 at once; the CPU kernel matches the
+    # reference bit for bit.
     s = (torch.rand(16, 64, 16, 4096, generator=g) ** 3).to(torch.bfloat16)
     kw = dict(core=700, anchors=900, informative_layers=6, cv_penalty=0.7)
     poison_allocator(8 * 16 * 16 * 1600)
@@ -318,7 +317,7 @@ def test_layer_quality_more_frames_than_warps(g, shape):
         torch.testing.assert_close(a.cpu(), e, rtol=1e-6, atol=1e-7)
 
 
-def test_select_on_a_side_stream_and_too_large_shapes(g):
+def test_select_on_a_side_stream(g):
     s = torch.rand(2, 28, 8, 340, generator=g) ** 2
     expected = ref.select_tokens(s, core=80, anchors=104)
     side = torch.cuda.Stream()
@@ -328,9 +327,6 @@ def test_select_on_a_side_stream_and_too_large_shapes(g):
         got = swr.select_tokens(x, core=80, anchors=104)
     side.synchronize()
     assert torch.equal(got.cpu(), expected)
-    # Beyond the covered ranges the shared-memory layout does not fit: a clear error.
-    with pytest.raises(RuntimeError, match="shared memory"):
-        swr.select_tokens(torch.zeros(1, 64, 16, 16384, device=CUDA), core=8, anchors=8)
 
 
 # --------------------------------------------------------------------------

@@ -16,7 +16,6 @@ data-dependent control flow (graph-capturable).
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 
 import torch
@@ -113,10 +112,10 @@ class LayoutAttention:
         self.future = layout.bounds(layout.future.name)
 
     def with_profiler(self, profiler: ScoreProfiler | None) -> "LayoutAttention":
-        """A copy sharing the plan, reporting to ``profiler``."""
-        twin = copy.copy(self)
-        twin.profiler = profiler
-        return twin
+        """The same layout and scale, reporting to ``profiler`` (the plan is
+        rebuilt: plain Python over a few segments, which torch.compile traces;
+        it does not trace ``copy.copy``)."""
+        return LayoutAttention(self.layout, self.scale, profiler)
 
     def __call__(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale=None) -> torch.Tensor:
         n = self.layout.total

@@ -122,6 +122,19 @@ class StaticBuffers:
         self.copies += 1
 
 
+_WARMUP_STREAMS: dict = {}
+
+
+def _warmup_stream(device: torch.device):
+    """One side stream per device for every StaticStep's warm-up: libraries keep
+    per-stream state (a cuBLAS workspace of tens of MB per stream on Hopper),
+    so a new stream per recorded step would cost memory that stays allocated."""
+    key = torch.device(device).index if torch.device(device).index is not None else torch.cuda.current_device()
+    if key not in _WARMUP_STREAMS:
+        _WARMUP_STREAMS[key] = torch.cuda.Stream(device=key)
+    return _WARMUP_STREAMS[key]
+
+
 class StaticStep:
     """A fixed-shape step ``fn(*inputs) -> tensor or tuple of tensors``, replayed.
 
@@ -163,7 +176,7 @@ class StaticStep:
             return
         if any(t.device.type != "cuda" for t in inputs):
             raise ValueError("StaticStep(capture=True) needs every example input on a CUDA device")
-        side = torch.cuda.Stream()
+        side = _warmup_stream(inputs[0].device)
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side), torch.no_grad():
             for _ in range(max(warmup, 1)):
