@@ -16,6 +16,7 @@
 # SWR_E2E_PRESETS: "preset:backends:seconds" items for the e2e step, e.g.
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
+# SWR_ENGINE_K: pytest -k filter of the engine-tests step (default "cuda").
 #
 # Expects (as on the lent machine): python with a CUDA torch, nvcc,
 # scikit-build-core, ninja, pytest, hypothesis, triton; no network.
@@ -124,7 +125,7 @@ XDIST=$("$PYW" -c "import xdist" 2>/dev/null && echo "-n 8" || true)
 # The kernel tests: the CUDA-specific file and the device-parametrised op tests (CUDA cases).
 step cuda-tests 200 "$PYW" -m pytest tests/test_cuda_kernels.py tests/test_ops.py tests/test_selection_properties.py \
   -q -p no:cacheprovider -rfE --durations=8 $XDIST
-step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py -k cuda -v \
+step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py -k "${SWR_ENGINE_K:-cuda}" -v \
   -p no:cacheprovider \
   -rfE --durations=8
 step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
