@@ -16,7 +16,8 @@
 # SWR_E2E_PRESETS: "preset:backends:seconds" items for the e2e step, e.g.
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
-# SWR_ENGINE_K: pytest -k filter of the engine-tests step (default "cuda").
+# SWR_ENGINE_K: pytest -k filter of the engine-tests step (default "cuda");
+# SWR_CUDA_K: of the cuda-tests step (default: none, every test).
 #
 # Expects (as on the lent machine): python with a CUDA torch, nvcc,
 # scikit-build-core, ninja, pytest, hypothesis, triton; no network.
@@ -124,7 +125,7 @@ fi
 XDIST=$("$PYW" -c "import xdist" 2>/dev/null && echo "-n 8" || true)
 # The kernel tests: the CUDA-specific file and the device-parametrised op tests (CUDA cases).
 step cuda-tests 200 "$PYW" -m pytest tests/test_cuda_kernels.py tests/test_ops.py tests/test_selection_properties.py \
-  -q -p no:cacheprovider -rfE --durations=8 $XDIST
+  -q -p no:cacheprovider -rfE --durations=8 $XDIST ${SWR_CUDA_K:+-k "$SWR_CUDA_K"}
 step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py -k "${SWR_ENGINE_K:-cuda}" -v \
   -p no:cacheprovider \
   -rfE --durations=8
