@@ -52,9 +52,11 @@ def action_logsumexp(q_act: torch.Tensor, keys: torch.Tensor, scale: float) -> t
 
 
 _flash_failed = False
-#: The flash op takes fewer kv heads than query heads (GQA) where the build
-#: supports it; the first failure switches to repeating k/v per query head.
-_flash_native_gqa = True
+#: Whether the flash op takes fewer kv heads than query heads (GQA) in this
+#: build: ``None`` until an eager call has tried; a failure switches to
+#: repeating k/v per query head. Traced code (torch.compile) cannot catch the
+#: failure, so it reads k/v heads natively only once an eager call succeeded.
+_flash_native_gqa: bool | None = None
 
 
 def _flash_with_lse(q, k, v, scale, cond_rows, a0, a1):
@@ -87,14 +89,17 @@ def attention_with_action_lse(q, k, v, *, scale: float, action_rows: tuple[int, 
     a0, a1 = action_rows
     if _flash_capable(q):
         rep = q.shape[1] // k.shape[1]
-        if torch.compiler.is_compiling():  # traced: no try/except, the eager warm-up settled the flags
-            if rep > 1 and not _flash_native_gqa:
+        if torch.compiler.is_compiling():  # traced: no try/except; native GQA only once proven eagerly
+            if rep > 1 and _flash_native_gqa is not True:
                 k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
             return _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
         try:
-            if rep == 1 or _flash_native_gqa:
+            if rep == 1 or _flash_native_gqa is not False:
                 try:  # GQA: the flash kernel reads each kv head for its group, no repeated copies
-                    return _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
+                    out = _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
+                    if rep > 1:
+                        _flash_native_gqa = True
+                    return out
                 except RuntimeError:
                     if rep == 1:
                         raise
