@@ -365,6 +365,38 @@ def test_paper_settings():
     assert policy.sampler == SamplerConfig(num_steps=4, shift=5.0, guidance_scale=3.0)
 
 
+@pytest.mark.parametrize("native_gqa", [True, False])
+def test_flash_lse_path_falls_back_to_repeated_kv_heads(monkeypatch, native_gqa):
+    """The flash-LSE control flow, on the CPU with a stand-in for the flash op:
+    a build whose flash kernel rejects GQA gets repeated k/v heads (and says so
+    in the flag traced code reads); one that takes GQA keeps them unrepeated."""
+    from sparse_wam_rt.pilot import profiling
+
+    calls = []
+
+    def fake_flash(q, k, v, scale, cond_rows, a0, a1):
+        calls.append(k.shape[1])
+        if k.shape[1] != q.shape[1] and not native_gqa:
+            raise RuntimeError("number of heads in key/value must equal the query's")
+        out = torch.nn.functional.scaled_dot_product_attention(q, k, v, scale=scale, enable_gqa=True)
+        return out, profiling.action_logsumexp(q[:cond_rows, :, a0:a1], k[:cond_rows], scale)
+
+    monkeypatch.setattr(profiling, "_flash_capable", lambda q: True)
+    monkeypatch.setattr(profiling, "_flash_with_lse", fake_flash)
+    monkeypatch.setattr(profiling, "_flash_native_gqa", None)
+    g = torch.Generator().manual_seed(9)
+    q = torch.randn(2, 4, 12, 8, generator=g)
+    k, v = (torch.randn(2, 2, 15, 8, generator=g) for _ in range(2))
+    want = torch.nn.functional.scaled_dot_product_attention(q, k, v, scale=0.3, enable_gqa=True)
+    for _ in range(2):
+        out, lse = profiling.attention_with_action_lse(q, k, v, scale=0.3, action_rows=(8, 12), cond_rows=1)
+        torch.testing.assert_close(out, want)
+        torch.testing.assert_close(lse, profiling.action_logsumexp(q[:1, :, 8:12], k[:1], 0.3))
+    assert profiling._flash_native_gqa is native_gqa
+    # Native: two calls with 2 kv heads. Rejected: one failed try, then 4 repeated heads twice.
+    assert calls == ([2, 2] if native_gqa else [2, 4, 4])
+
+
 # -- CUDA (skipped without a GPU and CUDA kernels): what the CPU cannot check --------------
 
 cuda = pytest.mark.skipif(not (torch.cuda.is_available() and ops.cuda_kernels_built()),
