@@ -112,9 +112,8 @@ class LayoutAttention:
         self.future = layout.bounds(layout.future.name)
 
     def with_profiler(self, profiler: ScoreProfiler | None) -> "LayoutAttention":
-        """The same layout and scale, reporting to ``profiler`` (the plan is
-        rebuilt: plain Python over a few segments, which torch.compile traces;
-        it does not trace ``copy.copy``)."""
+        """The same layout and scale, reporting to ``profiler`` (call it
+        outside traced code: it rebuilds the plan)."""
         return LayoutAttention(self.layout, self.scale, profiler)
 
     def __call__(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale=None) -> torch.Tensor:

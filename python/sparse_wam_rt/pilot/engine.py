@@ -180,9 +180,10 @@ class ProfiledStep(StepFunction):
 
     ``fn(x_future, x_action, sigma, alpha, *context)`` with alpha the (F, G)
     float32 query weights returns ``(v_future (B, F*Ns, C), v_action (B, H,
-    A), scores (B, L, F, Ns))`` float32. The profiler lives inside ``fn``, so
-    the scores are an output like the velocities (a CUDA graph or a compiled
-    step returns them too).
+    A), scores (B, L, F, Ns))`` float32. The scores are an output like the
+    velocities (a CUDA graph or a compiled step returns them too). The
+    profiler and its attention are built here, once: ``fn`` only resets the
+    profiler, so a traced ``fn`` builds no plan and no object.
     """
 
     #: Leading inputs that change from step to step; alpha and the context change per chunk at most.
@@ -193,6 +194,8 @@ class ProfiledStep(StepFunction):
         super().__init__(adapter, context, attention, sampler)
         self.num_layers = num_layers
         self.cond_rows = cond_rows
+        self.profiler = ScoreProfiler(None, num_layers, cond_rows)
+        self.profiled_attention = attention.with_profiler(self.profiler)
 
     def inputs(self, x_future, x_action, sigma, alpha) -> list[torch.Tensor]:
         """The flat tensor inputs of :meth:`fn`."""
@@ -200,10 +203,10 @@ class ProfiledStep(StepFunction):
 
     def fn(self, x_future, x_action, sigma, alpha, *context_tensors):
         """The step (see class docstring); every tensor it reads is an argument."""
-        profiler = ScoreProfiler(alpha, self.num_layers, self.cond_rows)
+        self.profiler.reset(alpha)
         v_future, v_action = self._velocities(self._context(context_tensors), x_future, x_action, sigma,
-                                              self.attention.with_profiler(profiler))
-        return v_future, v_action, profiler.scores()
+                                              self.profiled_attention)
+        return v_future, v_action, self.profiler.scores()
 
 
 class SparseStep(StepFunction):

@@ -118,18 +118,23 @@ class ScoreProfiler:
     """Collects the conditional branch's scores in every layer of one forward.
 
     Args:
-        alpha: (F, G) float32 query weights on the model's device.
+        alpha: (F, G) float32 query weights on the model's device (``None``
+            until :meth:`reset` gives them).
         num_layers: L; :meth:`scores` checks that every layer reported.
         cond_rows: B, rows of the conditional branch (the first B rows).
         capture: also keep each layer's ``q_act``, ``k_fut`` and ``lse``
             (tests and diagnostics; costs memory).
     """
 
-    def __init__(self, alpha: torch.Tensor, num_layers: int, cond_rows: int, *, capture: bool = False):
-        self.alpha = alpha
+    def __init__(self, alpha: torch.Tensor | None, num_layers: int, cond_rows: int, *, capture: bool = False):
         self.num_layers = num_layers
         self.cond_rows = cond_rows
         self.capture = capture
+        self.reset(alpha)
+
+    def reset(self, alpha: torch.Tensor | None) -> None:
+        """Starts a new forward: forgets the recorded layers, takes ``alpha``."""
+        self.alpha = alpha
         self._scores: dict[int, torch.Tensor] = {}
         self.captured: dict[int, dict] = {}
 
