@@ -7,7 +7,7 @@ per chunk by default) from ``select_tokens``' output. It holds
   ``f * Ns + j`` for every kept position j of frame f (frame-major, ascending
   within a frame, so the packed future segment is itself frame-major);
 * per-span sequence indices for the context's per-token tensors (rotary
-  tables, clean/noisy flags, ...), gathered once into a packed
+  tables, position ids, per-token flags), gathered once into a packed
   :class:`TokenContext` that every layer and every sparse step reuses.
 
 Guidance branches share the conditional branch's selection: their rows use
