@@ -57,6 +57,51 @@ def test_compiled_sparse_chunk_matches_eager_on_cpu():
     assert compiled.engine.runners["sparse"].recorded == 1
 
 
+@pytest.mark.parametrize("fallback", [True, False])
+def test_a_step_that_fails_to_compile_falls_back_only_under_auto(monkeypatch, fallback):
+    """backend="auto" on a GPU means compile+graphs with graphs alone for a step
+    that does not compile; an explicitly chosen compile backend raises."""
+    from sparse_wam_rt.pilot import engine as engine_module
+    from sparse_wam_rt.pilot.engine import StepRunner
+
+    def broken_compile(fn):
+        def run(*args):
+            raise torch._dynamo.exc.Unsupported("stand-in for a graph break")
+        return run
+
+    monkeypatch.setattr(engine_module, "compile_step", broken_compile)
+    policy = make_policy("tiny", backend="eager")
+    engine = policy.engine
+    conditions, noise = inputs_and_noise(policy, batch=1)
+    chunk = policy.sample(conditions, noise=noise)
+    with torch.inference_mode():
+        ctx = engine.adapter.prepare(conditions, unconditional=engine.sampler.branches == 2)
+        step = engine.build_sparse_step(ctx, chunk.selection)
+        inputs = step.inputs(noise[0], noise[1], engine.sigmas("cpu")[1], torch.randn_like(noise[0]))
+        runner = StepRunner("compile", fallback=fallback)
+        if not fallback:
+            with pytest.raises(torch._dynamo.exc.Unsupported, match="stand-in"):
+                runner(step, inputs)
+            return
+        with pytest.warns(RuntimeWarning, match="torch.compile failed for the SparseStep .*running it with eager"):
+            got = runner(step, inputs)
+        want = step.fn(*inputs)
+        assert all(torch.equal(g, w) for g, w in zip(got, want))
+        assert "SparseStep" in runner.fell_back and runner.recorded == 1
+        runner(step, inputs)  # the uncompiled executor is kept: no second warning, no retry
+        assert runner.recorded == 1
+
+
+def test_auto_backend_asks_the_runners_for_fallback():
+    policy = make_policy("tiny")  # auto
+    conditions, noise = inputs_and_noise(policy, batch=1)
+    policy.sample(conditions, noise=noise)
+    assert all(r.fallback for r in policy.engine.runners.values())
+    explicit = make_policy("tiny", backend="eager")
+    explicit.sample(conditions, noise=noise)
+    assert not any(r.fallback for r in explicit.engine.runners.values())
+
+
 def _cuda_policy_and_inputs():
     policy = make_policy("fastwam-joint", backend="eager")
     policy.model.cuda()

@@ -13,7 +13,7 @@ def affine(x, index):
 
 def test_resolve_backend():
     assert resolve_backend("auto", "cpu") == "eager"
-    assert resolve_backend("auto", "cuda") == "graphs"
+    assert resolve_backend("auto", "cuda") == "compile+graphs"
     assert resolve_backend("compile", "cpu") == "compile"
     with pytest.raises(ValueError, match="needs a CUDA device, got cpu"):
         resolve_backend("graphs", "cpu")

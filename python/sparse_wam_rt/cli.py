@@ -96,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
                            "(first sample of the first timed chunk)")
     demo.add_argument("--backend", choices=BACKENDS, default="auto",
                       help="execution of the fixed-shape steps, dense and sparse alike (default: auto, "
-                           "CUDA graphs on a GPU, eager on the CPU)")
+                           "compile+graphs on a GPU, falling back to graphs for a step that fails to "
+                           "compile; eager on the CPU)")
     demo.add_argument("--progress", choices=("auto", "on", "off"), default="auto",
                       help="progress bar on stderr (auto: when stderr is a terminal)")
     demo.set_defaults(handler=run_demo)

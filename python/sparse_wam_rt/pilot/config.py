@@ -48,8 +48,11 @@ class SparseConfig:
         backend: how fixed-shape steps execute, for the sparse steps and the
             dense baseline alike: ``"eager"``, ``"graphs"`` (CUDA graphs),
             ``"compile"`` (``torch.compile(fullgraph=True)``),
-            ``"compile+graphs"``, or ``"auto"`` (default: CUDA graphs on a
-            GPU, eager on the CPU).
+            ``"compile+graphs"``, or ``"auto"`` (default: on a GPU
+            compile+graphs, the fastest measured, with CUDA graphs alone for
+            any step that fails to compile, and a warning; eager on the CPU,
+            where compiling costs more than short runs gain). Compiling takes
+            a minute or more per step shape at the first chunk.
     """
 
     core: int

@@ -22,6 +22,7 @@ size of its largest step, as the dense baseline does.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -269,12 +270,17 @@ class StepRunner:
             of the recorded steps (shared by the runners of one engine: the
             full and the sparse step then read the chunk's context from the
             same buffers, each filled once per chunk).
+        fallback: if compiling a step fails (at its first call), warn and
+            run that step with the same backend without ``torch.compile``
+            (what ``backend="auto"`` asks for); otherwise the error propagates.
     """
 
-    def __init__(self, backend: str, pool=None, buffers: StaticBuffers | None = None):
+    def __init__(self, backend: str, pool=None, buffers: StaticBuffers | None = None, fallback: bool = False):
         self.backend = backend
         self._pool = pool
         self.buffers = StaticBuffers() if buffers is None else buffers
+        self.fallback = fallback
+        self.fell_back: dict[str, str] = {}  # step class name -> why it runs uncompiled
         self._executors: dict[tuple, Any] = {}
 
     @staticmethod
@@ -287,18 +293,36 @@ class StepRunner:
         """How many step shapes have been compiled/recorded so far."""
         return len(self._executors)
 
+    def _executor(self, step: StepFunction, inputs: list[torch.Tensor], compiled: bool):
+        run = compile_step(step.fn) if compiled else step.fn
+        if "graphs" in self.backend:  # the warm-up calls inside compile a compiled fn
+            capture = inputs[0].is_cuda
+            pool = self._pool() if capture and self._pool is not None else None
+            run = StaticStep(run, inputs, capture=capture, pool=pool, buffers=self.buffers,
+                             per_call_inputs=step.per_step_inputs)
+        return run
+
     def __call__(self, step: StepFunction, inputs: list[torch.Tensor]):
         key = self._signature(step, inputs)
         run = self._executors.get(key)
-        if run is None:
-            run = compile_step(step.fn) if "compile" in self.backend else step.fn
-            if "graphs" in self.backend:
-                capture = inputs[0].is_cuda
-                pool = self._pool() if capture and self._pool is not None else None
-                run = StaticStep(run, inputs, capture=capture, pool=pool, buffers=self.buffers,
-                                 per_call_inputs=step.per_step_inputs)
-            self._executors[key] = run
-        return run(*inputs)
+        if run is not None:
+            return run(*inputs)
+        compiled = "compile" in self.backend
+        try:
+            run = self._executor(step, inputs, compiled)
+            out = run(*inputs)  # a compiled step without graphs compiles here
+        except Exception as err:
+            if not (compiled and self.fallback):
+                raise
+            name = type(step).__name__
+            self.fell_back[name] = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+            warnings.warn(f"torch.compile failed for the {name} ({self.fell_back[name]}); running it with "
+                          f"{self.backend.replace('compile+', '').replace('compile', 'eager')} instead",
+                          RuntimeWarning, stacklevel=3)
+            run = self._executor(step, inputs, compiled=False)
+            out = run(*inputs)
+        self._executors[key] = run
+        return out
 
 
 class PilotEngine:
@@ -350,7 +374,8 @@ class PilotEngine:
     def _runner(self, kind: str) -> StepRunner:
         backend = self.backend
         if kind not in self.runners or self.runners[kind].backend != backend:
-            self.runners[kind] = StepRunner(backend, pool=self.graph_pool, buffers=self.static_buffers)
+            self.runners[kind] = StepRunner(backend, pool=self.graph_pool, buffers=self.static_buffers,
+                                            fallback=self.config.backend == "auto")
         return self.runners[kind]
 
     def graph_pool(self):

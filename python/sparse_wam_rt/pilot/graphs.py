@@ -33,7 +33,8 @@ import torch
 __all__ = ["BACKENDS", "resolve_backend", "StaticBuffers", "StaticStep", "compile_step"]
 
 #: Execution backends a user can ask for. ``"auto"`` picks the fastest that
-#: works on the device: CUDA graphs on a GPU, eager on the CPU.
+#: works on the device: compile+graphs on a GPU (the engine falls back to
+#: graphs for a step that fails to compile), eager on the CPU.
 BACKENDS = ("auto", "eager", "graphs", "compile", "compile+graphs")
 
 
@@ -41,12 +42,15 @@ def resolve_backend(backend: str, device: torch.device | str) -> str:
     """Turns ``"auto"`` into a concrete backend for ``device`` and checks the name.
 
     CUDA graphs need a CUDA device: asking for them elsewhere is an error.
+    On a GPU, dense and sparse steps both ran fastest compiled and replayed
+    (H100, cosmos3-edge dense: 177.9 ms per chunk against 244.1 ms with graphs
+    alone, ``bench/RESULTS.md``).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     device = torch.device(device)
     if backend == "auto":
-        return "graphs" if device.type == "cuda" else "eager"
+        return "compile+graphs" if device.type == "cuda" else "eager"
     if "graphs" in backend and device.type != "cuda":
         raise ValueError(f"backend {backend!r} needs a CUDA device, got {device}")
     return backend
