@@ -3,9 +3,11 @@
 //
 // scores (B, L, F, Ns), float32 / fp16 / bf16, contiguous. All selection
 // arithmetic is float64 and follows python/sparse_wam_rt/reference.py term by
-// term (same sanitising, same formulas, torch's summation order for the sums
-// over layers and frames, Welford for the population std as torch computes it),
-// so the indices agree with the reference except on near-ties. No host
+// term (same sanitising, same formulas; the sums over layers and frames in the
+// reference's fixed sequential order, the population std in two passes, no FMA
+// contraction; inside a quality row, lane-strided partials and a fixed xor
+// tree, so Q agrees to a few ulp), so the indices agree with the reference
+// except on near-ties, and exact ties stay exact. No host
 // synchronisation, no dynamic shapes; every ranking is exact and deterministic:
 // "larger key first, equal keys to the smaller index" becomes an order on
 // (order_key(x), index) pairs, and the k best of a set are found by a
