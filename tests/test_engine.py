@@ -423,7 +423,7 @@ def test_cuda_flash_lse_matches_materialised_attention(name):
 
 @cuda
 def test_cuda_keep_all_and_no_host_sync_in_the_sparse_step():
-    policy = keep_all("tiny")
+    policy = keep_all("tiny", backend="graphs")  # the same kernels on both paths: keep-all is exact
     policy.model.cuda()
     inputs, noise = inputs_and_noise(policy)
     inputs = WAMInputs(inputs.observation.cuda(), inputs.text.cuda())
