@@ -10,6 +10,13 @@
 # script goes on; a summary table closes the log; the exit status is the number
 # of failed steps.
 #
+# Everything at once takes longer than one 10-minute device call (measured on
+# an H100: wheel 51 s, cuda-tests 51 s, engine-tests 50-90 s, bench 86 s
+# --quick, sanitizers 25 s, profile 12 s, e2e per preset 30-250 s with
+# torch.compile); split it with SWR_STEPS, e.g.
+#   SWR_STEPS="cuda-tests engine-tests bench memcheck racecheck" bash scripts/gpu_check.sh
+#   SWR_STEPS="e2e" SWR_E2E_PRESETS="cosmos3-edge:eager,graphs,compile+graphs:250" bash scripts/gpu_check.sh
+#
 # SWR_STEPS: space-separated step names to run (default: all of them; the
 #   wheel, install and import steps always run). Names: cuda-tests
 #   engine-tests bench memcheck racecheck profile e2e all-tests.
