@@ -71,6 +71,15 @@ def test_static_step_copies_every_input_by_default():
     assert step.buffers.copies == 2
 
 
+def test_one_tensor_in_two_slots_gets_two_buffers():
+    x = torch.randn(2, 5, 3)
+    step = StaticStep(lambda a, b: a - b, [x, x], capture=False)  # same object in both slots
+    a, b = torch.randn(2, 5, 3), torch.randn(2, 5, 3)
+    torch.testing.assert_close(step(a, b), a - b)
+    s0, s1 = step.static_inputs()
+    assert s0 is not s1
+
+
 def test_static_step_capture_needs_cuda_tensors():
     with pytest.raises(ValueError, match="needs every example input on a CUDA device"):
         StaticStep(affine, [torch.randn(2, 3, 1), torch.zeros(2, 3, dtype=torch.long)], capture=True)

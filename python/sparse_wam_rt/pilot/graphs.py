@@ -101,13 +101,16 @@ class StaticBuffers:
         """Forgets what the buffers hold: the next fill of every buffer copies."""
         self.epoch += 1
 
-    def adopt(self, t: torch.Tensor) -> torch.Tensor:
-        """The static buffer for example input ``t`` (shared if ``t`` seeded one before)."""
-        for source, buf in self._seeded:
-            if source() is t:
-                return buf
+    def adopt(self, t: torch.Tensor, *, private: bool = False) -> torch.Tensor:
+        """The static buffer for example input ``t``: shared if ``t`` seeded one
+        before, unless ``private`` (a buffer of its own, shared with nobody)."""
+        if not private:
+            for source, buf in self._seeded:
+                if source() is t:
+                    return buf
         buf = t.detach().clone()
-        self._seeded.append((weakref.ref(t), buf))
+        if not private:
+            self._seeded.append((weakref.ref(t), buf))
         self._holds[id(buf)] = (weakref.ref(t), self.epoch)
         return buf
 
@@ -170,7 +173,14 @@ class StaticStep:
         self._fn = fn
         self._specs = [_Spec(tuple(t.shape), t.dtype, t.device) for t in inputs]
         self.buffers = StaticBuffers() if buffers is None else buffers
-        self._static = [self.buffers.adopt(t) for t in inputs]
+        self._static: list[torch.Tensor] = []
+        for t in inputs:
+            buf = self.buffers.adopt(t)
+            if any(buf is b for b in self._static):
+                # The same tensor in two input slots of one step: later calls may
+                # pass different tensors there, so each slot needs its own buffer.
+                buf = self.buffers.adopt(t, private=True)
+            self._static.append(buf)
         self._per_call = len(inputs) if per_call_inputs is None else int(per_call_inputs)
         self.captured = bool(capture)
         self.replays = 0
