@@ -290,17 +290,33 @@ def test_overlap_measures():
 
 # -- no host synchronisation in the sparse step ------------------------------------------
 
-def test_sparse_step_is_a_graph_capturable_function_of_tensors():
-    """fullgraph tracing fails on .item(), host syncs and data-dependent branches."""
+@pytest.mark.parametrize("kind", ["sparse", "full", "dense"])
+def test_every_step_is_a_graph_capturable_function_of_tensors(kind):
+    """fullgraph tracing fails on .item(), host syncs, data-dependent branches
+    and Python it cannot follow; each step kind must trace whole (the dynamo
+    frontend only: backend="eager", no code generation)."""
+    from sparse_wam_rt.pilot.engine import DenseStep, ProfiledStep
+
     policy = make_policy("fastwam-joint", core=3, anchors=2)
     inputs, noise = inputs_and_noise(policy)
     eng = policy.engine
+    torch._dynamo.reset()
     with torch.inference_mode():
         chunk = eng.run_chunk(inputs, noise)
-        step = eng.build_sparse_step(eng.adapter.prepare(inputs, unconditional=False), chunk.selection)
-        args = step.inputs(noise[0], noise[1], torch.tensor(0.5), torch.zeros_like(noise[0]))
+        ctx = eng.adapter.prepare(inputs, unconditional=False)
+        sigma = torch.tensor(0.5)
+        if kind == "sparse":
+            step = eng.build_sparse_step(ctx, chunk.selection)
+            args = step.inputs(noise[0], noise[1], sigma, torch.zeros_like(noise[0]))
+        elif kind == "full":
+            step = ProfiledStep(eng.adapter, ctx, eng.dense_attention, eng.sampler, eng.spec.num_layers, 1)
+            args = step.inputs(noise[0], noise[1], sigma, eng.alpha("cpu"))
+        else:
+            step = DenseStep(eng.adapter, ctx, eng.dense_attention, eng.sampler)
+            args = step.inputs(noise[0], noise[1], sigma)
         eager = step.fn(*args)
         traced = torch.compile(step.fn, backend="eager", fullgraph=True, dynamic=False)(*args)
+    assert len(eager) == len(traced)
     assert all(torch.equal(a, b) for a, b in zip(eager, traced))
 
 
