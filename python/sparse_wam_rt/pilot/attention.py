@@ -16,6 +16,7 @@ data-dependent control flow (graph-capturable).
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -112,9 +113,11 @@ class LayoutAttention:
         self.future = layout.bounds(layout.future.name)
 
     def with_profiler(self, profiler: ScoreProfiler | None) -> "LayoutAttention":
-        """The same layout and scale, reporting to ``profiler`` (call it
-        outside traced code: it rebuilds the plan)."""
-        return LayoutAttention(self.layout, self.scale, profiler)
+        """A copy sharing the plan, reporting to ``profiler`` (call it outside
+        traced code: dynamo does not trace ``copy.copy``)."""
+        twin = copy.copy(self)
+        twin.profiler = profiler
+        return twin
 
     def __call__(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale=None) -> torch.Tensor:
         n = self.layout.total

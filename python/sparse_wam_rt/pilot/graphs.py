@@ -136,7 +136,8 @@ def _warmup_stream(device: torch.device):
     """One side stream per device for every StaticStep's warm-up: libraries keep
     per-stream state (a cuBLAS workspace of tens of MB per stream on Hopper),
     so a new stream per recorded step would cost memory that stays allocated."""
-    key = torch.device(device).index if torch.device(device).index is not None else torch.cuda.current_device()
+    index = torch.device(device).index
+    key = torch.cuda.current_device() if index is None else index
     if key not in _WARMUP_STREAMS:
         _WARMUP_STREAMS[key] = torch.cuda.Stream(device=key)
     return _WARMUP_STREAMS[key]

@@ -59,6 +59,14 @@ _flash_failed = False
 _flash_native_gqa: bool | None = None
 
 
+def _kv_for_flash(k, v, rep: int):
+    """k, v as the flash op takes them: as they are, or repeated per query head
+    unless native GQA has been seen to work."""
+    if rep == 1 or _flash_native_gqa is True:
+        return k, v
+    return k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
+
+
 def _flash_with_lse(q, k, v, scale, cond_rows, a0, a1):
     """Flash attention and the float32 LSE (B, Nh, H) of the conditional branch's action rows."""
     out, lse = torch.ops.aten._scaled_dot_product_flash_attention(
@@ -90,22 +98,17 @@ def attention_with_action_lse(q, k, v, *, scale: float, action_rows: tuple[int, 
     if _flash_capable(q):
         rep = q.shape[1] // k.shape[1]
         if torch.compiler.is_compiling():  # traced: no try/except; native GQA only once proven eagerly
-            if rep > 1 and _flash_native_gqa is not True:
-                k, v = k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
-            return _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
+            return _flash_with_lse(q, *_kv_for_flash(k, v, rep), scale, cond_rows, a0, a1)
         try:
-            if rep == 1 or _flash_native_gqa is not False:
-                try:  # GQA: the flash kernel reads each kv head for its group, no repeated copies
+            if rep > 1 and _flash_native_gqa is None:
+                # First GQA call: does this build's flash kernel take fewer kv heads?
+                try:
                     out = _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
-                    if rep > 1:
-                        _flash_native_gqa = True
+                    _flash_native_gqa = True
                     return out
                 except RuntimeError:
-                    if rep == 1:
-                        raise
                     _flash_native_gqa = False
-            return _flash_with_lse(q, k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1),
-                                   scale, cond_rows, a0, a1)
+            return _flash_with_lse(q, *_kv_for_flash(k, v, rep), scale, cond_rows, a0, a1)
         except RuntimeError as err:  # e.g. an unsupported head dim on this GPU
             _flash_failed = True
             warnings.warn(f"flash SDPA with log-sum-exp failed ({err}); computing the action-row LSE "
