@@ -63,9 +63,12 @@ for B, N, M, D, dtype in ((2, 300, 180, 3072, torch.bfloat16), (1, 64, 33, 4104,
     bad[0, 0], bad[0, -1] = N + 5, -1
     p = torch.ops.sparse_wam_rt.pack_tokens(x, bad)
     torch.ops.sparse_wam_rt.scatter_merge(p, x, bad)
-# select_tokens at the paper's Edge shape and with more frames than a block has warps for.
+# select_tokens at the paper's Edge shape, with 16 frames in bf16,
 swr.select_tokens(torch.rand(2, 28, 8, 340, device=dev), core=80, anchors=104, informative_layers=6)
 swr.select_tokens(torch.rand(1, 6, 16, 97, device=dev).bfloat16(), core=20, anchors=30, informative_layers=4)
+# ... and past the shared-memory staging limits (keys read from global memory).
+swr.select_tokens(torch.rand(1, 3, 16, 10000, device=dev), core=900, anchors=1100)
+swr.select_tokens(torch.rand(1, 2, 2, 14000, device=dev), core=500, anchors=700)
 x = torch.randn(3, 40, 66, device=dev).to(torch.bfloat16)[..., 1:65].transpose(0, 1).contiguous().transpose(0, 1)
 idx = torch.randint(0, 40, (3, 11), device=dev)
 swr.pack_tokens(x, idx)

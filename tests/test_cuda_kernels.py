@@ -295,6 +295,22 @@ def test_select_work_split_edges(g, shape, core, anchors, k_layer):
     assert torch.equal(got, expected)
 
 
+# The selection kernels stage their inputs in shared memory where they fit and
+# fall back to global-memory reads where they do not (values: fewer positions
+# per block; core and anchors: keys read in place). Shapes past each limit on
+# an H100 (227 KiB per block).
+@pytest.mark.parametrize("shape,core,anchors", [
+    ((1, 3, 16, 10000), 900, 1100),  # anchor keys + core flags do not fit: anchors read global
+    ((1, 2, 2, 14000), 500, 700),    # pool and core keys do not fit: core reads global
+    ((1, 64, 40, 50), 10, 10),       # the values tile holds 16 positions, not 32
+])
+def test_select_past_shared_memory_staging(g, shape, core, anchors):
+    s = torch.rand(*shape, generator=g) ** 3
+    got, expected = select_both(s, core=core, anchors=anchors, informative_layers=6)
+    check_rows(got, shape[3], core + anchors)
+    assert torch.equal(got, expected)
+
+
 def test_select_at_every_range_limit_vs_cpu_kernel(g):
     # B = 16, L = 64, F = 16, Ns = 4096 at once; the CPU kernel matches the
     # reference bit for bit.

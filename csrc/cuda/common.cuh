@@ -46,6 +46,24 @@ __device__ __forceinline__ uint4 ld_stream_v4(const void* p) {
   return r;
 }
 
+// ---- programmatic dependent launch (sm_90+; no-ops elsewhere) ---------------------
+// A kernel launched with the programmatic-serialization attribute (launch.h,
+// launch_dependent) may start before its predecessor in the stream has
+// finished: pdl_wait() blocks until that predecessor has completed and its
+// writes are visible, so everything that reads the predecessor's output must
+// come after it. pdl_launch_dependents() lets the next such kernel start; it
+// never weakens the next kernel's pdl_wait().
+__device__ __forceinline__ void pdl_wait() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile("griddepcontrol.wait;" ::: "memory");
+#endif
+}
+__device__ __forceinline__ void pdl_launch_dependents() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile("griddepcontrol.launch_dependents;" :::);
+#endif
+}
+
 // ---- warp reductions (fixed xor-tree order: deterministic) ---------------------
 __device__ __forceinline__ double warp_sum(double v) {
 #pragma unroll

@@ -10,6 +10,7 @@
 #include <cuda_runtime.h>
 
 #include <cstdint>
+#include <utility>
 
 namespace sparse_wam_rt {
 namespace cuda {
@@ -18,17 +19,58 @@ inline void check_cuda_tensor(const char* name, const at::Tensor& t) {
   TORCH_CHECK(t.is_cuda(), name, " must be a CUDA tensor, got device ", t.device());
 }
 
-// Multiprocessor count of `device`, read once per device (no stream work, so
-// it is safe during graph capture).
-inline int sm_count(int device) {
+// A device attribute of `device`, read once per device (no stream work, so
+// it is safe during graph capture); `fallback` where it cannot be read.
+template <cudaDeviceAttr Attr>
+int device_attribute(int device, int fallback) {
   static int cached[64] = {0};
-  if (device < 0 || device >= 64) return 132;
+  if (device < 0 || device >= 64) return fallback;
   if (cached[device] == 0) {
     int n = 0;
-    C10_CUDA_CHECK(cudaDeviceGetAttribute(&n, cudaDevAttrMultiProcessorCount, device));
-    cached[device] = n > 0 ? n : 1;
+    C10_CUDA_CHECK(cudaDeviceGetAttribute(&n, Attr, device));
+    cached[device] = n > 0 ? n : fallback;
   }
   return cached[device];
+}
+
+// Multiprocessor count of `device`.
+inline int sm_count(int device) {
+  return device_attribute<cudaDevAttrMultiProcessorCount>(device, 132);
+}
+
+// Dynamic shared memory one block may use on `device` (opt-in maximum).
+inline size_t max_dynamic_smem(int device) {
+  return static_cast<size_t>(
+      device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>(device, 48 * 1024));
+}
+
+// Launches `kernel` on `stream` with programmatic stream serialization: it may
+// start while the previous kernel in the stream is still running, and must
+// call pdl_wait() (common.cuh) before it reads that kernel's output. Works
+// under CUDA-graph capture (the edge becomes a programmatic dependency).
+template <typename... Params, typename... Args>
+void launch_dependent(void (*kernel)(Params...), dim3 grid, dim3 block, size_t smem,
+                      cudaStream_t stream, Args&&... args) {
+  cudaLaunchAttribute attr[1];
+  attr[0].id = cudaLaunchAttributeProgrammaticStreamSerialization;
+  attr[0].val.programmaticStreamSerializationAllowed = 1;
+  cudaLaunchConfig_t config{};
+  config.gridDim = grid;
+  config.blockDim = block;
+  config.dynamicSmemBytes = smem;
+  config.stream = stream;
+  config.attrs = attr;
+  config.numAttrs = 1;
+  C10_CUDA_CHECK(cudaLaunchKernelEx(&config, kernel, std::forward<Args>(args)...));
+}
+
+// Lets `kernel` use `smem` bytes of dynamic shared memory where that is more
+// than the default 48 KiB (a host-side attribute: no stream work).
+template <typename Kernel>
+void allow_dynamic_smem(Kernel kernel, size_t smem) {
+  if (smem > 48 * 1024)
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                        static_cast<int>(smem)));
 }
 
 inline bool aligned16(const void* p) { return (reinterpret_cast<uintptr_t>(p) & 15u) == 0; }

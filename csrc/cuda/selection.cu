@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <limits>
+#include <type_traits>
 
 #include "checks.h"
 #include "cuda/launch.h"
@@ -13,7 +14,7 @@
 namespace sparse_wam_rt {
 namespace {
 
-constexpr int kThreads = 256;
+constexpr int kValuesThreads = 256;
 
 template <typename F>
 void dispatch_scores(const at::Tensor& s, F&& fn) {
@@ -45,7 +46,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> layer_quality_cuda(const at::Tens
   at::Tensor R = at::empty({B, L}, opts), E = at::empty({B, L}, opts), Q = at::empty({B, L}, opts);
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(scores.get_device()).stream();
   dispatch_scores(s, [&](auto* sp) {
-    cuda::quality_kernel<<<static_cast<unsigned>(B * L), kThreads, 0, stream>>>(
+    cuda::quality_kernel<<<static_cast<unsigned>(B * L), cuda::kQualityThreads, 0, stream>>>(
         sp, static_cast<int>(F), static_cast<int>(Ns), R.data_ptr<float>(), E.data_ptr<float>(),
         Q.data_ptr<float>(), nullptr);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
@@ -62,13 +63,22 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
   const int64_t B = s.size(0), L = s.size(1), F = s.size(2), Ns = s.size(3);
   const int64_t kept = core + anchors;
   const int k_layers = static_cast<int>(std::min<int64_t>(informative_layers, L));
-  // Positions per values_kernel block: 32 (coalesced), fewer for very many frames
-  // so that its shared tiles stay small.
-  const int TJ = F <= 64 ? 32 : (F <= 384 ? 8 : 1);
-  const size_t values_smem = sizeof(double) * L + 2 * sizeof(double) * F * TJ + sizeof(int) * L;
-  TORCH_CHECK(values_smem <= 48 * 1024, "select_tokens (CUDA): L = ", L, " layers and F = ", F,
-              " frames need too much shared memory");
-  TORCH_CHECK(2 * Ns <= 48 * 1024, "select_tokens (CUDA): Ns = ", Ns, " is too large (at most 24576)");
+  const int iF = static_cast<int>(F), iNs = static_cast<int>(Ns), iL = static_cast<int>(L);
+  const size_t smem_limit = cuda::max_dynamic_smem(scores.get_device());
+  // Positions per values_kernel block: 32 (coalesced rows), fewer where the
+  // staged tile (all layers x frames x positions) would not fit.
+  int TJ = 32;
+  while (TJ > 1 && cuda::values_smem_bytes(iL, iF, TJ) > smem_limit) TJ /= 2;
+  const size_t values_smem = cuda::values_smem_bytes(iL, iF, TJ);
+  TORCH_CHECK(values_smem <= smem_limit, "select_tokens (CUDA): L = ", L, " layers and F = ", F,
+              " frames need ", values_smem, " bytes of shared memory (at most ", smem_limit, ")");
+  // The ranking kernels stage their keys in shared memory where they fit.
+  const bool stage_core = cuda::core_smem_bytes(iNs, true) <= smem_limit;
+  const bool stage_anchors = cuda::anchors_smem_bytes(iF, iNs, true) <= smem_limit;
+  const size_t core_smem = cuda::core_smem_bytes(iNs, stage_core);
+  const size_t anchors_smem = cuda::anchors_smem_bytes(iF, iNs, stage_anchors);
+  TORCH_CHECK(core_smem <= smem_limit && anchors_smem <= smem_limit, "select_tokens (CUDA): Ns = ",
+              Ns, " is too large (shared memory)");
 
   at::Tensor out = at::empty({B, F, kept}, scores.options().dtype(at::kLong));
   // One workspace: Q (B*L doubles), V keys (B*F*Ns), max_f V keys (B*Ns), anchor
@@ -84,25 +94,27 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
   auto* core_flags = reinterpret_cast<uint8_t*>(stabkey + n_pos);
 
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(scores.get_device()).stream();
-  const int iF = static_cast<int>(F), iNs = static_cast<int>(Ns), iL = static_cast<int>(L);
+  // quality_kernel waits for whatever produced the scores (a plain launch);
+  // the next three are programmatic dependents of the one before.
   dispatch_scores(s, [&](auto* sp) {
-    cuda::quality_kernel<<<static_cast<unsigned>(B * L), kThreads, 0, stream>>>(
+    cuda::quality_kernel<<<static_cast<unsigned>(B * L), cuda::kQualityThreads, 0, stream>>>(
         sp, iF, iNs, nullptr, nullptr, nullptr, q64);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
-    const dim3 vgrid(cuda::ceil_div(Ns, TJ), static_cast<unsigned>(B));
-    cuda::values_kernel<<<vgrid, kThreads, values_smem, stream>>>(
-        sp, q64, iL, iF, iNs, k_layers, TJ, cv_penalty, vkey, maxkey, stabkey);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
+    auto* values = cuda::values_kernel<std::remove_const_t<std::remove_pointer_t<decltype(sp)>>>;
+    cuda::allow_dynamic_smem(values, values_smem);
+    cuda::launch_dependent(values, dim3(cuda::ceil_div(Ns, TJ), static_cast<unsigned>(B)),
+                           dim3(kValuesThreads), values_smem, stream, sp, q64, iL, iF, iNs,
+                           k_layers, TJ, cv_penalty, vkey, maxkey, stabkey);
   });
-  cuda::core_kernel<<<dim3(static_cast<unsigned>(F), static_cast<unsigned>(B)), kThreads,
-                      static_cast<size_t>(Ns), stream>>>(vkey, maxkey, iF, iNs,
-                                                         static_cast<int>(core),
-                                                         static_cast<int>(anchors), core_flags);
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
-  cuda::anchors_kernel<<<static_cast<unsigned>(B), kThreads, static_cast<size_t>(2 * Ns), stream>>>(
-      stabkey, core_flags, iF, iNs, static_cast<int>(anchors), static_cast<int>(kept),
-      reinterpret_cast<long long*>(out.data_ptr<int64_t>()));
-  C10_CUDA_KERNEL_LAUNCH_CHECK();
+  cuda::allow_dynamic_smem(cuda::core_kernel, core_smem);
+  cuda::launch_dependent(cuda::core_kernel, dim3(static_cast<unsigned>(F), static_cast<unsigned>(B)),
+                         dim3(cuda::kRankThreads), core_smem, stream, vkey, maxkey, iF, iNs,
+                         static_cast<int>(core), static_cast<int>(anchors), stage_core, core_flags);
+  cuda::allow_dynamic_smem(cuda::anchors_kernel, anchors_smem);
+  cuda::launch_dependent(cuda::anchors_kernel, dim3(static_cast<unsigned>(B)),
+                         dim3(cuda::kRankThreads), anchors_smem, stream, stabkey, core_flags, iF,
+                         iNs, static_cast<int>(anchors), static_cast<int>(kept), stage_anchors,
+                         reinterpret_cast<long long*>(out.data_ptr<int64_t>()));
   return out;
 }
 

@@ -14,7 +14,14 @@
 // block-wide radix select on the 64-bit keys plus an index-ordered scan for the
 // elements equal to the threshold.
 //
-// Four launches for select_tokens (one for layer_quality):
+// Four launches for select_tokens (one for layer_quality), chained with
+// programmatic dependent launch (PDL): each kernel lets the next one start
+// early, and the next one does what it can (staging its inputs) before it
+// waits for its predecessor's results (griddepcontrol.wait), so launch latency
+// and prologues overlap the previous kernel's tail. Every stage works from
+// shared memory: a global-memory read inside a dependent chain (a sum over
+// layers, a radix pass) costs an L2 round trip, and at these sizes those round
+// trips, not bandwidth or arithmetic, set the time.
 //   1. quality_kernel   grid B*L        R, E, Q per (sample, layer): Q as float64
 //   2. values_kernel    grid (tiles, B) V (core layers), V_all (all layers) per
 //                                       (f, j): order keys of V, of max_f V, and
@@ -37,43 +44,70 @@ __device__ __forceinline__ double load_sanitised(const T* p) {
 }
 
 // ---- 1. layer quality ---------------------------------------------------------------
-// One block per (b, l). Warp w handles frames w, w + nwarps, ...; frame mass
-// and entropy sums go lane-strided then through a fixed xor tree.
+// One block per (b, l), kQualityThreads threads. The warps form teams of
+// W = nwarps / F warps (at least 1); team t takes frames t, t + nteams, ...,
+// and inside a frame its warps take 32-position slices in turn. Frame mass and
+// entropy go lane-strided, through a fixed xor tree, then over the team's
+// warps in order; the frames then in team order: deterministic. F = 8 at 1024
+// threads gives each lane about Ns/128 float64 divide+log terms: the pass is
+// latency-bound, so the width is what matters.
+constexpr int kQualityThreads = 1024;
+
 template <typename T>
-__global__ void __launch_bounds__(256) quality_kernel(const T* __restrict__ scores, int F, int Ns,
-                                                      float* R, float* E, float* Q,
-                                                      double* Q64) {
-  __shared__ double warp_mass[32], warp_ent[32];
+__global__ void __launch_bounds__(kQualityThreads) quality_kernel(const T* __restrict__ scores,
+                                                                  int F, int Ns, float* R,
+                                                                  float* E, float* Q,
+                                                                  double* Q64) {
+  __shared__ double warp_part[32], team_mass[32], team_ent[32];
+  pdl_launch_dependents();  // the next kernel waits for this grid's completion anyway
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, nwarps = blockDim.x >> 5;
+  const int W = max(1, nwarps / F), nteams = nwarps / W;
+  const int team = warp / W, u = warp % W;
   const long long bl = blockIdx.x;
   const T* s = scores + bl * F * Ns;
-  double my_mass = 0.0, my_ent = 0.0;  // this warp's frames, in order (lane 0's copy is used)
-  for (int f = warp; f < F; f += nwarps) {
+  double my_mass = 0.0, my_ent = 0.0;  // this team's frames, in order
+  for (int f0 = 0; f0 < F; f0 += nteams) {  // every thread runs the same rounds (barriers)
+    const int f = f0 + team;
+    const bool active = team < nteams && f < F;
     const T* row = s + (long long)f * Ns;
     double m = 0.0;
-    for (int j = lane; j < Ns; j += 32) m = __dadd_rn(m, load_sanitised(row + j));
+    if (active)
+      for (int j = u * 32 + lane; j < Ns; j += W * 32) m = __dadd_rn(m, load_sanitised(row + j));
     m = warp_sum(m);
+    if (lane == 0) warp_part[warp] = m;
+    __syncthreads();
+    double fm = 0.0;
+    if (active)
+      for (int v = 0; v < W; ++v) fm = __dadd_rn(fm, warp_part[team * W + v]);
+    __syncthreads();  // warp_part is rewritten below
     double e = 0.0;
-    if (m > 0.0) {
-      for (int j = lane; j < Ns; j += 32) {
-        const double sb = __ddiv_rn(load_sanitised(row + j), m);
+    if (active && fm > 0.0)
+      for (int j = u * 32 + lane; j < Ns; j += W * 32) {
+        const double sb = __ddiv_rn(load_sanitised(row + j), fm);
         if (sb > 0.0) e = __dadd_rn(e, __dmul_rn(sb, log(sb)));
       }
-      e = warp_sum(e);
+    e = warp_sum(e);
+    if (lane == 0) warp_part[warp] = e;
+    __syncthreads();
+    double fe = 0.0;
+    if (active)
+      for (int v = 0; v < W; ++v) fe = __dadd_rn(fe, warp_part[team * W + v]);
+    __syncthreads();
+    if (active) {
+      my_mass = __dadd_rn(my_mass, fm);
+      my_ent = __dadd_rn(my_ent, fe);
     }
-    my_mass = __dadd_rn(my_mass, m);
-    my_ent = __dadd_rn(my_ent, e);
   }
-  if (lane == 0) {
-    warp_mass[warp] = my_mass;
-    warp_ent[warp] = my_ent;
+  if (u == 0 && lane == 0 && team < nteams) {
+    team_mass[team] = my_mass;
+    team_ent[team] = my_ent;
   }
   __syncthreads();
   if (threadIdx.x == 0) {
     double total = 0.0, ent = 0.0;
-    for (int w = 0; w < nwarps; ++w) {
-      total = __dadd_rn(total, warp_mass[w]);
-      ent = __dadd_rn(ent, warp_ent[w]);
+    for (int t = 0; t < nteams; ++t) {
+      total = __dadd_rn(total, team_mass[t]);
+      ent = __dadd_rn(ent, team_ent[t]);
     }
     const double norm = Ns > 1 ? __dmul_rn(static_cast<double>(F), log(static_cast<double>(Ns))) : 1.0;
     const double r = __ddiv_rn(total, static_cast<double>(F));
@@ -88,7 +122,19 @@ __global__ void __launch_bounds__(256) quality_kernel(const T* __restrict__ scor
 
 // ---- 2. V, V_all and the per-position keys ---------------------------------------------
 // Block (tile of TJ positions, sample b). Dynamic shared memory:
-//   double Qs[L]; double vall[F*TJ]; unsigned long long vk[F*TJ]; int order[L].
+//   float tile[L][F*TJ]; double Qs[L]; double vall[F*TJ];
+//   unsigned long long vk[F*TJ]; int order[L].
+// The block first stages its tile of the scores (all layers) with independent,
+// coalesced loads, before waiting for quality_kernel (PDL: the staging overlaps
+// it); the ordered sums over layers then read shared memory. (Summing straight
+// from global memory made each of the L + K_layer terms one dependent L2 round
+// trip.) The tile holds the scores converted to float, which is exact for
+// fp32/fp16/bf16 inputs; sanitising happens on use, as in load_sanitised.
+inline size_t values_smem_bytes(int L, int F, int TJ) {
+  return sizeof(float) * static_cast<size_t>(L) * F * TJ + sizeof(double) * L +
+         2 * sizeof(double) * static_cast<size_t>(F) * TJ + sizeof(int) * L;
+}
+
 template <typename T>
 __global__ void __launch_bounds__(256) values_kernel(const T* __restrict__ scores,
                                                      const double* __restrict__ Q64, int L, int F,
@@ -97,14 +143,24 @@ __global__ void __launch_bounds__(256) values_kernel(const T* __restrict__ score
                                                      unsigned long long* maxkey,
                                                      unsigned long long* stabkey) {
   extern __shared__ unsigned long long smem_u64[];
+  const int P = F * TJ;  // positions (f, j) of this block
   double* Qs = reinterpret_cast<double*>(smem_u64);
   double* vall = Qs + L;
-  unsigned long long* vk = reinterpret_cast<unsigned long long*>(vall + F * TJ);
-  int* order = reinterpret_cast<int*>(vk + F * TJ);
+  unsigned long long* vk = reinterpret_cast<unsigned long long*>(vall + P);
+  float* tile = reinterpret_cast<float*>(vk + P);
+  int* order = reinterpret_cast<int*>(tile + static_cast<size_t>(L) * P);
   __shared__ double tot_core, tot_all;
 
   const int b = blockIdx.y;
   const int j0 = blockIdx.x * TJ;
+  const long long layer_stride = (long long)F * Ns;
+  const T* sb = scores + (long long)b * L * layer_stride;
+  for (int i = threadIdx.x; i < L * P; i += blockDim.x) {
+    const int l = i / P, pidx = i - l * P, f = pidx / TJ, j = j0 + (pidx - f * TJ);
+    tile[i] = j < Ns ? to_float(sb[l * layer_stride + (long long)f * Ns + j]) : 0.f;
+  }
+  pdl_launch_dependents();
+  pdl_wait();  // Q64 comes from quality_kernel
   for (int l = threadIdx.x; l < L; l += blockDim.x) Qs[l] = Q64[(long long)b * L + l];
   __syncthreads();
   // Rank of each layer by Q (ties to the lower layer): order[rank] = layer.
@@ -123,33 +179,26 @@ __global__ void __launch_bounds__(256) values_kernel(const T* __restrict__ score
   }
   __syncthreads();
 
-  const long long layer_stride = (long long)F * Ns;
-  const T* sb = scores + (long long)b * L * layer_stride;
   const double tc = tot_core, ta = tot_all;
-  for (int pidx = threadIdx.x; pidx < F * TJ; pidx += blockDim.x) {
-    const int f = pidx / TJ, jl = pidx % TJ, j = j0 + jl;
+  for (int pidx = threadIdx.x; pidx < P; pidx += blockDim.x) {
+    const int f = pidx / TJ, j = j0 + pidx % TJ;
     if (j >= Ns) continue;
-    const T* col = sb + (long long)f * Ns + j;
+    const float* col = tile + pidx;  // layer l at col[l * P]
+    auto at = [&](int l) { return sanitised_score(static_cast<double>(col[l * P])); };
     // reference: (q_sel[:, None, None] * s_sel).sum(0) / q_sel.sum(), or s_sel.mean(0)
     double v, va;
     if (tc != 0.0) {
-      v = ordered_sum(k_layers, [&](int r) {
-        const int l = order[r];
-        return __dmul_rn(Qs[l], load_sanitised(col + l * layer_stride));
-      });
+      v = ordered_sum(k_layers, [&](int r) { return __dmul_rn(Qs[order[r]], at(order[r])); });
       v = __ddiv_rn(v, tc);
     } else {
-      v = ordered_sum(k_layers,
-                          [&](int r) { return load_sanitised(col + order[r] * layer_stride); });
+      v = ordered_sum(k_layers, [&](int r) { return at(order[r]); });
       v = __ddiv_rn(v, static_cast<double>(k_layers));
     }
     if (ta != 0.0) {
-      va = ordered_sum(L, [&](int l) {
-        return __dmul_rn(Qs[l], load_sanitised(col + l * layer_stride));
-      });
+      va = ordered_sum(L, [&](int l) { return __dmul_rn(Qs[l], at(l)); });
       va = __ddiv_rn(va, ta);
     } else {
-      va = ordered_sum(L, [&](int l) { return load_sanitised(col + l * layer_stride); });
+      va = ordered_sum(L, [&](int l) { return at(l); });
       va = __ddiv_rn(va, static_cast<double>(L));
     }
     const unsigned long long key = order_key(v);
@@ -340,47 +389,96 @@ __device__ void block_top_k(int n, int k, Cand cand, Key key, Store store, TopKS
 }
 
 // ---- 3. pool and core tokens of frame f ---------------------------------------------------
-// Block (f, b); dynamic shared memory: Ns bytes (pool membership).
-__global__ void __launch_bounds__(256) core_kernel(const unsigned long long* __restrict__ vkey,
-                                                   const unsigned long long* __restrict__ maxkey,
-                                                   int F, int Ns, int core, int anchors,
-                                                   uint8_t* core_flags) {
-  extern __shared__ uint8_t pool[];
+// Block (f, b), kRankThreads threads. Dynamic shared memory: Ns bytes (pool
+// membership), then, when `stage`, the two key rows (2 * Ns * 8 bytes): the
+// radix passes of block_top_k then read shared memory instead of making one L2
+// round trip each. Without `stage` (very large Ns) they read global memory.
+constexpr int kRankThreads = 512;
+
+inline size_t core_smem_bytes(int Ns, bool stage) {
+  return (stage ? 2 * sizeof(unsigned long long) * static_cast<size_t>(Ns) : 0) +
+         static_cast<size_t>(Ns);
+}
+
+__global__ void __launch_bounds__(kRankThreads) core_kernel(const unsigned long long* __restrict__ vkey,
+                                                            const unsigned long long* __restrict__ maxkey,
+                                                            int F, int Ns, int core, int anchors,
+                                                            bool stage, uint8_t* core_flags) {
+  extern __shared__ unsigned long long core_smem[];
   __shared__ TopKShared s;
   const int f = blockIdx.x, b = blockIdx.y;
+  pdl_launch_dependents();
+  pdl_wait();  // vkey / maxkey come from values_kernel
   const unsigned long long* mk = maxkey + (long long)b * Ns;
   const unsigned long long* vk = vkey + ((long long)b * F + f) * Ns;
+  uint8_t* pool;
+  if (stage) {
+    unsigned long long* smk = core_smem;
+    unsigned long long* svk = core_smem + Ns;
+    for (int j = threadIdx.x; j < Ns; j += blockDim.x) {
+      smk[j] = __ldg(mk + j);
+      svk[j] = __ldg(vk + j);
+    }
+    mk = smk;
+    vk = svk;
+    pool = reinterpret_cast<uint8_t*>(core_smem + 2 * Ns);
+    __syncthreads();
+  } else {
+    pool = reinterpret_cast<uint8_t*>(core_smem);
+  }
   uint8_t* out = core_flags + ((long long)b * F + f) * Ns;
   block_top_k(
-      Ns, Ns - anchors, [](int) { return true; }, [&](int j) { return __ldg(mk + j); },
+      Ns, Ns - anchors, [](int) { return true; }, [&](int j) { return mk[j]; },
       [&](int j, bool sel) { pool[j] = sel ? 1 : 0; }, s);
   __syncthreads();
   block_top_k(
-      Ns, core, [&](int j) { return pool[j] != 0; }, [&](int j) { return __ldg(vk + j); },
+      Ns, core, [&](int j) { return pool[j] != 0; }, [&](int j) { return vk[j]; },
       [&](int j, bool sel) { out[j] = sel ? 1 : 0; }, s);
 }
 
 // ---- 4. anchors and the output rows ----------------------------------------------------------
-// Block b; dynamic shared memory: 2*Ns bytes (free positions, anchors).
-__global__ void __launch_bounds__(256) anchors_kernel(const unsigned long long* __restrict__ stabkey,
-                                                      const uint8_t* __restrict__ core_flags,
-                                                      int F, int Ns, int anchors, int kept,
-                                                      long long* out) {
-  extern __shared__ uint8_t flags[];
-  uint8_t* is_free = flags;
-  uint8_t* is_anchor = flags + Ns;
+// Block b, kRankThreads threads. Dynamic shared memory: when `stage`, the
+// anchor keys (Ns * 8 bytes) and the sample's core flags (F * Ns bytes), then
+// free-position and anchor flags (2 * Ns bytes).
+inline size_t anchors_smem_bytes(int F, int Ns, bool stage) {
+  return (stage ? (sizeof(unsigned long long) + static_cast<size_t>(F)) * Ns : 0) +
+         2 * static_cast<size_t>(Ns);
+}
+
+__global__ void __launch_bounds__(kRankThreads) anchors_kernel(const unsigned long long* __restrict__ stabkey,
+                                                               const uint8_t* __restrict__ core_flags,
+                                                               int F, int Ns, int anchors, int kept,
+                                                               bool stage, long long* out) {
+  extern __shared__ unsigned long long anchor_smem[];
   __shared__ TopKShared s;
   const int b = blockIdx.x;
+  pdl_launch_dependents();
+  pdl_wait();  // stabkey from values_kernel, core flags from core_kernel
+  const unsigned long long* sk = stabkey + (long long)b * Ns;
   const uint8_t* cf = core_flags + (long long)b * F * Ns;
+  uint8_t* flags;
+  if (stage) {
+    unsigned long long* ssk = anchor_smem;
+    uint8_t* scf = reinterpret_cast<uint8_t*>(anchor_smem + Ns);
+    for (int j = threadIdx.x; j < Ns; j += blockDim.x) ssk[j] = __ldg(sk + j);
+    for (int i = threadIdx.x; i < F * Ns; i += blockDim.x) scf[i] = cf[i];
+    sk = ssk;
+    cf = scf;
+    flags = scf + static_cast<size_t>(F) * Ns;
+    __syncthreads();
+  } else {
+    flags = reinterpret_cast<uint8_t*>(anchor_smem);
+  }
+  uint8_t* is_free = flags;
+  uint8_t* is_anchor = flags + Ns;
   for (int j = threadIdx.x; j < Ns; j += blockDim.x) {
     uint8_t taken = 0;
     for (int f = 0; f < F; ++f) taken |= cf[(long long)f * Ns + j];
     is_free[j] = taken ? 0 : 1;
   }
   __syncthreads();
-  const unsigned long long* sk = stabkey + (long long)b * Ns;
   block_top_k(
-      Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return __ldg(sk + j); },
+      Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return sk[j]; },
       [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; }, s);
   __syncthreads();
   // Frame f keeps core(f) | anchors, emitted in ascending order by a ballot scan.
