@@ -70,29 +70,28 @@ __global__ void __launch_bounds__(kQualityThreads) quality_kernel(const T* __res
     const int f = f0 + team;
     const bool active = team < nteams && f < F;
     const T* row = s + (long long)f * Ns;
+    // The sum of one value per lane over the team's warps (xor tree, then warps in order).
+    auto team_sum = [&](double x) {
+      x = warp_sum(x);
+      if (lane == 0) warp_part[warp] = x;
+      __syncthreads();
+      double t = 0.0;
+      if (active)
+        for (int v = 0; v < W; ++v) t = __dadd_rn(t, warp_part[team * W + v]);
+      __syncthreads();  // warp_part is rewritten by the next call
+      return t;
+    };
     double m = 0.0;
     if (active)
       for (int j = u * 32 + lane; j < Ns; j += W * 32) m = __dadd_rn(m, load_sanitised(row + j));
-    m = warp_sum(m);
-    if (lane == 0) warp_part[warp] = m;
-    __syncthreads();
-    double fm = 0.0;
-    if (active)
-      for (int v = 0; v < W; ++v) fm = __dadd_rn(fm, warp_part[team * W + v]);
-    __syncthreads();  // warp_part is rewritten below
+    const double fm = team_sum(m);
     double e = 0.0;
     if (active && fm > 0.0)
       for (int j = u * 32 + lane; j < Ns; j += W * 32) {
         const double sb = __ddiv_rn(load_sanitised(row + j), fm);
         if (sb > 0.0) e = __dadd_rn(e, __dmul_rn(sb, log(sb)));
       }
-    e = warp_sum(e);
-    if (lane == 0) warp_part[warp] = e;
-    __syncthreads();
-    double fe = 0.0;
-    if (active)
-      for (int v = 0; v < W; ++v) fe = __dadd_rn(fe, warp_part[team * W + v]);
-    __syncthreads();
+    const double fe = team_sum(e);
     if (active) {
       my_mass = __dadd_rn(my_mass, fm);
       my_ent = __dadd_rn(my_ent, fe);
