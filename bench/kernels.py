@@ -51,6 +51,7 @@ LARGE = dict(Nh=32, Nkv=8, d=128, F=8, Ns=4096, B=2, H=32)
 LARGE_CPU = dict(Nh=8, Nkv=2, d=128, F=8, Ns=1024, B=1, H=32)  # what a 2-core machine can do
 PACK = dict(B=2, N=3000, D=3072, frac=0.6)
 
+SECTIONS = ("scoring", "selection", "packing", "chunk")
 TARGETS = {
     "scores_large_pct_copy": (">=", 70.0, "scoring at the large shape, % of copy bandwidth"),
     "scores_paper_speedup": (">=", 20.0, "scoring at each paper shape, x faster than the reference"),
@@ -261,9 +262,15 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="fewer repetitions, smaller large shape")
     ap.add_argument("--json", metavar="PATH", help="write all numbers as JSON")
     ap.add_argument("--no-dense", action="store_true", help="skip the dense block-stack forwards")
+    ap.add_argument("--sections", default=",".join(SECTIONS),
+                    help=f"comma-separated subset of {','.join(SECTIONS)} (default: all); targets of "
+                         "sections left out read n/a")
     ap.add_argument("--profile", action="store_true",
                     help="also print per-kernel device times (torch.profiler) of a few calls")
     args = ap.parse_args(argv)
+    sections = {x.strip() for x in args.sections.split(",") if x.strip()}
+    if not sections or sections - set(SECTIONS):
+        ap.error(f"--sections: expected a subset of {','.join(SECTIONS)}, got {args.sections!r}")
     device = torch.device(args.device)
     if device.type == "cuda" and not (torch.cuda.is_available() and swr.cuda_kernels_built()):
         sys.exit("--device cuda needs a GPU and a build with the CUDA kernels")
@@ -295,7 +302,7 @@ def main(argv=None):
         return row
 
     # ---- scoring: one layer at each paper shape, and the large shape ------------
-    for name, c in PRESETS.items():
+    for name, c in PRESETS.items() if "scoring" in sections else ():
         q, k, lse, alpha = scoring_inputs(c, device)
         nb = score_bytes(q, k, lse, c["B"] * c["F"] * c["Ns"])
         record("action_future_scores", f"{name} B{c['B']} Nh{c['Nh']}/{c['Nkv']} F{c['F']} Ns{c['Ns']}", nb,
@@ -303,7 +310,7 @@ def main(argv=None):
                lambda: ref.action_future_scores(q, k, lse, alpha))
         del q, k, lse, alpha
     large = LARGE if device.type == "cuda" else LARGE_CPU
-    for layout in ("contiguous", "strided"):
+    for layout in ("contiguous", "strided") if "scoring" in sections else ():
         q, k, lse, alpha = scoring_inputs(large, device, layout=layout)
         nb = score_bytes(q, k, lse, large["B"] * large["F"] * large["Ns"])
         tag = "large" if device.type == "cuda" else "large/cpu-sized"
@@ -316,7 +323,7 @@ def main(argv=None):
             torch.cuda.empty_cache()
 
     # ---- quality and selection: a whole chunk (all layers) -------------------------
-    for name, c in PRESETS.items():
+    for name, c in PRESETS.items() if "selection" in sections else ():
         s = selection_scores(c, device)
         s_cpu = s.cpu()
         shape = f"{name} B{c['B']} L{c['L']} F{c['F']} Ns{c['Ns']}"
@@ -393,7 +400,9 @@ def main(argv=None):
             del src, dst
         return r1, r2
 
-    pack_row, merge_row = pack_merge(PACK["B"], PACK["N"], PACK["D"], int(PACK["N"] * PACK["frac"]), "bench")
+    pack_row = merge_row = None
+    if "packing" in sections:
+        pack_row, merge_row = pack_merge(PACK["B"], PACK["N"], PACK["D"], int(PACK["N"] * PACK["frac"]), "bench")
 
     # ---- per-chunk Pilot work vs one dense forward -----------------------------------
     # The whole chunk's Pilot work as one unit: scoring of every layer (each layer
@@ -401,7 +410,7 @@ def main(argv=None):
     # pack and one merge of the future tokens at D = hidden. Timed as a CUDA graph
     # replay (L2 flushed before each replay, not between layers) and eagerly.
     chunk = []
-    for name, c in PRESETS.items():
+    for name, c in PRESETS.items() if "chunk" in sections else ():
         if device.type != "cuda":  # nothing to compare with on the CPU (no dense forward there)
             break
         B, F, Ns, L, T = c["B"], c["F"], c["Ns"], c["L"], c["T"]
@@ -478,17 +487,26 @@ def main(argv=None):
         met = None if value is None else {">=": value >= thr, "<=": value <= thr, "<": value < thr}[op]
         return dict(key=key, what=what, value=value, threshold=f"{op} {thr:g}", met=met, detail=detail)
 
-    large_row = next(r for r in rows if r["shape"].startswith("large") and "contiguous" in r["shape"])
+    def first(op, prefix, *, contains=""):
+        return next((r for r in rows if r["op"] == op and r["shape"].startswith(prefix) and contains in r["shape"]),
+                    None)
+
+    def row_target(key, row, field, detail=""):
+        if row is None:
+            return target(key, None, "not measured (section left out)")
+        return target(key, row[field], detail or row["shape"])
+
+    large_row = first("action_future_scores", "large", contains="contiguous")
     paper_scores = [r for r in rows if r["op"] == "action_future_scores" and r["shape"].split()[0] in PRESETS]
-    edge_sel = next(r for r in rows if r["op"] == "select_tokens" and r["shape"].startswith("edge"))
+    edge_sel = first("select_tokens", "edge")
     targets = [
-        target("scores_large_pct_copy", large_row["pct_copy"] if device.type == "cuda" else None,
-               large_row["shape"] + ("" if device.type == "cuda" else " (not the target shape on cpu)")),
-        *[target("scores_paper_speedup", r["speedup"], r["shape"]) for r in paper_scores],
-        target("select_edge_us", edge_sel["kernel_us"],
-               f"eager do_bench median; graph replay {edge_sel['graph_us']}"),
-        target("pack_pct_copy", pack_row["pct_copy"], pack_row["shape"]),
-        target("merge_pct_copy", merge_row["pct_copy"], merge_row["shape"]),
+        row_target("scores_large_pct_copy", large_row if device.type == "cuda" else None, "pct_copy"),
+        *([target("scores_paper_speedup", r["speedup"], r["shape"]) for r in paper_scores]
+          or [row_target("scores_paper_speedup", None, "speedup")]),
+        row_target("select_edge_us", edge_sel, "kernel_us",
+                   edge_sel and f"eager do_bench median; graph replay {edge_sel['graph_us']}"),
+        row_target("pack_pct_copy", pack_row, "pct_copy"),
+        row_target("merge_pct_copy", merge_row, "pct_copy"),
         *([target("pilot_chunk_pct_dense", e["pct_dense"], e["preset"]) for e in chunk]
           or [target("pilot_chunk_pct_dense", None, "not measured")]),
     ]
