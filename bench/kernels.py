@@ -491,20 +491,21 @@ def main(argv=None):
         return next((r for r in rows if r["op"] == op and r["shape"].startswith(prefix) and contains in r["shape"]),
                     None)
 
-    def row_target(key, row, field, detail=""):
+    def row_target(key, row, field, describe=lambda r: r["shape"]):
         if row is None:
             return target(key, None, "not measured (section left out)")
-        return target(key, row[field], detail or row["shape"])
+        return target(key, row[field], describe(row))
 
     large_row = first("action_future_scores", "large", contains="contiguous")
     paper_scores = [r for r in rows if r["op"] == "action_future_scores" and r["shape"].split()[0] in PRESETS]
     edge_sel = first("select_tokens", "edge")
     targets = [
-        row_target("scores_large_pct_copy", large_row if device.type == "cuda" else None, "pct_copy"),
+        row_target("scores_large_pct_copy", large_row, "pct_copy",
+                   lambda r: r["shape"] + ("" if device.type == "cuda" else " (not the target shape on cpu)")),
         *([target("scores_paper_speedup", r["speedup"], r["shape"]) for r in paper_scores]
           or [row_target("scores_paper_speedup", None, "speedup")]),
         row_target("select_edge_us", edge_sel, "kernel_us",
-                   edge_sel and f"eager do_bench median; graph replay {edge_sel['graph_us']}"),
+                   lambda r: f"eager do_bench median; graph replay {r['graph_us']}"),
         row_target("pack_pct_copy", pack_row, "pct_copy"),
         row_target("merge_pct_copy", merge_row, "pct_copy"),
         *([target("pilot_chunk_pct_dense", e["pct_dense"], e["preset"]) for e in chunk]

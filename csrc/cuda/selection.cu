@@ -14,8 +14,6 @@
 namespace sparse_wam_rt {
 namespace {
 
-constexpr int kValuesThreads = 256;
-
 template <typename F>
 void dispatch_scores(const at::Tensor& s, F&& fn) {
   switch (s.scalar_type()) {
@@ -103,7 +101,7 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
     auto* values = cuda::values_kernel<std::remove_const_t<std::remove_pointer_t<decltype(sp)>>>;
     cuda::allow_dynamic_smem(values, values_smem);
     cuda::launch_dependent(values, dim3(cuda::ceil_div(Ns, TJ), static_cast<unsigned>(B)),
-                           dim3(kValuesThreads), values_smem, stream, sp, q64, iL, iF, iNs,
+                           dim3(cuda::kValuesThreads), values_smem, stream, sp, q64, iL, iF, iNs,
                            k_layers, TJ, cv_penalty, vkey, maxkey, stabkey);
   });
   cuda::allow_dynamic_smem(cuda::core_kernel, core_smem);

@@ -120,22 +120,25 @@ __global__ void __launch_bounds__(kQualityThreads) quality_kernel(const T* __res
 }
 
 // ---- 2. V, V_all and the per-position keys ---------------------------------------------
-// Block (tile of TJ positions, sample b). Dynamic shared memory:
-//   float tile[L][F*TJ]; double Qs[L]; double vall[F*TJ];
-//   unsigned long long vk[F*TJ]; int order[L].
+// Block (tile of TJ positions, sample b), kValuesThreads threads. Dynamic
+// shared memory, in this order (values_smem_bytes):
+//   double Qs[L]; double vall[F*TJ]; unsigned long long vk[F*TJ];
+//   float tile[L][F*TJ]; int order[L].
 // The block first stages its tile of the scores (all layers) with independent,
 // coalesced loads, before waiting for quality_kernel (PDL: the staging overlaps
 // it); the ordered sums over layers then read shared memory. (Summing straight
 // from global memory made each of the L + K_layer terms one dependent L2 round
 // trip.) The tile holds the scores converted to float, which is exact for
 // fp32/fp16/bf16 inputs; sanitising happens on use, as in load_sanitised.
+constexpr int kValuesThreads = 256;
+
 inline size_t values_smem_bytes(int L, int F, int TJ) {
   return sizeof(float) * static_cast<size_t>(L) * F * TJ + sizeof(double) * L +
          2 * sizeof(double) * static_cast<size_t>(F) * TJ + sizeof(int) * L;
 }
 
 template <typename T>
-__global__ void __launch_bounds__(256) values_kernel(const T* __restrict__ scores,
+__global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restrict__ scores,
                                                      const double* __restrict__ Q64, int L, int F,
                                                      int Ns, int k_layers, int TJ, double lam,
                                                      unsigned long long* vkey,
