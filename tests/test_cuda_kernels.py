@@ -9,6 +9,9 @@ Skipped without a GPU or without CUDA kernels in the build.
 """
 
 import math
+import os
+import subprocess
+import sys
 import zlib
 
 import pytest
@@ -309,6 +312,22 @@ def test_select_past_shared_memory_staging(g, shape, core, anchors):
     got, expected = select_both(s, core=core, anchors=anchors, informative_layers=6)
     check_rows(got, shape[3], core + anchors)
     assert torch.equal(got, expected)
+
+
+def test_select_with_programmatic_launch_off():
+    # SPARSE_WAM_RT_PDL=0 (read once per process, hence a fresh interpreter)
+    # launches the selection kernels one after the other; the result must not change.
+    code = (
+        "import torch, sparse_wam_rt as swr\n"
+        "g = torch.Generator().manual_seed(7)\n"
+        "s = torch.rand(2, 28, 8, 340, generator=g) ** 3\n"
+        "kw = dict(core=80, anchors=104, informative_layers=6)\n"
+        "got = swr.select_tokens(s.cuda(), **kw).cpu()\n"
+        "assert torch.equal(got, swr.select_tokens(s, **kw)), 'differs from the CPU kernel'\n"
+        "print('ok')\n")
+    env = dict(os.environ, SPARSE_WAM_RT_PDL="0")
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0 and run.stdout.strip() == "ok", run.stderr[-2000:]
 
 
 def test_select_at_every_range_limit_vs_cpu_kernel(g):

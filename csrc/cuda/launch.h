@@ -10,6 +10,8 @@
 #include <cuda_runtime.h>
 
 #include <cstdint>
+#include <cstdlib>
+#include <cstring>
 #include <utility>
 
 namespace sparse_wam_rt {
@@ -44,16 +46,29 @@ inline size_t max_dynamic_smem(int device) {
       device_attribute<cudaDevAttrMaxSharedMemoryPerBlockOptin>(device, 48 * 1024));
 }
 
+// Whether launch_dependent overlaps a kernel with its predecessor: on unless
+// the environment sets SPARSE_WAM_RT_PDL=0 (read once per process). Off, each
+// kernel starts after the previous one has finished, so a profiler shows each
+// kernel's own duration rather than spans that include the wait in pdl_wait().
+inline bool programmatic_launch_enabled() {
+  static const bool enabled = [] {
+    const char* v = std::getenv("SPARSE_WAM_RT_PDL");
+    return v == nullptr || std::strcmp(v, "0") != 0;
+  }();
+  return enabled;
+}
+
 // Launches `kernel` on `stream` with programmatic stream serialization: it may
 // start while the previous kernel in the stream is still running, and must
-// call pdl_wait() (common.cuh) before it reads that kernel's output. Works
-// under CUDA-graph capture (the edge becomes a programmatic dependency).
+// call pdl_wait() (common.cuh) before it reads that kernel's output (where
+// the launch is not programmatic, pdl_wait() returns at once). Works under
+// CUDA-graph capture (the edge becomes a programmatic dependency).
 template <typename... Params, typename... Args>
 void launch_dependent(void (*kernel)(Params...), dim3 grid, dim3 block, size_t smem,
                       cudaStream_t stream, Args&&... args) {
   cudaLaunchAttribute attr[1];
   attr[0].id = cudaLaunchAttributeProgrammaticStreamSerialization;
-  attr[0].val.programmaticStreamSerializationAllowed = 1;
+  attr[0].val.programmaticStreamSerializationAllowed = programmatic_launch_enabled() ? 1 : 0;
   cudaLaunchConfig_t config{};
   config.gridDim = grid;
   config.blockDim = block;
