@@ -502,7 +502,7 @@ def main(argv=None):
     targets = [
         row_target("scores_large_pct_copy", large_row, "pct_copy",
                    lambda r: r["shape"] + ("" if device.type == "cuda" else " (not the target shape on cpu)")),
-        *([target("scores_paper_speedup", r["speedup"], r["shape"]) for r in paper_scores]
+        *([row_target("scores_paper_speedup", r, "speedup") for r in paper_scores]
           or [row_target("scores_paper_speedup", None, "speedup")]),
         row_target("select_edge_us", edge_sel, "kernel_us",
                    lambda r: f"eager do_bench median; graph replay {r['graph_us']}"),

@@ -6,8 +6,8 @@
 # run cut short keeps them): the CUDA kernel tests, compute-sanitizer memcheck
 # and racecheck over every kernel, the kernel benchmark, the engine's CUDA
 # tests (graph replay and compiled steps vs eager), a profile of one dense
-# forward, the end-to-end benchmark per preset, and the whole suite; everything is teed into
-# $OUT/gpu_check.log (JSON next to it). A failing step is recorded and the
+# forward, the end-to-end benchmark per preset, and the whole suite. Everything
+# is teed into $OUT/gpu_check.log (JSON next to it). A failing step is recorded and the
 # script goes on; a summary table closes the log; the exit status is the number
 # of failed steps.
 #
@@ -129,27 +129,23 @@ EOF
   rm -f "$OUT/sass.txt"
 fi
 
-# ---- tests, sanitizers and benchmark, most important first (all against the installed wheel) --
+# ---- the steps, most important first (all against the installed wheel) -----------------------
 XDIST=$("$PYW" -c "import xdist" 2>/dev/null && echo "-n 8" || true)
 # The kernel tests: the CUDA-specific file and the device-parametrised op tests (CUDA cases).
 step cuda-tests 200 "$PYW" -m pytest tests/test_cuda_kernels.py tests/test_ops.py tests/test_selection_properties.py \
   -q -p no:cacheprovider -rfE --durations=8 $XDIST ${SWR_CUDA_K:+-k "$SWR_CUDA_K"}
-
-# ---- compute-sanitizer (memcheck, racecheck), the kernel benchmark, the engine tests, a forward
-# profile, e2e, the whole suite
+# compute-sanitizer over every kernel (scripts/sanitize_kernels.py), before any timing.
 SAN=$(command -v compute-sanitizer || echo /usr/local/cuda/bin/compute-sanitizer)
 if [ -x "$SAN" ]; then
-  step memcheck 120 "$SAN" --tool memcheck --error-exitcode 3 --report-api-errors no --print-limit 20 \
-    "$PYW" scripts/sanitize_kernels.py
+  for tool in memcheck racecheck; do
+    step "$tool" 120 "$SAN" --tool "$tool" --error-exitcode 3 --report-api-errors no --print-limit 20 \
+      "$PYW" scripts/sanitize_kernels.py
+  done
 else
   echo "compute-sanitizer not found"
   NAMES+=(sanitizer); RESULTS+=("MISSING"); SECS+=(0)
 fi
-if [ -x "$SAN" ]; then
-  step racecheck 120 "$SAN" --tool racecheck --error-exitcode 3 --report-api-errors no --print-limit 20 \
-    "$PYW" scripts/sanitize_kernels.py
-fi
-# The kernel benchmark after the kernels' correctness checks (tests, both sanitizers).
+# The kernel benchmark, after the kernels' correctness checks.
 step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
 # The engine on the card: graph replay and compiled steps against eager.
 step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py -k "${SWR_ENGINE_K:-cuda}" -v \
