@@ -69,6 +69,7 @@ swr.select_tokens(torch.rand(1, 6, 16, 97, device=dev).bfloat16(), core=20, anch
 # ... and past the shared-memory staging limits (keys read from global memory).
 swr.select_tokens(torch.rand(1, 3, 16, 10000, device=dev), core=900, anchors=1100)
 swr.select_tokens(torch.rand(1, 2, 2, 14000, device=dev), core=500, anchors=700)
+swr.select_tokens(torch.rand(1, 2, 1, 30000, device=dev), core=900, anchors=700)
 x = torch.randn(3, 40, 66, device=dev).to(torch.bfloat16)[..., 1:65].transpose(0, 1).contiguous().transpose(0, 1)
 idx = torch.randint(0, 40, (3, 11), device=dev)
 swr.pack_tokens(x, idx)

@@ -299,13 +299,16 @@ def test_select_work_split_edges(g, shape, core, anchors, k_layer):
 
 
 # The selection kernels stage their inputs in shared memory where they fit and
-# fall back to global-memory reads where they do not (values: fewer positions
-# per block; core and anchors: keys read in place). Shapes past each limit on
-# an H100 (227 KiB per block).
+# fall back to global memory where they do not (values: fewer positions per
+# block; rank_kernel: each per-sample array past the limit lives in the global
+# workspace, largest dropped first). Shapes past each limit on an H100
+# (227 KiB per block); rank_kernel needs Ns * (9 F + 19) bytes to stage all.
 @pytest.mark.parametrize("shape,core,anchors", [
-    ((1, 3, 16, 10000), 900, 1100),  # anchor keys + core flags do not fit: anchors read global
-    ((1, 2, 2, 14000), 500, 700),    # pool and core keys do not fit: core reads global
-    ((1, 64, 40, 50), 10, 10),       # the values tile holds 16 positions, not 32
+    ((1, 3, 16, 10000), 900, 1100),  # V keys and core flags in global memory
+    ((1, 2, 2, 14000), 500, 700),    # ... and the anchor keys
+    ((1, 2, 1, 30000), 900, 700),    # ... and the max_f V keys: only the flags staged
+    ((1, 1, 1, 80000), 3000, 2000),  # nothing staged
+    ((1, 1000, 2, 50), 10, 10),      # the values tile holds 32 positions, not 64
 ])
 def test_select_past_shared_memory_staging(g, shape, core, anchors):
     s = torch.rand(*shape, generator=g) ** 3

@@ -87,11 +87,12 @@ __device__ __forceinline__ unsigned long long order_key(double x) {
 // Every sum in selection adds its terms one by one, first to last, without FMA
 // contraction (python/sparse_wam_rt/reference.py, _ordered_sum): equal inputs
 // give bit-equal sums, so exact ties stay exact, and the CPU kernel and the
-// reference round the same way.
+// reference round the same way. (Unrolling keeps that order; it lets the
+// terms' loads issue ahead of the dependent adds.)
 template <class Get>
 __device__ __forceinline__ double ordered_sum(int size, Get get) {
   double acc = 0.0;
-#pragma unroll 1
+#pragma unroll 8
   for (int i = 0; i < size; ++i) acc = __dadd_rn(acc, get(i));
   return acc;
 }

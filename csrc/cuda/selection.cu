@@ -63,56 +63,56 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
   const int k_layers = static_cast<int>(std::min<int64_t>(informative_layers, L));
   const int iF = static_cast<int>(F), iNs = static_cast<int>(Ns), iL = static_cast<int>(L);
   const size_t smem_limit = cuda::max_dynamic_smem(scores.get_device());
-  // Positions per values_kernel block: 32 (coalesced rows), fewer where the
-  // staged tile (all layers x frames x positions) would not fit.
-  int TJ = 32;
-  while (TJ > 1 && cuda::values_smem_bytes(iL, iF, TJ) > smem_limit) TJ /= 2;
-  const size_t values_smem = cuda::values_smem_bytes(iL, iF, TJ);
-  TORCH_CHECK(values_smem <= smem_limit, "select_tokens (CUDA): L = ", L, " layers and F = ", F,
-              " frames need ", values_smem, " bytes of shared memory (at most ", smem_limit, ")");
-  // The ranking kernels stage their keys in shared memory where they fit.
-  const bool stage_core = cuda::core_smem_bytes(iNs, true) <= smem_limit;
-  const bool stage_anchors = cuda::anchors_smem_bytes(iF, iNs, true) <= smem_limit;
-  const size_t core_smem = cuda::core_smem_bytes(iNs, stage_core);
-  const size_t anchors_smem = cuda::anchors_smem_bytes(iF, iNs, stage_anchors);
-  TORCH_CHECK(core_smem <= smem_limit && anchors_smem <= smem_limit, "select_tokens (CUDA): Ns = ",
-              Ns, " is too large (shared memory)");
+  // Positions per values_kernel block (one thread each): 64, fewer where the
+  // staged column tile (all layers) would not fit.
+  int TJ = cuda::kValuesThreads;
+  while (TJ > 1 && cuda::values_smem_bytes(iL, TJ) > smem_limit) TJ /= 2;
+  const size_t values_smem = cuda::values_smem_bytes(iL, TJ);
+  TORCH_CHECK(values_smem <= smem_limit, "select_tokens (CUDA): L = ", L, " layers need ",
+              values_smem, " bytes of shared memory (at most ", smem_limit, ")");
+  // rank_kernel stages its per-sample arrays in shared memory where they fit,
+  // dropping the largest first; the rest stay in the global workspace.
+  unsigned staged = cuda::kStageAll;
+  for (const unsigned drop : {cuda::kStageKeys, cuda::kStageCore, cuda::kStageStabKey,
+                              cuda::kStageMaxKey, cuda::kStageFlags})
+    if (cuda::rank_smem_bytes(iF, iNs, staged) > smem_limit) staged &= ~drop;
+  const size_t rank_smem = cuda::rank_smem_bytes(iF, iNs, staged);
 
   at::Tensor out = at::empty({B, F, kept}, scores.options().dtype(at::kLong));
-  // One workspace: Q (B*L doubles), V keys (B*F*Ns), max_f V keys (B*Ns), anchor
-  // keys (B*Ns), core flags (B*F*Ns bytes).
+  // One workspace: Q (B*L doubles), V keys and V_all (B*F*Ns each), then the
+  // global homes of rank_kernel's arrays: max_f V keys and anchor keys (B*Ns
+  // each), core flags (B*F*Ns bytes), pool/free/anchor flags (B*3*Ns bytes).
   const int64_t n_q = B * L, n_v = B * F * Ns, n_pos = B * Ns;
-  const int64_t bytes = 8 * (n_q + n_v + 2 * n_pos) + n_v;
+  const int64_t bytes = 8 * (n_q + 2 * n_v + 2 * n_pos) + n_v + 3 * n_pos;
   at::Tensor ws = at::empty({bytes}, scores.options().dtype(at::kByte));
   auto* base = static_cast<uint8_t*>(ws.data_ptr());
   auto* q64 = reinterpret_cast<double*>(base);
   auto* vkey = reinterpret_cast<unsigned long long*>(q64 + n_q);
-  auto* maxkey = vkey + n_v;
-  auto* stabkey = maxkey + n_pos;
-  auto* core_flags = reinterpret_cast<uint8_t*>(stabkey + n_pos);
+  auto* vall = reinterpret_cast<double*>(vkey + n_v);
+  cuda::RankWorkspace rank_ws{};
+  rank_ws.maxkey = reinterpret_cast<unsigned long long*>(vall + n_v);
+  rank_ws.stabkey = rank_ws.maxkey + n_pos;
+  rank_ws.core = reinterpret_cast<uint8_t*>(rank_ws.stabkey + n_pos);
+  rank_ws.flags = rank_ws.core + n_v;
 
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(scores.get_device()).stream();
   // quality_kernel waits for whatever produced the scores (a plain launch);
-  // the next three are programmatic dependents of the one before.
+  // the next two are programmatic dependents of the one before.
   dispatch_scores(s, [&](auto* sp) {
     cuda::quality_kernel<<<static_cast<unsigned>(B * L), cuda::kQualityThreads, 0, stream>>>(
         sp, iF, iNs, nullptr, nullptr, nullptr, q64);
     C10_CUDA_KERNEL_LAUNCH_CHECK();
     auto* values = cuda::values_kernel<std::remove_const_t<std::remove_pointer_t<decltype(sp)>>>;
     cuda::allow_dynamic_smem(values, values_smem);
-    cuda::launch_dependent(values, dim3(cuda::ceil_div(Ns, TJ), static_cast<unsigned>(B)),
-                           dim3(cuda::kValuesThreads), values_smem, stream, sp, q64, iL, iF, iNs,
-                           k_layers, TJ, cv_penalty, vkey, maxkey, stabkey);
+    cuda::launch_dependent(values,
+                           dim3(cuda::ceil_div(Ns, TJ), static_cast<unsigned>(F), static_cast<unsigned>(B)),
+                           dim3(TJ), values_smem, stream, sp, q64, iL, iF, iNs, k_layers, vkey, vall);
   });
-  cuda::allow_dynamic_smem(cuda::core_kernel, core_smem);
-  cuda::launch_dependent(cuda::core_kernel, dim3(static_cast<unsigned>(F), static_cast<unsigned>(B)),
-                         dim3(cuda::kRankThreads), core_smem, stream, vkey, maxkey, iF, iNs,
-                         static_cast<int>(core), static_cast<int>(anchors), stage_core, core_flags);
-  cuda::allow_dynamic_smem(cuda::anchors_kernel, anchors_smem);
-  cuda::launch_dependent(cuda::anchors_kernel, dim3(static_cast<unsigned>(B)),
-                         dim3(cuda::kRankThreads), anchors_smem, stream, stabkey, core_flags, iF,
-                         iNs, static_cast<int>(anchors), static_cast<int>(kept), stage_anchors,
-                         reinterpret_cast<long long*>(out.data_ptr<int64_t>()));
+  cuda::allow_dynamic_smem(cuda::rank_kernel, rank_smem);
+  cuda::launch_dependent(cuda::rank_kernel, dim3(static_cast<unsigned>(B)), dim3(cuda::kRankThreads),
+                         rank_smem, stream, vkey, vall, iF, iNs, static_cast<int>(core),
+                         static_cast<int>(anchors), static_cast<int>(kept), cv_penalty, staged,
+                         rank_ws, reinterpret_cast<long long*>(out.data_ptr<int64_t>()));
   return out;
 }
 

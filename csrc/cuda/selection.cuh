@@ -11,26 +11,28 @@
 // synchronisation, no dynamic shapes; every ranking is exact and deterministic:
 // "larger key first, equal keys to the smaller index" becomes an order on
 // (order_key(x), index) pairs, and the k best of a set are found by a
-// block-wide radix select on the 64-bit keys plus an index-ordered scan for the
-// elements equal to the threshold.
+// warp-wide bitwise select of the threshold on the 64-bit keys plus an
+// index-ordered scan for the elements equal to it (warp_top_k).
 //
-// Four launches for select_tokens (one for layer_quality), chained with
+// Three launches for select_tokens (one for layer_quality), chained with
 // programmatic dependent launch (PDL): each kernel lets the next one start
 // early, and the next one does what it can (staging its inputs) before it
 // waits for its predecessor's results (griddepcontrol.wait), so launch latency
-// and prologues overlap the previous kernel's tail. Every stage works from
-// shared memory: a global-memory read inside a dependent chain (a sum over
-// layers, a radix pass) costs an L2 round trip, and at these sizes those round
-// trips, not bandwidth or arithmetic, set the time.
-//   1. quality_kernel   grid B*L        R, E, Q per (sample, layer): Q as float64
-//   2. values_kernel    grid (tiles, B) V (core layers), V_all (all layers) per
-//                                       (f, j): order keys of V, of max_f V, and
-//                                       of the anchor key mu / (1 + lambda CV)
-//   3. core_kernel      grid (F, B)     candidate pool (top Ns-Ks of max_f V) and
-//                                       frame f's Kc core tokens inside it
-//   4. anchors_kernel   grid B          anchors (top Ks of the anchor key outside
-//                                       every core set), then each frame's kept
-//                                       positions, ascending, into the output
+// and prologues overlap the previous kernel's tail. At these sizes the stages
+// are latency-bound, not bandwidth- or compute-bound (Nsight Compute on an
+// H100, bench/results/cuda_kernels_notes.md): what sets the time is the length
+// of each thread's chain of dependent loads, barriers and float64 operations,
+// so the work is spread over many small blocks where it is independent and
+// kept in one warp, without block barriers, where it is a sequence.
+//   1. quality_kernel  grid B*L          R, E, Q per (sample, layer): Q as float64
+//   2. values_kernel   grid (tiles, F, B) V (core layers) as an order key and
+//                                         V_all (all layers) per (f, j)
+//   3. rank_kernel     grid B            candidate pool (top Ns-Ks of max_f V),
+//                                         each frame's Kc core tokens in it (one
+//                                         warp per frame), the anchors (top Ks of
+//                                         mu / (1 + lambda CV) outside every core
+//                                         set), then each frame's kept positions,
+//                                         ascending, into the output
 #pragma once
 
 #include "common.cuh"
@@ -119,372 +121,276 @@ __global__ void __launch_bounds__(kQualityThreads) quality_kernel(const T* __res
   }
 }
 
-// ---- 2. V, V_all and the per-position keys ---------------------------------------------
-// Block (tile of TJ positions, sample b), kValuesThreads threads. Dynamic
-// shared memory, in this order (values_smem_bytes):
-//   double Qs[L]; double vall[F*TJ]; unsigned long long vk[F*TJ];
-//   float tile[L][F*TJ]; int order[L].
-// The block first stages its tile of the scores (all layers) with independent,
-// coalesced loads, before waiting for quality_kernel (PDL: the staging overlaps
-// it); the ordered sums over layers then read shared memory. (Summing straight
-// from global memory made each of the L + K_layer terms one dependent L2 round
-// trip.) The tile holds the scores converted to float, which is exact for
-// fp32/fp16/bf16 inputs; sanitising happens on use, as in load_sanitised.
-constexpr int kValuesThreads = 256;
+// ---- 2. V and V_all per position ------------------------------------------------------
+// Block (tile of TJ positions, frame f, sample b), TJ = blockDim.x threads, one
+// position each: many small blocks, because the stage is latency-bound (each
+// position's L scores are one column, read once). Dynamic shared memory, in
+// this order (values_smem_bytes): double Qs[L]; float tile[L][TJ]; int order[L].
+// Each thread first stages its own column of the scores (all layers) with
+// independent loads, before waiting for quality_kernel (PDL: the staging
+// overlaps it); the ordered sums over layers then read shared memory. The tile
+// holds the scores converted to float, which is exact for fp32/fp16/bf16
+// inputs; sanitising happens on use, as in load_sanitised.
+constexpr int kValuesThreads = 64;
 
-inline size_t values_smem_bytes(int L, int F, int TJ) {
-  return sizeof(float) * static_cast<size_t>(L) * F * TJ + sizeof(double) * L +
-         2 * sizeof(double) * static_cast<size_t>(F) * TJ + sizeof(int) * L;
+inline size_t values_smem_bytes(int L, int TJ) {
+  return sizeof(double) * L + sizeof(float) * static_cast<size_t>(L) * TJ + sizeof(int) * L;
 }
 
 template <typename T>
 __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restrict__ scores,
                                                      const double* __restrict__ Q64, int L, int F,
-                                                     int Ns, int k_layers, int TJ, double lam,
-                                                     unsigned long long* vkey,
-                                                     unsigned long long* maxkey,
-                                                     unsigned long long* stabkey) {
+                                                     int Ns, int k_layers,
+                                                     unsigned long long* vkey, double* vall) {
   extern __shared__ unsigned long long smem_u64[];
-  const int P = F * TJ;  // positions (f, j) of this block
+  const int TJ = blockDim.x, t = threadIdx.x;
   double* Qs = reinterpret_cast<double*>(smem_u64);
-  double* vall = Qs + L;
-  unsigned long long* vk = reinterpret_cast<unsigned long long*>(vall + P);
-  float* tile = reinterpret_cast<float*>(vk + P);
-  int* order = reinterpret_cast<int*>(tile + static_cast<size_t>(L) * P);
+  float* tile = reinterpret_cast<float*>(Qs + L);  // layer l of this thread at tile[l * TJ + t]
+  int* order = reinterpret_cast<int*>(tile + static_cast<size_t>(L) * TJ);
   __shared__ double tot_core, tot_all;
 
-  const int b = blockIdx.y;
-  const int j0 = blockIdx.x * TJ;
+  const int f = blockIdx.y, b = blockIdx.z;
+  const int j = blockIdx.x * TJ + t;
+  const bool valid = j < Ns;
   const long long layer_stride = (long long)F * Ns;
-  const T* sb = scores + (long long)b * L * layer_stride;
-  for (int i = threadIdx.x; i < L * P; i += blockDim.x) {
-    const int l = i / P, pidx = i - l * P, f = pidx / TJ, j = j0 + (pidx - f * TJ);
-    tile[i] = j < Ns ? to_float(sb[l * layer_stride + (long long)f * Ns + j]) : 0.f;
+  if (valid) {
+    const T* col = scores + (long long)b * L * layer_stride + (long long)f * Ns + j;
+#pragma unroll 8
+    for (int l = 0; l < L; ++l) tile[l * TJ + t] = to_float(col[l * layer_stride]);
   }
   pdl_launch_dependents();
   pdl_wait();  // Q64 comes from quality_kernel
-  for (int l = threadIdx.x; l < L; l += blockDim.x) Qs[l] = Q64[(long long)b * L + l];
+  for (int l = t; l < L; l += TJ) Qs[l] = Q64[(long long)b * L + l];
   __syncthreads();
   // Rank of each layer by Q (ties to the lower layer): order[rank] = layer.
-  for (int l = threadIdx.x; l < L; l += blockDim.x) {
+  for (int l = t; l < L; l += TJ) {
     int rank = 0;
     for (int m = 0; m < L; ++m) rank += ranks_before(Qs[m], m, Qs[l], l) ? 1 : 0;
     order[rank] = l;
   }
   __syncthreads();
-  if (threadIdx.x == 0) {
-    double tc = 0.0, ta = 0.0;
-    for (int r = 0; r < k_layers; ++r) tc = __dadd_rn(tc, Qs[order[r]]);
-    for (int l = 0; l < L; ++l) ta = __dadd_rn(ta, Qs[l]);
-    tot_core = tc;
-    tot_all = ta;
+  if (t == 0) {
+    tot_core = ordered_sum(k_layers, [&](int r) { return Qs[order[r]]; });
+    tot_all = ordered_sum(L, [&](int l) { return Qs[l]; });
   }
   __syncthreads();
+  if (!valid) return;
 
   const double tc = tot_core, ta = tot_all;
-  for (int pidx = threadIdx.x; pidx < P; pidx += blockDim.x) {
-    const int f = pidx / TJ, j = j0 + pidx % TJ;
-    if (j >= Ns) continue;
-    const float* col = tile + pidx;  // layer l at col[l * P]
-    auto at = [&](int l) { return sanitised_score(static_cast<double>(col[l * P])); };
-    // reference: (q_sel[:, None, None] * s_sel).sum(0) / q_sel.sum(), or s_sel.mean(0)
-    double v, va;
-    if (tc != 0.0) {
-      v = ordered_sum(k_layers, [&](int r) { return __dmul_rn(Qs[order[r]], at(order[r])); });
-      v = __ddiv_rn(v, tc);
-    } else {
-      v = ordered_sum(k_layers, [&](int r) { return at(order[r]); });
-      v = __ddiv_rn(v, static_cast<double>(k_layers));
-    }
-    if (ta != 0.0) {
-      va = ordered_sum(L, [&](int l) { return __dmul_rn(Qs[l], at(l)); });
-      va = __ddiv_rn(va, ta);
-    } else {
-      va = ordered_sum(L, [&](int l) { return at(l); });
-      va = __ddiv_rn(va, static_cast<double>(L));
-    }
-    const unsigned long long key = order_key(v);
-    vk[pidx] = key;
-    vall[pidx] = va;
-    vkey[((long long)b * F + f) * Ns + j] = key;
+  auto at = [&](int l) { return sanitised_score(static_cast<double>(tile[l * TJ + t])); };
+  // reference: (q_sel[:, None, None] * s_sel).sum(0) / q_sel.sum(), or s_sel.mean(0)
+  double v, va;
+  if (tc != 0.0) {
+    v = ordered_sum(k_layers, [&](int r) { return __dmul_rn(Qs[order[r]], at(order[r])); });
+    v = __ddiv_rn(v, tc);
+  } else {
+    v = ordered_sum(k_layers, [&](int r) { return at(order[r]); });
+    v = __ddiv_rn(v, static_cast<double>(k_layers));
   }
-  __syncthreads();
-  for (int jl = threadIdx.x; jl < TJ; jl += blockDim.x) {
-    const int j = j0 + jl;
-    if (j >= Ns) continue;
-    unsigned long long mk = 0ull;
-    for (int f = 0; f < F; ++f) mk = max(mk, vk[f * TJ + jl]);
-    // mu = mean over frames; std = population std, two passes (as the reference).
-    const double mu = __ddiv_rn(ordered_sum(F, [&](int f) { return vall[f * TJ + jl]; }),
-                                static_cast<double>(F));
-    const double m2 = ordered_sum(F, [&](int f) {
-      const double dev = __dsub_rn(vall[f * TJ + jl], mu);
-      return __dmul_rn(dev, dev);
-    });
-    const double sd = __dsqrt_rn(__ddiv_rn(m2, static_cast<double>(F)));
-    const double cv = mu > 0.0 ? __ddiv_rn(sd, mu) : 0.0;
-    const double stab = __ddiv_rn(mu, __dadd_rn(1.0, __dmul_rn(lam, cv)));
-    maxkey[(long long)b * Ns + j] = mk;
-    stabkey[(long long)b * Ns + j] = order_key(stab);
+  if (ta != 0.0) {
+    va = ordered_sum(L, [&](int l) { return __dmul_rn(Qs[l], at(l)); });
+    va = __ddiv_rn(va, ta);
+  } else {
+    va = ordered_sum(L, [&](int l) { return at(l); });
+    va = __ddiv_rn(va, static_cast<double>(L));
   }
+  const long long idx = ((long long)b * F + f) * Ns + j;
+  vkey[idx] = order_key(v);
+  vall[idx] = va;
 }
 
-// ---- block-wide exact top-k -------------------------------------------------------------
-struct TopKShared {
-  unsigned int hist[256];
-  unsigned long long part_and[32], part_or[32];
-  unsigned int part_cnt[32];
-  unsigned long long prefix;
-  int shift, width, k_rem, mode;
-};
-
-enum : int { kSearch = 0, kExact = 1, kTies = 2, kAll = 3, kNone = 4 };
-
-// Among the candidates i in [0, n) (cand(i)), marks the k best by
-// (key(i) descending, i ascending): store(i, selected) is called once for every
-// i in [0, n), by some thread. All threads of the block must call this with the
-// same arguments; blockDim.x must be a multiple of 32. Ends with the block in
-// sync only for `s`; the caller syncs before reading what store() wrote.
+// ---- warp-wide exact top-k ----------------------------------------------------------------
+// Among the candidates i in [0, n) (cand(i)), marks the k best by (key(i)
+// descending, i ascending): store(i, selected) is called once for every i in
+// [0, n), by some lane. One whole warp calls it with the same arguments; no
+// block barrier inside, so the warps of a block can each run their own.
+//
+// The k-th best key is found bit by bit from the highest bit in which the
+// candidates differ: `mask` covers the bits decided so far and `prefix` holds
+// them; `match` candidates agree with the prefix on the mask and `need` of
+// them are still to be taken (those above the prefix are all taken). Each
+// step counts the matching candidates with the next bit set; it stops as soon
+// as every matching candidate is needed (typically after about log2(n) steps),
+// or, all 64 bits decided, takes the first `need` equal keys by index.
 template <class Cand, class Key, class Store>
-__device__ void block_top_k(int n, int k, Cand cand, Key key, Store store, TopKShared& s) {
-  const int tid = threadIdx.x, lane = tid & 31, warp = tid >> 5, nwarps = blockDim.x >> 5;
-  const int bs = blockDim.x;
-  // Bits shared by all candidates, and their number.
-  unsigned long long a = ~0ull, o = 0ull;
-  unsigned int cnt = 0;
-  for (int i = tid; i < n; i += bs)
+__device__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
+  const int lane = threadIdx.x & 31;
+  unsigned long long all_and = ~0ull, any_or = 0ull;
+  unsigned int count = 0u;
+  for (int i = lane; i < n; i += 32)
     if (cand(i)) {
       const unsigned long long u = key(i);
-      a &= u;
-      o |= u;
-      ++cnt;
+      all_and &= u;
+      any_or |= u;
+      ++count;
     }
 #pragma unroll
   for (int off = 16; off > 0; off >>= 1) {
-    a &= __shfl_xor_sync(kFullMask, a, off);
-    o |= __shfl_xor_sync(kFullMask, o, off);
+    all_and &= __shfl_xor_sync(kFullMask, all_and, off);
+    any_or |= __shfl_xor_sync(kFullMask, any_or, off);
   }
-  cnt = __reduce_add_sync(kFullMask, cnt);
-  if (lane == 0) {
-    s.part_and[warp] = a;
-    s.part_or[warp] = o;
-    s.part_cnt[warp] = cnt;
-  }
-  __syncthreads();
-  if (tid == 0) {
-    unsigned long long aa = ~0ull, oo = 0ull;
-    unsigned int c = 0;
-    for (int w = 0; w < nwarps; ++w) {
-      aa &= s.part_and[w];
-      oo |= s.part_or[w];
-      c += s.part_cnt[w];
-    }
-    s.k_rem = k;
-    if (k <= 0) {
-      s.mode = kNone;
-    } else if (static_cast<unsigned int>(k) >= c) {
-      s.mode = kAll;
-    } else if (aa == oo) {  // every candidate has the same key: ties only
-      s.mode = kTies;
-      s.prefix = aa;
-      s.shift = 0;
-    } else {
-      const int hb = 63 - __clzll(static_cast<long long>(aa ^ oo));  // highest differing bit
-      s.prefix = hb >= 63 ? 0ull : (aa & ~((2ull << hb) - 1ull));
-      s.shift = max(hb - 7, 0);
-      s.width = hb - s.shift + 1;
-      s.mode = kSearch;
-    }
-  }
-  __syncthreads();
-
-  // MSB-first radix select: find the bucket holding the k-th best, narrow the
-  // prefix, stop when the bucket holds exactly the number still needed (then
-  // every candidate with the prefix is in) or when all 64 bits are resolved.
-  while (s.mode == kSearch) {
-    const int shift = s.shift, width = s.width, hi = shift + width;
-    const unsigned long long prefix = s.prefix;
-    for (int i = tid; i < 256; i += bs) s.hist[i] = 0u;
-    __syncthreads();
-    for (int base = 0; base < n; base += bs) {
-      const int i = base + tid;
-      bool in = i < n && cand(i);
-      unsigned int digit = 0u;
-      if (in) {
-        const unsigned long long u = key(i);
-        in = hi >= 64 || (u >> hi) == (prefix >> hi);
-        digit = static_cast<unsigned int>(u >> shift) & ((1u << width) - 1u);
+  const int cnt = static_cast<int>(__reduce_add_sync(kFullMask, count));
+  unsigned long long mask = 0ull, prefix = 0ull;
+  int need;
+  if (k <= 0) {
+    need = 0;  // nothing matches "above", and no equal key is needed
+  } else if (k >= cnt) {
+    need = cnt;  // an empty mask: every candidate is equal, and all are needed
+  } else {
+    const int hb = all_and == any_or ? -1 : 63 - __clzll(static_cast<long long>(all_and ^ any_or));
+    mask = hb < 0 ? ~0ull : ~((2ull << hb) - 1ull);  // the bits every candidate shares
+    prefix = all_and & mask;
+    need = k;
+    int match = cnt;
+    for (int bit = hb; bit >= 0 && match != need; --bit) {
+      const unsigned long long m = mask | (1ull << bit), trial = prefix | (1ull << bit);
+      unsigned int c = 0u;
+#pragma unroll 4
+      for (int i = lane; i < n; i += 32) c += (cand(i) && (key(i) & m) == trial) ? 1u : 0u;
+      const int with_bit = static_cast<int>(__reduce_add_sync(kFullMask, c));
+      if (with_bit >= need) {
+        prefix = trial;
+        match = with_bit;
+      } else {
+        need -= with_bit;
+        match -= with_bit;
       }
-      const unsigned int peers = __match_any_sync(kFullMask, in ? digit : 256u + lane);
-      if (in && lane == __ffs(peers) - 1) atomicAdd(&s.hist[digit], __popc(peers));
+      mask = m;
     }
-    __syncthreads();
-    if (warp == 0) {
-      const unsigned int need = static_cast<unsigned int>(s.k_rem);
-      __syncwarp();  // every lane has read k_rem before the finder lane rewrites it
-      unsigned int h[8], lane_sum = 0u;
-#pragma unroll
-      for (int q = 0; q < 8; ++q) {
-        h[q] = s.hist[lane * 8 + q];
-        lane_sum += h[q];
-      }
-      unsigned int suffix = lane_sum;  // sum over lanes >= lane
-#pragma unroll
-      for (int off = 1; off < 32; off <<= 1) {
-        const unsigned int y = __shfl_down_sync(kFullMask, suffix, off);
-        if (lane + off < 32) suffix += y;
-      }
-      unsigned int above = suffix - lane_sum;  // candidates in higher buckets
-#pragma unroll
-      for (int q = 7; q >= 0; --q) {
-        if (above < need && need <= above + h[q]) {
-          const unsigned int rem = need - above;
-          s.prefix = prefix | (static_cast<unsigned long long>(lane * 8 + q) << shift);
-          s.k_rem = static_cast<int>(rem);
-          if (h[q] == rem) {
-            s.mode = kExact;
-          } else if (shift == 0) {
-            s.mode = kTies;
-          } else {
-            s.width = min(8, shift);
-            s.shift = shift - s.width;
-          }
-        }
-        above += h[q];
-      }
-    }
-    __syncthreads();
   }
-
-  const int mode = s.mode, shift = s.shift, k_rem = s.k_rem;
-  const unsigned long long tkey = s.prefix >> shift;
-  if (mode != kTies) {
-    for (int i = tid; i < n; i += bs) {
-      bool sel = false;
-      if (mode == kAll) sel = cand(i);
-      else if (mode == kExact) sel = cand(i) && (key(i) >> shift) >= tkey;
-      store(i, sel);
-    }
-    return;
-  }
-  // Ties at the threshold: the k_rem smallest indices among keys == threshold.
-  __shared__ unsigned int tie_part[32];
+  // Selected: the candidates above the prefix, and the first `need` equal to it.
   int run = 0;
-  for (int base = 0; base < n; base += bs) {
-    const int i = base + tid;
-    bool c = i < n && cand(i);
-    const unsigned long long u = c ? key(i) : 0ull;
-    const bool eq = c && u == tkey;
+  for (int base = 0; base < n; base += 32) {
+    const int i = base + lane;
+    const bool c = i < n && cand(i);
+    const unsigned long long u = c ? (key(i) & mask) : 0ull;
+    const bool eq = c && u == prefix;
     const unsigned int bal = __ballot_sync(kFullMask, eq);
-    if (lane == 0) tie_part[warp] = __popc(bal);
-    __syncthreads();
-    int before = run, total = 0;
-    for (int w = 0; w < nwarps; ++w) {
-      if (w < warp) before += tie_part[w];
-      total += tie_part[w];
-    }
-    before += __popc(bal & ((1u << lane) - 1u));
-    if (i < n) store(i, c && (u > tkey || (eq && before < k_rem)));
-    run += total;
-    __syncthreads();
+    const int rank = run + __popc(bal & ((1u << lane) - 1u));
+    if (i < n) store(i, c && (u > prefix || (eq && rank < need)));
+    run += __popc(bal);
   }
 }
 
-// ---- 3. pool and core tokens of frame f ---------------------------------------------------
-// Block (f, b), kRankThreads threads. Dynamic shared memory: Ns bytes (pool
-// membership), then, when `stage`, the two key rows (2 * Ns * 8 bytes): the
-// radix passes of block_top_k then read shared memory instead of making one L2
-// round trip each. Without `stage` (very large Ns) they read global memory.
+// ---- 3. pool, core tokens, anchors and the output rows -------------------------------------
+// Block b, kRankThreads threads:
+//   max_f V keys of every position (and the sample's V keys staged);
+//   warp 0: the candidate pool (top Ns-Ks of max_f V), while the other warps
+//     compute each position's anchor key mu / (1 + lambda CV) from V_all;
+//   warp f (one per frame, in parallel): frame f's Kc core tokens in the pool;
+//   warp 0: the anchors (top Ks of the anchor key outside every core set);
+//   warp f: frame f's kept positions, ascending, into the output.
+// The per-sample arrays live in dynamic shared memory where they fit (bits of
+// `staged`, in the order below, rank_smem_bytes), else in the global
+// workspace (RankWorkspace, one row per sample): every ranking step rereads
+// them, and from shared memory a reread is not an L2 round trip.
 constexpr int kRankThreads = 512;
+static_assert(kRankThreads >= 64 && kRankThreads % 32 == 0, "warp 0 ranks while the others work");
 
-inline size_t core_smem_bytes(int Ns, bool stage) {
-  return (stage ? 2 * sizeof(unsigned long long) * static_cast<size_t>(Ns) : 0) +
-         static_cast<size_t>(Ns);
+enum : unsigned {
+  kStageKeys = 1u,      // V keys of every frame, F * Ns * 8 bytes (else read from vkey)
+  kStageMaxKey = 2u,    // max_f V keys, Ns * 8 bytes
+  kStageStabKey = 4u,   // anchor keys, Ns * 8 bytes
+  kStageCore = 8u,      // core flags of every frame, F * Ns bytes
+  kStageFlags = 16u,    // pool, free-position and anchor flags, 3 * Ns bytes
+  kStageAll = 31u,
+};
+
+__host__ __device__ inline size_t rank_smem_bytes(int F, int Ns, unsigned staged) {
+  const size_t fns = static_cast<size_t>(F) * Ns, ns = static_cast<size_t>(Ns);
+  return ((staged & kStageKeys) ? 8 * fns : 0) + ((staged & kStageMaxKey) ? 8 * ns : 0) +
+         ((staged & kStageStabKey) ? 8 * ns : 0) + ((staged & kStageCore) ? fns : 0) +
+         ((staged & kStageFlags) ? 3 * ns : 0);
 }
 
-__global__ void __launch_bounds__(kRankThreads) core_kernel(const unsigned long long* __restrict__ vkey,
-                                                            const unsigned long long* __restrict__ maxkey,
-                                                            int F, int Ns, int core, int anchors,
-                                                            bool stage, uint8_t* core_flags) {
-  extern __shared__ unsigned long long core_smem[];
-  __shared__ TopKShared s;
-  const int f = blockIdx.x, b = blockIdx.y;
+// Global homes of the arrays that are not staged (B rows each).
+struct RankWorkspace {
+  unsigned long long* maxkey;   // (B, Ns)
+  unsigned long long* stabkey;  // (B, Ns)
+  uint8_t* core;                // (B, F, Ns)
+  uint8_t* flags;               // (B, 3, Ns)
+};
+
+__global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long long* __restrict__ vkey,
+                                                            const double* __restrict__ vall, int F,
+                                                            int Ns, int core, int anchors, int kept,
+                                                            double lam, unsigned staged,
+                                                            RankWorkspace ws, long long* out) {
+  extern __shared__ unsigned long long rank_smem[];
+  const int b = blockIdx.x, tid = threadIdx.x;
+  const int warp = tid >> 5, lane = tid & 31, nwarps = blockDim.x >> 5;
+  const long long fns = (long long)F * Ns;
+  uint8_t* next = reinterpret_cast<uint8_t*>(rank_smem);
+  auto place = [&](unsigned bit, size_t bytes, auto* global) {
+    if (!(staged & bit)) return global;
+    auto* p = reinterpret_cast<decltype(global)>(next);
+    next += bytes;
+    return p;
+  };
+  const unsigned long long* gkeys = vkey + b * fns;
+  unsigned long long* staged_keys =
+      place(kStageKeys, 8 * static_cast<size_t>(fns), static_cast<unsigned long long*>(nullptr));
+  unsigned long long* maxk = place(kStageMaxKey, 8 * static_cast<size_t>(Ns), ws.maxkey + (long long)b * Ns);
+  unsigned long long* stab = place(kStageStabKey, 8 * static_cast<size_t>(Ns), ws.stabkey + (long long)b * Ns);
+  uint8_t* cf = place(kStageCore, static_cast<size_t>(fns), ws.core + b * fns);
+  uint8_t* flags = place(kStageFlags, 3 * static_cast<size_t>(Ns), ws.flags + 3LL * b * Ns);
+  uint8_t* in_pool = flags;
+  uint8_t* is_free = flags + Ns;
+  uint8_t* is_anchor = flags + 2 * Ns;
+  const unsigned long long* vk = staged_keys ? staged_keys : gkeys;
+
   pdl_launch_dependents();
-  pdl_wait();  // vkey / maxkey come from values_kernel
-  const unsigned long long* mk = maxkey + (long long)b * Ns;
-  const unsigned long long* vk = vkey + ((long long)b * F + f) * Ns;
-  uint8_t* pool;
-  if (stage) {
-    unsigned long long* smk = core_smem;
-    unsigned long long* svk = core_smem + Ns;
-    for (int j = threadIdx.x; j < Ns; j += blockDim.x) {
-      smk[j] = __ldg(mk + j);
-      svk[j] = __ldg(vk + j);
+  pdl_wait();  // vkey / vall come from values_kernel
+  for (int j = tid; j < Ns; j += blockDim.x) {
+    unsigned long long mk = 0ull;
+    for (int f = 0; f < F; ++f) {
+      const unsigned long long u = gkeys[(long long)f * Ns + j];
+      if (staged_keys) staged_keys[(long long)f * Ns + j] = u;
+      mk = max(mk, u);
     }
-    mk = smk;
-    vk = svk;
-    pool = reinterpret_cast<uint8_t*>(core_smem + 2 * Ns);
-    __syncthreads();
-  } else {
-    pool = reinterpret_cast<uint8_t*>(core_smem);
+    maxk[j] = mk;
   }
-  uint8_t* out = core_flags + ((long long)b * F + f) * Ns;
-  block_top_k(
-      Ns, Ns - anchors, [](int) { return true; }, [&](int j) { return mk[j]; },
-      [&](int j, bool sel) { pool[j] = sel ? 1 : 0; }, s);
   __syncthreads();
-  block_top_k(
-      Ns, core, [&](int j) { return pool[j] != 0; }, [&](int j) { return vk[j]; },
-      [&](int j, bool sel) { out[j] = sel ? 1 : 0; }, s);
-}
-
-// ---- 4. anchors and the output rows ----------------------------------------------------------
-// Block b, kRankThreads threads. Dynamic shared memory: when `stage`, the
-// anchor keys (Ns * 8 bytes) and the sample's core flags (F * Ns bytes), then
-// free-position and anchor flags (2 * Ns bytes).
-inline size_t anchors_smem_bytes(int F, int Ns, bool stage) {
-  return (stage ? (sizeof(unsigned long long) + static_cast<size_t>(F)) * Ns : 0) +
-         2 * static_cast<size_t>(Ns);
-}
-
-__global__ void __launch_bounds__(kRankThreads) anchors_kernel(const unsigned long long* __restrict__ stabkey,
-                                                               const uint8_t* __restrict__ core_flags,
-                                                               int F, int Ns, int anchors, int kept,
-                                                               bool stage, long long* out) {
-  extern __shared__ unsigned long long anchor_smem[];
-  __shared__ TopKShared s;
-  const int b = blockIdx.x;
-  pdl_launch_dependents();
-  pdl_wait();  // stabkey from values_kernel, core flags from core_kernel
-  const unsigned long long* sk = stabkey + (long long)b * Ns;
-  const uint8_t* cf = core_flags + (long long)b * F * Ns;
-  uint8_t* flags;
-  if (stage) {
-    unsigned long long* ssk = anchor_smem;
-    uint8_t* scf = reinterpret_cast<uint8_t*>(anchor_smem + Ns);
-    for (int j = threadIdx.x; j < Ns; j += blockDim.x) ssk[j] = __ldg(sk + j);
-    for (int i = threadIdx.x; i < F * Ns; i += blockDim.x) scf[i] = cf[i];
-    sk = ssk;
-    cf = scf;
-    flags = scf + static_cast<size_t>(F) * Ns;
-    __syncthreads();
+  if (warp == 0) {
+    warp_top_k(
+        Ns, Ns - anchors, [](int) { return true; }, [&](int j) { return maxk[j]; },
+        [&](int j, bool sel) { in_pool[j] = sel ? 1 : 0; });
   } else {
-    flags = reinterpret_cast<uint8_t*>(anchor_smem);
+    // mu = mean over frames; std = population std, two passes (as the reference).
+    const double* va = vall + b * fns;
+    for (int j = tid - 32; j < Ns; j += blockDim.x - 32) {
+      const double mu = __ddiv_rn(ordered_sum(F, [&](int f) { return va[(long long)f * Ns + j]; }),
+                                  static_cast<double>(F));
+      const double m2 = ordered_sum(F, [&](int f) {
+        const double dev = __dsub_rn(va[(long long)f * Ns + j], mu);
+        return __dmul_rn(dev, dev);
+      });
+      const double sd = __dsqrt_rn(__ddiv_rn(m2, static_cast<double>(F)));
+      const double cv = mu > 0.0 ? __ddiv_rn(sd, mu) : 0.0;
+      stab[j] = order_key(__ddiv_rn(mu, __dadd_rn(1.0, __dmul_rn(lam, cv))));
+    }
   }
-  uint8_t* is_free = flags;
-  uint8_t* is_anchor = flags + Ns;
-  for (int j = threadIdx.x; j < Ns; j += blockDim.x) {
+  __syncthreads();
+  for (int f = warp; f < F; f += nwarps) {
+    const unsigned long long* row = vk + (long long)f * Ns;
+    uint8_t* flag = cf + (long long)f * Ns;
+    warp_top_k(
+        Ns, core, [&](int j) { return in_pool[j] != 0; }, [&](int j) { return row[j]; },
+        [&](int j, bool sel) { flag[j] = sel ? 1 : 0; });
+  }
+  __syncthreads();
+  for (int j = tid; j < Ns; j += blockDim.x) {
     uint8_t taken = 0;
     for (int f = 0; f < F; ++f) taken |= cf[(long long)f * Ns + j];
     is_free[j] = taken ? 0 : 1;
   }
   __syncthreads();
-  block_top_k(
-      Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return sk[j]; },
-      [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; }, s);
+  if (warp == 0)
+    warp_top_k(
+        Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return stab[j]; },
+        [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; });
   __syncthreads();
   // Frame f keeps core(f) | anchors, emitted in ascending order by a ballot scan.
-  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, nwarps = blockDim.x >> 5;
   for (int f = warp; f < F; f += nwarps) {
     const uint8_t* c = cf + (long long)f * Ns;
     long long* row = out + ((long long)b * F + f) * kept;
