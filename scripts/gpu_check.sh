@@ -153,8 +153,8 @@ step selprof:own-times 60 env SPARSE_WAM_RT_PDL=0 "$PYW" scripts/profile_selecti
 step selprof:pdl 60 "$PYW" scripts/profile_selection.py
 NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
 if [ -x "$NCU" ]; then
-  step selprof:ncu 150 "$NCU" --target-processes all --launch-skip 4 --launch-count 4 \
-    --kernel-name regex:"quality_kernel|values_kernel|core_kernel|anchors_kernel" \
+  step selprof:ncu 150 "$NCU" --target-processes all --launch-skip 3 --launch-count 3 \
+    --kernel-name regex:"quality_kernel|values_kernel|rank_kernel" \
     --section SpeedOfLight --section LaunchStats --section Occupancy --section WarpStateStats \
     --section SchedulerStats --section SourceCounters \
     "$PYW" scripts/profile_selection.py --once --shapes edge
