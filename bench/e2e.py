@@ -96,8 +96,9 @@ def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
         return {name: median_ms(fn, device, warmup=3, runs=runs)[0] for name, fn in parts.items()}
 
 
-def summarise(name, cfg, base, results) -> dict:
-    """The preset's row from the variants measured so far."""
+def summarise(name, cfg, base, results, parts=None) -> dict:
+    """The preset's row from the variants measured so far; ``parts``: Pilot's
+    pieces in ms (pilot_overhead_ms), read as % of the fastest sparse chunk."""
     kept = base.kept_per_frame
     flops_dense = chunk_flops(cfg, batch=1)["total"]
     flops_sparse = chunk_flops(cfg, kept_per_frame=kept, full_steps=base.full_steps, batch=1)["total"]
@@ -124,7 +125,13 @@ def summarise(name, cfg, base, results) -> dict:
                     a, b = r["actions"].double(), results[ref_label]["actions"].double()
                     entry[key] = float((a - b).norm() / b.norm())
         row["variants"][label] = entry
-
+    sparse_done = [k for k in results if k.startswith("sparse") and "median_ms" in results[k]]
+    if parts is not None and sparse_done:
+        best = min(sparse_done, key=lambda k: results[k]["median_ms"])
+        chunk_ms = results[best]["median_ms"]
+        row["pilot_overhead"] = dict(reference_variant=best, chunk_ms=chunk_ms, parts_ms=parts,
+                                     parts_pct={k: 100.0 * v / chunk_ms for k, v in parts.items()},
+                                     total_pct=100.0 * sum(parts.values()) / chunk_ms)
     return row
 
 
@@ -138,6 +145,7 @@ def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> 
     variants = [v for v in VARIANTS if v[2] in args.backends]
     noise = None
     results = {}
+    parts = None  # Pilot's pieces, ms (pilot_overhead_ms)
     for label, sparse, backend in variants:
         torch._dynamo.reset()
         policy = enable(model, base.replace(backend=backend))
@@ -161,18 +169,17 @@ def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> 
         # Each variant is measured alone: the last one's graphs and caches are gone before the next.
         del policy, run
         _release(device)
-        on_update(summarise(name, cfg, base, results))
-    row = summarise(name, cfg, base, results)
-    sparse_done = [k for k in results if k.startswith("sparse") and "median_ms" in results[k]]
-    if sparse_done:
-        best = min(sparse_done, key=lambda k: results[k]["median_ms"])
-        # The pieces run eagerly, one by one, on a fresh eager policy's tensors.
-        policy = enable(model, base.replace(backend="eager"))
-        parts = pilot_overhead_ms(policy, inputs, noise, device, runs=max(5, args.runs // 3))
-        chunk_ms = results[best]["median_ms"]
-        row["pilot_overhead"] = dict(reference_variant=best, chunk_ms=chunk_ms, parts_ms=parts,
-                                     parts_pct={k: 100.0 * v / chunk_ms for k, v in parts.items()},
-                                     total_pct=100.0 * sum(parts.values()) / chunk_ms)
+        if parts is None and label.startswith("sparse") and "median_ms" in results[label]:
+            # Pilot's pieces, once, right after the first sparse variant (so that a run cut
+            # short by a time limit still has them); eagerly, one by one, on a fresh eager
+            # policy's tensors. They are read against the fastest sparse chunk so far.
+            log(f"{name}: Pilot's pieces (scoring, selection, packing, merging), eager")
+            eager_policy = enable(model, base.replace(backend="eager"))
+            parts = pilot_overhead_ms(eager_policy, inputs, noise, device, runs=max(5, args.runs // 3))
+            del eager_policy
+            _release(device)
+        on_update(summarise(name, cfg, base, results, parts))
+    row = summarise(name, cfg, base, results, parts)
     del model
     _release(device)
     return row
