@@ -20,10 +20,11 @@
 #
 # SWR_STEPS: space-separated step names to run (default: all of them; the
 #   wheel, install and import steps always run). Names: cuda-tests
-#   engine-tests bench memcheck racecheck selprof profile e2e all-tests.
+#   engine-tests bench memcheck racecheck selprof profile memory e2e all-tests.
 # SWR_E2E_PRESETS: "preset:backends:seconds" items for the e2e step, e.g.
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
+# SWR_MEMORY_BACKENDS: backends of the memory step (default "graphs").
 # SWR_ENGINE_K: pytest -k filter of the engine-tests step (default "cuda");
 # SWR_CUDA_K: of the cuda-tests step (default: none, every test).
 #
@@ -164,6 +165,8 @@ step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.
   -p no:cacheprovider \
   -rfE --durations=8
 step profile 60 "$PYW" scripts/profile_forward.py --preset cosmos3-edge
+# What Sparse-WAM keeps allocated that dense does not, by allocation site.
+step memory 120 "$PYW" scripts/memory_report.py --preset cosmos3-edge --backends "${SWR_MEMORY_BACKENDS:-graphs}"
 # One preset per call, so that a slow preset cannot take the others' figures with it.
 for item in ${SWR_E2E_PRESETS:-fastwam-joint:eager,graphs,compile+graphs:150 cosmos3-edge:eager,graphs,compile+graphs:200 cosmos3-nano:eager,graphs,compile+graphs:200}; do
   name=${item%%:*}; rest=${item#*:}; backends=${rest%%:*}; limit=${rest##*:}

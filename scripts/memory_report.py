@@ -1,0 +1,116 @@
+#!/usr/bin/env python
+"""What Sparse-WAM keeps allocated on the GPU that dense inference does not.
+
+    python scripts/memory_report.py --preset cosmos3-edge --backends graphs,compile+graphs [--top 15]
+
+For each backend, builds a fresh dense policy and a fresh Sparse-WAM policy in
+turn (as bench/e2e.py does), runs two chunks of each with the CUDA allocator
+recording Python stacks, and then reads what is still allocated between
+chunks: weights, static graph buffers, graph outputs, caches. The blocks are
+grouped by their innermost allocation frame inside sparse_wam_rt
+(file:line function), and the sites where the two differ are printed,
+largest difference first, with the totals and the peaks. This is what
+decides the "sparse peak <= dense peak" comparison of bench/e2e.py.
+Diagnostics only: recording stacks slows every allocation, so do not time
+anything here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import gc
+import os
+import sys
+
+import torch
+
+from sparse_wam_rt.models import build_model, example_inputs, get_preset
+from sparse_wam_rt.pilot import SparseConfig, enable
+
+PACKAGE_DIR = os.sep + "sparse_wam_rt" + os.sep
+
+
+def site_of(frames: list[dict]) -> str:
+    """The innermost sparse_wam_rt frame of an allocation (frames run innermost first)."""
+    for fr in frames:
+        if PACKAGE_DIR in fr.get("filename", ""):
+            return f"{fr['filename'].rsplit(PACKAGE_DIR, 1)[1]}:{fr.get('line')} {fr.get('name')}"
+    return "(outside sparse_wam_rt)" if frames else "(no stack recorded)"
+
+
+def live_by_site() -> collections.Counter:
+    """Bytes of every live (allocated) block, summed per allocation site."""
+    sites: collections.Counter = collections.Counter()
+    for seg in torch.cuda.memory._snapshot()["segments"]:
+        for blk in seg["blocks"]:
+            if blk["state"] == "active_allocated":
+                sites[site_of(blk.get("frames", []))] += blk.get("requested_size", blk["size"])
+    return sites
+
+
+def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> dict:
+    """Runs ``chunks`` chunks on a fresh policy; the allocator's view afterwards."""
+    gc.collect()
+    torch.cuda.empty_cache()
+    torch.cuda.reset_peak_memory_stats()
+    policy = enable(model, config)
+    noise = policy.engine.initial_noise(1, torch.Generator().manual_seed(2))
+    for _ in range(chunks):
+        out = policy.sample(inputs, noise=noise) if sparse else policy.sample_dense(inputs, noise=noise)
+    del out
+    gc.collect()
+    torch.cuda.synchronize()
+    result = dict(sites=live_by_site(), allocated=torch.cuda.memory_allocated(),
+                  peak_allocated=torch.cuda.max_memory_allocated(),
+                  peak_reserved=torch.cuda.max_memory_reserved())
+    del policy
+    return result
+
+
+def mib(n: float) -> str:
+    return f"{n / 2**20:+10.3f}" if n < 0 else f"{n / 2**20:10.3f}"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--preset", default="cosmos3-edge")
+    p.add_argument("--backends", default="graphs,compile+graphs",
+                   help="comma-separated SparseConfig backends (eager, graphs, compile, compile+graphs)")
+    p.add_argument("--chunks", type=int, default=2, help="chunks per policy before reading (>= 1)")
+    p.add_argument("--top", type=int, default=15, help="sites to print per backend")
+    args = p.parse_args(argv)
+    if not torch.cuda.is_available():
+        print("memory_report: needs a CUDA device", file=sys.stderr)
+        return 2
+    if args.chunks < 1:
+        p.error(f"--chunks must be >= 1, got {args.chunks}")
+    cfg = get_preset(args.preset)
+    model = build_model(cfg, seed=0, device="cuda", dtype=torch.bfloat16).eval()
+    inputs = example_inputs(cfg, 1, generator=torch.Generator().manual_seed(1), device="cuda")
+    base = SparseConfig.for_preset(args.preset)
+    torch.cuda.memory._record_memory_history(max_entries=200_000)
+    print(f"memory_report: {args.preset} on {torch.cuda.get_device_name()}, bf16, batch 1, "
+          f"{args.chunks} chunks per policy; MiB")
+    for backend in [b for b in args.backends.split(",") if b]:
+        torch._dynamo.reset()
+        config = base.replace(backend=backend)
+        dense = measure(model, inputs, config, sparse=False, chunks=args.chunks)
+        sparse = measure(model, inputs, config, sparse=True, chunks=args.chunks)
+        print(f"\n{backend}: live between chunks dense {mib(dense['allocated'])}, sparse {mib(sparse['allocated'])}"
+              f" ({mib(sparse['allocated'] - dense['allocated'])}); peak allocated {mib(dense['peak_allocated'])}"
+              f" / {mib(sparse['peak_allocated'])}; peak reserved {mib(dense['peak_reserved'])}"
+              f" / {mib(sparse['peak_reserved'])}")
+        diff = {s: sparse["sites"].get(s, 0) - dense["sites"].get(s, 0)
+                for s in set(dense["sites"]) | set(sparse["sites"])}
+        print(f"  {'sparse - dense':>14} {'dense':>10} {'sparse':>10}  allocation site")
+        for s in sorted(diff, key=lambda s: -abs(diff[s]))[:args.top]:
+            if diff[s] == 0:
+                break
+            print(f"  {mib(diff[s]):>14} {mib(dense['sites'].get(s, 0))} {mib(sparse['sites'].get(s, 0))}  {s}")
+    torch.cuda.memory._record_memory_history(enabled=None)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
