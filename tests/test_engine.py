@@ -92,9 +92,10 @@ def test_packed_sequence_has_the_documented_length():
     assert len(seen) == base.sampler.num_steps
 
 
-def test_pack_plan_indices_and_context():
+@pytest.mark.parametrize("batch", [1, 2])
+def test_pack_plan_indices_and_context(batch):
     policy = make_policy("tiny")
-    inputs, noise = inputs_and_noise(policy)
+    inputs, noise = inputs_and_noise(policy, batch=batch)
     eng = policy.engine
     with torch.inference_mode():
         chunk = eng.run_chunk(inputs, noise)
@@ -105,13 +106,17 @@ def test_pack_plan_indices_and_context():
     assert torch.equal(plan.future_index.view(B, F, K) - torch.arange(F)[:, None] * ns, chunk.selection)
     # guidance branches share the conditional branch's selection
     assert torch.equal(plan.row_future_index[:B], plan.row_future_index[B:])
+    # The batch-1 rotary table is packed once where every row keeps the same
+    # positions (one sample), else once per forward row.
     rope = step.context.tokens["rope"].data
-    assert rope.shape == (2 * B, eng.packed_layout.total, *rope.shape[2:])
+    assert ctx.tokens["rope"].data.shape[0] == 1
+    assert rope.shape == (1 if B == 1 else 2 * B, eng.packed_layout.total, *rope.shape[2:])
     full = ctx.tokens["rope"].data[0]
     obs = eng.layout.bounds("obs")[1]
     for b in range(2 * B):
-        assert torch.equal(rope[b], full[plan.span_index(eng.layout.names)[b]])
-        assert torch.equal(rope[b, obs:obs + F * K], full[obs + plan.row_future_index[b]])
+        row = rope[b if rope.shape[0] > 1 else 0]
+        assert torch.equal(row, full[plan.span_index(eng.layout.names)[b]])
+        assert torch.equal(row[obs:obs + F * K], full[obs + plan.row_future_index[b]])
     assert plan.kept_mask().sum(1).eq(F * K).all()
 
 

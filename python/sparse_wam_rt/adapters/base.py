@@ -90,8 +90,10 @@ class TokenTensor:
     Attributes:
         data: floating tensor (1 or B', n, ...), where n is the total length
             of ``span``. A leading 1 broadcasts over the batch (e.g. rotary
-            tables); packing expands it to one row per sample, so the model
-            must accept a per-sample table of the same rank. Encode masks as
+            tables); packing keeps it at 1 where every row keeps the same
+            positions (one sample; its guidance branches share the selection)
+            and otherwise expands it to one row per forward row, so the model
+            must accept a per-row table of the same rank. Encode masks as
             0/1 floats.
         span: names of the segments covered, consecutive, in sequence order.
     """

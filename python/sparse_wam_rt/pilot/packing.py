@@ -108,10 +108,17 @@ class PackPlan:
             if fut not in tt.span:
                 tokens[name] = tt
                 continue
-            data = tt.data.expand(rows, *tt.data.shape[1:])
-            flat = data.reshape(rows, data.shape[1], -1)
-            packed = ops.pack_tokens(flat, self.span_index(tt.span), check_index=False)
-            tokens[name] = TokenTensor(packed.reshape(rows, packed.shape[1], *data.shape[2:]), tt.span)
+            index = self.span_index(tt.span)
+            if tt.data.shape[0] == 1 and self.batch == 1:
+                # A table shared by every row (rotary positions) and one sample: every
+                # row keeps the same positions, so one packed row serves them all (the
+                # guidance branches then share it, as they share the dense table).
+                data, index = tt.data, index[:1]
+            else:
+                data = tt.data.expand(rows, *tt.data.shape[1:])
+            flat = data.reshape(data.shape[0], data.shape[1], -1)
+            packed = ops.pack_tokens(flat, index, check_index=False)
+            tokens[name] = TokenTensor(packed.reshape(data.shape[0], packed.shape[1], *data.shape[2:]), tt.span)
         return TokenContext(tokens=tokens, extras=ctx.extras, batch=ctx.batch)
 
     def kept_mask(self) -> torch.Tensor:
