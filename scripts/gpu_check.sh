@@ -13,10 +13,13 @@
 #
 # Everything at once takes longer than one 10-minute device call (measured on
 # an H100: wheel 51 s, cuda-tests 51 s, engine-tests 50-90 s, bench 86 s
-# --quick, sanitizers 25 s, profile 12 s, e2e per preset 30-250 s with
-# torch.compile); split it with SWR_STEPS, e.g.
+# --quick, sanitizers 25 s, profile 12 s; e2e with every backend, 2026-12-15:
+# cosmos3-edge about 300 s, most of it compiling (dense 65-80 s, the sparse
+# chunk's two step shapes 124 s); cosmos3-nano and fastwam-joint did not finish
+# in 290 and 230 s, their dense compile alone taking 120 and 144 s, so give
+# them a call of their own); split it with SWR_STEPS, e.g.
 #   SWR_STEPS="cuda-tests engine-tests bench memcheck racecheck" bash scripts/gpu_check.sh
-#   SWR_STEPS="e2e" SWR_E2E_PRESETS="cosmos3-edge:eager,graphs,compile+graphs:250" bash scripts/gpu_check.sh
+#   SWR_STEPS="e2e" SWR_E2E_PRESETS="cosmos3-edge:eager,graphs,compile+graphs:330" bash scripts/gpu_check.sh
 #
 # SWR_STEPS: space-separated step names to run (default: all of them; the
 #   wheel, install and import steps always run). Names: cuda-tests
@@ -168,7 +171,7 @@ step profile 60 "$PYW" scripts/profile_forward.py --preset cosmos3-edge
 # What Sparse-WAM keeps allocated that dense does not, by allocation site.
 step memory 120 "$PYW" scripts/memory_report.py --preset cosmos3-edge --backends "${SWR_MEMORY_BACKENDS:-graphs}"
 # One preset per call, so that a slow preset cannot take the others' figures with it.
-for item in ${SWR_E2E_PRESETS:-fastwam-joint:eager,graphs,compile+graphs:150 cosmos3-edge:eager,graphs,compile+graphs:200 cosmos3-nano:eager,graphs,compile+graphs:200}; do
+for item in ${SWR_E2E_PRESETS:-cosmos3-edge:eager,graphs,compile+graphs:360 cosmos3-nano:eager,graphs,compile+graphs:540 fastwam-joint:eager,graphs,compile+graphs:540}; do
   name=${item%%:*}; rest=${item#*:}; backends=${rest%%:*}; limit=${rest##*:}
   step "e2e:$name" "$limit" "$PYW" bench/e2e.py --presets "$name" --backends "$backends" \
     --runs "${SWR_RUNS:-30}" --warmup "${SWR_WARMUP:-5}" --json "$OUT/e2e_$name.json"
