@@ -37,3 +37,37 @@ def test_unknown_section_is_rejected(kernels, capsys):
         kernels.main(["--device", "cpu", "--sections", "selection,bogus"])
     assert exc.value.code == 2
     assert "--sections" in capsys.readouterr().err
+
+
+def _load(path: pathlib.Path, name: str):
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_e2e_keeps_pilots_breakdown_of_a_cpu_run(tmp_path):
+    # Pilot's pieces are measured right after the first sparse variant, so the
+    # breakdown is in the JSON even when later variants never run.
+    e2e = _load(ROOT / "bench" / "e2e.py", "bench_e2e")
+    out = tmp_path / "e2e.json"
+    assert e2e.main(["--device", "cpu", "--presets", "tiny", "--backends", "eager",
+                     "--runs", "2", "--warmup", "1", "--json", str(out)]) == 0
+    row = json.loads(out.read_text())["presets"][0]
+    assert set(row["variants"]) == {"dense eager", "sparse eager"}
+    overhead = row["pilot_overhead"]
+    assert overhead["reference_variant"] == "sparse eager"
+    assert set(overhead["parts_ms"]) == {"scoring", "selection", "packing", "merging"}
+    assert all(v > 0 for v in overhead["parts_ms"].values())
+    assert overhead["total_pct"] == pytest.approx(100 * sum(overhead["parts_ms"].values()) / overhead["chunk_ms"])
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the no-GPU message")
+@pytest.mark.parametrize("script", ["profile_selection.py", "memory_report.py"])
+def test_gpu_diagnostics_say_they_need_a_gpu(script, capsys):
+    mod = _load(ROOT / "scripts" / script, script.removesuffix(".py"))
+    assert mod.main([]) == 2
+    assert "needs a CUDA device" in capsys.readouterr().err
