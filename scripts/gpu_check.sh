@@ -5,8 +5,8 @@
 # against that install, in this order (the kernels' checks first, so that a
 # run cut short keeps them): the CUDA kernel tests, compute-sanitizer memcheck
 # and racecheck over every kernel, the kernel benchmark, the engine's CUDA
-# tests (graph replay and compiled steps vs eager), a profile of one dense
-# forward, the end-to-end benchmark per preset, and the whole suite. Everything
+# tests (graph replay and compiled steps vs eager), profiles of dense and sparse
+# steps, the end-to-end benchmark per preset, and the whole suite. Everything
 # is teed into $OUT/gpu_check.log (JSON next to it). A failing step is recorded and the
 # script goes on; a summary table closes the log; the exit status is the number
 # of failed steps.
@@ -28,6 +28,7 @@
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
 # SWR_MEMORY_BACKENDS: backends of the memory step (default "graphs").
+# SWR_PROFILE: "preset:dense|sparse" items of the profile step.
 # SWR_ENGINE_K: pytest -k filter of the engine-tests step (default "cuda");
 # SWR_CUDA_K: of the cuda-tests step (default: none, every test).
 #
@@ -167,7 +168,11 @@ fi
 step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py -k "${SWR_ENGINE_K:-cuda}" -v \
   -p no:cacheprovider \
   -rfE --durations=8
-step profile 60 "$PYW" scripts/profile_forward.py --preset cosmos3-edge
+# Where a step's GPU time goes (GEMMs, attention, gaps): fastwam's dense and
+# sparse steps are the ones whose speedup falls short of the FLOPs.
+for item in ${SWR_PROFILE:-cosmos3-edge:dense fastwam-joint:dense fastwam-joint:sparse}; do
+  step "profile:$item" 60 "$PYW" scripts/profile_forward.py --preset "${item%%:*}" --step "${item##*:}"
+done
 # What Sparse-WAM keeps allocated that dense does not, by allocation site.
 step memory 120 "$PYW" scripts/memory_report.py --preset cosmos3-edge --backends "${SWR_MEMORY_BACKENDS:-graphs}"
 # One preset per call, so that a slow preset cannot take the others' figures with it.

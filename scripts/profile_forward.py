@@ -1,17 +1,21 @@
 #!/usr/bin/env python
-"""Where one dense denoiser forward of a preset spends its GPU time.
+"""Where one denoiser step of a preset spends its GPU time, dense or sparse.
 
-    python scripts/profile_forward.py --preset cosmos3-edge [--rows 2] [--top 25]
+    python scripts/profile_forward.py --preset cosmos3-edge [--step dense|sparse] [--top 25]
 
-Builds the preset in bf16 on CUDA, runs the engine's dense step (every branch:
-``--rows`` rows, 2 with classifier-free guidance), and prints torch.profiler's
-table of CUDA kernels by total time, plus the forward's median wall time.
-Diagnostics for the model's efficiency, not a benchmark of record.
+Builds the preset in bf16 on CUDA and runs one engine step eagerly over every
+branch (2 rows with classifier-free guidance): the dense step, or the sparse
+step of the selection a profiled chunk makes (``--step sparse``). Prints the
+step's median wall time, torch.profiler's table of CUDA kernels by total
+time, and the kernel time by kind (GEMMs, attention, sparse_wam_rt's own
+kernels, the rest) against the wall time: what is left is host time and
+launch gaps. Diagnostics for the model's efficiency, not a benchmark of record.
 """
 
 from __future__ import annotations
 
 import argparse
+import re
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -21,10 +25,23 @@ from sparse_wam_rt.pilot import SparseConfig, enable
 from sparse_wam_rt.pilot.engine import DenseStep
 from sparse_wam_rt.timing import median_ms
 
+#: Kernel kinds by name, first match wins.
+KINDS = (
+    ("gemm", re.compile(r"gemm|nvjet|xmma|cutlass|cublas", re.I)),
+    ("attention", re.compile(r"flash|fmha|attention|sdpa|efficient", re.I)),
+    ("sparse_wam_rt", re.compile(r"sparse_wam_rt")),
+)
+
+
+def kernel_kind(name: str) -> str:
+    """The kind of a CUDA kernel by its name (KINDS), else "other"."""
+    return next((kind for kind, pattern in KINDS if pattern.search(name)), "other")
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="cosmos3-edge")
+    p.add_argument("--step", choices=("dense", "sparse"), default="dense")
     p.add_argument("--top", type=int, default=25)
     args = p.parse_args(argv)
     if not torch.cuda.is_available():
@@ -38,14 +55,36 @@ def main(argv=None) -> int:
     x_f, x_a = engine.initial_noise(1, torch.Generator().manual_seed(2))
     with torch.inference_mode():
         ctx = engine.adapter.prepare(inputs, unconditional=engine.sampler.branches == 2)
-        step = DenseStep(engine.adapter, ctx, engine.dense_attention, engine.sampler)
         sigma = engine.sigmas(device)[1]
-        ms, _ = median_ms(lambda: step(x_f, x_a, sigma), device, warmup=3, runs=10)
-        print(f"{args.preset}: dense step ({ctx.batch} rows) median {ms:.2f} ms")
+        if args.step == "dense":
+            step = DenseStep(engine.adapter, ctx, engine.dense_attention, engine.sampler)
+            call = lambda: step(x_f, x_a, sigma)  # noqa: E731
+            what = f"dense step ({ctx.batch} rows)"
+        else:
+            selection = engine.run_chunk(inputs, (x_f, x_a), mode="sparse").selection
+            step = engine.build_sparse_step(ctx, selection)
+            cached = torch.zeros_like(x_f, dtype=torch.float32)
+            call = lambda: step(x_f, x_a, sigma, cached)  # noqa: E731
+            what = f"sparse step ({ctx.batch} rows, {selection.shape[-1]} of {cfg.tokens_per_frame} tokens per frame)"
+        ms, _ = median_ms(call, device, warmup=3, runs=10)
+        print(f"{args.preset}: {what} median {ms:.2f} ms")
         with profile(activities=[ProfilerActivity.CUDA]) as prof:
-            step(x_f, x_a, sigma)
+            call()
             torch.cuda.synchronize()
-    print(prof.key_averages().table(sort_by="cuda_time_total", row_limit=args.top, max_name_column_width=70))
+    events = prof.key_averages()
+    print(events.table(sort_by="cuda_time_total", row_limit=args.top, max_name_column_width=70))
+    by_kind: dict[str, float] = {}
+    for ev in events:
+        if "CUDA" not in str(ev.device_type):
+            continue
+        us = getattr(ev, "self_device_time_total", None)
+        us = getattr(ev, "self_cuda_time_total", 0.0) if us is None else us
+        by_kind[kernel_kind(ev.key)] = by_kind.get(kernel_kind(ev.key), 0.0) + us
+    busy = sum(by_kind.values()) / 1e3
+    print(f"kernel time {busy:.2f} ms of a {ms:.2f} ms step ({100 * busy / ms:.0f} % busy; "
+          f"the rest is host time and launch gaps)")
+    for kind, us in sorted(by_kind.items(), key=lambda kv: -kv[1]):
+        print(f"  {kind:14s} {us / 1e3:8.2f} ms  {100 * us / 1e3 / busy:5.1f} % of kernel time")
     return 0
 
 
