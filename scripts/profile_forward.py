@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import sys
 
 import torch
 from torch.profiler import ProfilerActivity, profile
@@ -45,7 +46,8 @@ def main(argv=None) -> int:
     p.add_argument("--top", type=int, default=25)
     args = p.parse_args(argv)
     if not torch.cuda.is_available():
-        raise SystemExit("profile_forward.py needs a CUDA device")
+        print("profile_forward: needs a CUDA device", file=sys.stderr)
+        return 2
     device = torch.device("cuda")
     cfg = get_preset(args.preset)
     model = build_model(cfg, seed=0, device=device, dtype=torch.bfloat16).eval()
@@ -89,4 +91,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

@@ -66,8 +66,17 @@ def test_e2e_keeps_pilots_breakdown_of_a_cpu_run(tmp_path):
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the no-GPU message")
-@pytest.mark.parametrize("script", ["profile_selection.py", "memory_report.py"])
+@pytest.mark.parametrize("script", ["profile_selection.py", "memory_report.py", "profile_forward.py"])
 def test_gpu_diagnostics_say_they_need_a_gpu(script, capsys):
     mod = _load(ROOT / "scripts" / script, script.removesuffix(".py"))
     assert mod.main([]) == 2
     assert "needs a CUDA device" in capsys.readouterr().err
+
+
+def test_profile_forward_sorts_kernels_by_kind():
+    pf = _load(ROOT / "scripts" / "profile_forward.py", "profile_forward")
+    assert pf.kernel_kind("sm90_xmma_gemm_bf16bf16_bf16f32") == "gemm"
+    assert pf.kernel_kind("nvjet_tst_128x64_64x8_2x1_v_bz_TNT") == "gemm"
+    assert pf.kernel_kind("void pytorch_flash::flash_fwd_kernel<Flash_fwd_kernel_traits>") == "attention"
+    assert pf.kernel_kind("void sparse_wam_rt::cuda::pack_kernel<uint4, long>") == "sparse_wam_rt"
+    assert pf.kernel_kind("void at::native::vectorized_elementwise_kernel<4>") == "other"
