@@ -81,7 +81,8 @@ def main(argv=None) -> int:
             continue
         us = getattr(ev, "self_device_time_total", None)
         us = getattr(ev, "self_cuda_time_total", 0.0) if us is None else us
-        by_kind[kernel_kind(ev.key)] = by_kind.get(kernel_kind(ev.key), 0.0) + us
+        kind = kernel_kind(ev.key)
+        by_kind[kind] = by_kind.get(kind, 0.0) + us
     busy = sum(by_kind.values()) / 1e3
     print(f"kernel time {busy:.2f} ms of a {ms:.2f} ms step ({100 * busy / ms:.0f} % busy; "
           f"the rest is host time and launch gaps)")
