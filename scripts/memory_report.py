@@ -69,7 +69,7 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> d
 
 
 def mib(n: float) -> str:
-    return f"{n / 2**20:+10.3f}" if n < 0 else f"{n / 2**20:10.3f}"
+    return f"{n / 2**20:10.3f}"
 
 
 def main(argv=None) -> int:
