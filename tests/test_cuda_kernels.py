@@ -285,6 +285,10 @@ def test_select_is_deterministic_and_strided_input_ok(g):
     ((2, 3, 2, 9), 4, 3, 1),             # Ns = 9
     ((2, 17, 9, 131), 11, 13, 9),        # F = 9
     ((1, 40, 16, 601), 37, 41, 20),      # F = 16, Ns > 512
+    ((2, 6, 5, 512), 150, 200, 4),       # the most positions ranked in registers
+    ((2, 6, 5, 513), 150, 200, 4),       # the fewest ranked from memory
+    ((3, 4, 3, 32), 9, 10, 2),           # one register slot per lane, all used
+    ((3, 4, 3, 33), 9, 10, 2),           # a second slot with one position
     ((2, 33, 12, 250), 0, 250, 6),       # core = 0, anchors = Ns
     ((2, 33, 12, 250), 250, 0, 33),      # anchors = 0, core = Ns, all layers
     ((2, 6, 7, 97), 0, 0, 3),            # nothing kept
@@ -309,6 +313,7 @@ def test_select_work_split_edges(g, shape, core, anchors, k_layer):
     ((1, 2, 1, 30000), 900, 700),    # ... and the max_f V keys: only the flags staged
     ((1, 1, 1, 80000), 3000, 2000),  # nothing staged
     ((1, 1000, 2, 50), 10, 10),      # the values tile holds 32 positions, not 64
+    ((1, 2, 64, 500), 100, 150),     # keys in registers, V keys in global memory
 ])
 def test_select_past_shared_memory_staging(g, shape, core, anchors):
     s = torch.rand(*shape, generator=g) ** 3

@@ -108,11 +108,25 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
                            dim3(cuda::ceil_div(Ns, TJ), static_cast<unsigned>(F), static_cast<unsigned>(B)),
                            dim3(TJ), values_smem, stream, sp, q64, iL, iF, iNs, k_layers, vkey, vall);
   });
-  cuda::allow_dynamic_smem(cuda::rank_kernel, rank_smem);
-  cuda::launch_dependent(cuda::rank_kernel, dim3(static_cast<unsigned>(B)), dim3(cuda::kRankThreads),
-                         rank_smem, stream, vkey, vall, iF, iNs, static_cast<int>(core),
-                         static_cast<int>(anchors), static_cast<int>(kept), cv_penalty, staged,
-                         rank_ws, reinterpret_cast<long long*>(out.data_ptr<int64_t>()));
+  // One rank_kernel instance per (keys in registers or not, all staged or not).
+  auto launch_rank = [&](auto kernel) {
+    cuda::allow_dynamic_smem(kernel, rank_smem);
+    cuda::launch_dependent(kernel, dim3(static_cast<unsigned>(B)), dim3(cuda::kRankThreads),
+                           rank_smem, stream, vkey, vall, iF, iNs, static_cast<int>(core),
+                           static_cast<int>(anchors), static_cast<int>(kept), cv_penalty, staged,
+                           rank_ws, reinterpret_cast<long long*>(out.data_ptr<int64_t>()));
+  };
+  const bool all_staged = staged == cuda::kStageAll;
+  if (Ns <= cuda::kRegisterRankMaxNs) {
+    if (all_staged)
+      launch_rank(cuda::rank_kernel<cuda::kRankRegisters, true>);
+    else
+      launch_rank(cuda::rank_kernel<cuda::kRankRegisters, false>);
+  } else if (all_staged) {
+    launch_rank(cuda::rank_kernel<0, true>);
+  } else {
+    launch_rank(cuda::rank_kernel<0, false>);
+  }
   return out;
 }
 

@@ -200,10 +200,10 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
 }
 
 // ---- warp-wide exact top-k ----------------------------------------------------------------
-// Among the candidates i in [0, n) (cand(i)), marks the k best by (key(i)
-// descending, i ascending): store(i, selected) is called once for every i in
-// [0, n), by some lane. One whole warp calls it with the same arguments; no
-// block barrier inside, so the warps of a block can each run their own.
+// Among the candidates i in [0, n), marks the k best by (key(i) descending, i
+// ascending): store(i, selected) is called once for every i in [0, n), by
+// some lane. One whole warp calls it with the same arguments; no block barrier
+// inside, so the warps of a block can each run their own.
 //
 // The k-th best key is found bit by bit from the highest bit in which the
 // candidates differ: `mask` covers the bits decided so far and `prefix` holds
@@ -212,18 +212,83 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
 // step counts the matching candidates with the next bit set; it stops as soon
 // as every matching candidate is needed (typically after about log2(n) steps),
 // or, all 64 bits decided, takes the first `need` equal keys by index.
-template <class Cand, class Key, class Store>
-__device__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
+//
+// Every step rereads all n keys, so where they are read from sets the time:
+// lane-owned registers (KeysInRegisters, position lane + 32 r in slot r, for
+// n <= 32 R) make a step a few ALU operations per key and one warp reduction;
+// KeysInMemory rereads them through cand/key (shared or global memory) for
+// larger n. Both present the same two walks to warp_select:
+//   for_each(fn):        fn(key) for each of this lane's candidates;
+//   for_each_chunk(fn):  fn(i, is_candidate, key) for i = base + lane, base =
+//                        0, 32, ... < n in order, on every lane (ballots inside).
+template <int R>
+struct KeysInRegisters {
+  static constexpr int kMaxN = 32 * R;
+  int n;
+  unsigned cand = 0u;  // bit r: position lane + 32 r is a candidate
+  unsigned long long key[R];
+
+  template <class Cand, class Key>
+  __device__ __forceinline__ KeysInRegisters(int n_, Cand is_cand, Key key_of) : n(n_) {
+    static_assert(R >= 1 && R <= 32, "one candidate bit per slot");
+    const int lane = threadIdx.x & 31;
+#pragma unroll
+    for (int r = 0; r < R; ++r) {
+      const int i = lane + 32 * r;
+      const bool c = i < n && is_cand(i);
+      key[r] = c ? key_of(i) : 0ull;
+      cand |= (c ? 1u : 0u) << r;
+    }
+  }
+  template <class Fn>
+  __device__ __forceinline__ void for_each(Fn fn) const {
+#pragma unroll
+    for (int r = 0; r < R; ++r)
+      if ((cand >> r) & 1u) fn(key[r]);
+  }
+  template <class Fn>
+  __device__ __forceinline__ void for_each_chunk(Fn fn) const {
+    const int lane = threadIdx.x & 31;
+#pragma unroll
+    for (int r = 0; r < R; ++r) {
+      if (32 * r >= n) break;  // warp-uniform
+      fn(lane + 32 * r, ((cand >> r) & 1u) != 0u, key[r]);
+    }
+  }
+};
+
+template <class Cand, class Key>
+struct KeysInMemory {
+  int n;
+  Cand is_cand;
+  Key key_of;
+
+  template <class Fn>
+  __device__ __forceinline__ void for_each(Fn fn) const {
+#pragma unroll 4
+    for (int i = (threadIdx.x & 31); i < n; i += 32)
+      if (is_cand(i)) fn(key_of(i));
+  }
+  template <class Fn>
+  __device__ __forceinline__ void for_each_chunk(Fn fn) const {
+    for (int base = 0; base < n; base += 32) {
+      const int i = base + (threadIdx.x & 31);
+      const bool c = i < n && is_cand(i);
+      fn(i, c, c ? key_of(i) : 0ull);
+    }
+  }
+};
+
+template <class Keys, class Store>
+__device__ __forceinline__ void warp_select(const Keys& keys, int n, int k, Store store) {
   const int lane = threadIdx.x & 31;
   unsigned long long all_and = ~0ull, any_or = 0ull;
   unsigned int count = 0u;
-  for (int i = lane; i < n; i += 32)
-    if (cand(i)) {
-      const unsigned long long u = key(i);
-      all_and &= u;
-      any_or |= u;
-      ++count;
-    }
+  keys.for_each([&](unsigned long long u) {
+    all_and &= u;
+    any_or |= u;
+    ++count;
+  });
 #pragma unroll
   for (int off = 16; off > 0; off >>= 1) {
     all_and &= __shfl_xor_sync(kFullMask, all_and, off);
@@ -245,8 +310,7 @@ __device__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
     for (int bit = hb; bit >= 0 && match != need; --bit) {
       const unsigned long long m = mask | (1ull << bit), trial = prefix | (1ull << bit);
       unsigned int c = 0u;
-#pragma unroll 4
-      for (int i = lane; i < n; i += 32) c += (cand(i) && (key(i) & m) == trial) ? 1u : 0u;
+      keys.for_each([&](unsigned long long u) { c += (u & m) == trial ? 1u : 0u; });
       const int with_bit = static_cast<int>(__reduce_add_sync(kFullMask, c));
       if (with_bit >= need) {
         prefix = trial;
@@ -260,16 +324,24 @@ __device__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
   }
   // Selected: the candidates above the prefix, and the first `need` equal to it.
   int run = 0;
-  for (int base = 0; base < n; base += 32) {
-    const int i = base + lane;
-    const bool c = i < n && cand(i);
-    const unsigned long long u = c ? (key(i) & mask) : 0ull;
+  keys.for_each_chunk([&](int i, bool c, unsigned long long key) {
+    const unsigned long long u = key & mask;
     const bool eq = c && u == prefix;
     const unsigned int bal = __ballot_sync(kFullMask, eq);
     const int rank = run + __popc(bal & ((1u << lane) - 1u));
     if (i < n) store(i, c && (u > prefix || (eq && rank < need)));
     run += __popc(bal);
-  }
+  });
+}
+
+// The k best of the candidates in [0, n) (see warp_select), keys held in R
+// registers per lane when R > 0 (n <= 32 R), else reread from memory.
+template <int R, class Cand, class Key, class Store>
+__device__ __forceinline__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
+  if constexpr (R > 0)
+    warp_select(KeysInRegisters<R>(n, cand, key), n, k, store);
+  else
+    warp_select(KeysInMemory<Cand, Key>{n, cand, key}, n, k, store);
 }
 
 // ---- 3. pool, core tokens, anchors and the output rows -------------------------------------
@@ -311,12 +383,22 @@ struct RankWorkspace {
   uint8_t* flags;               // (B, 3, Ns)
 };
 
+// Ns <= kRegisterRankMaxNs: every ranking holds its keys in registers (R =
+// kRankRegisters per lane); larger Ns rereads them from memory (R = 0).
+constexpr int kRankRegisters = 16;
+constexpr int kRegisterRankMaxNs = 32 * kRankRegisters;
+
+// kAllStaged: every array is in shared memory (staged == kStageAll), known at
+// compile time, so that their accesses compile to shared-memory instructions
+// rather than generic ones.
+template <int R, bool kAllStaged>
 __global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long long* __restrict__ vkey,
                                                             const double* __restrict__ vall, int F,
                                                             int Ns, int core, int anchors, int kept,
-                                                            double lam, unsigned staged,
+                                                            double lam, unsigned staged_arg,
                                                             RankWorkspace ws, long long* out) {
   extern __shared__ unsigned long long rank_smem[];
+  const unsigned staged = kAllStaged ? static_cast<unsigned>(kStageAll) : staged_arg;
   const int b = blockIdx.x, tid = threadIdx.x;
   const int warp = tid >> 5, lane = tid & 31, nwarps = blockDim.x >> 5;
   const long long fns = (long long)F * Ns;
@@ -337,22 +419,33 @@ __global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long 
   uint8_t* in_pool = flags;
   uint8_t* is_free = flags + Ns;
   uint8_t* is_anchor = flags + 2 * Ns;
-  const unsigned long long* vk = staged_keys ? staged_keys : gkeys;
+  const bool keys_staged = kAllStaged || staged_keys != nullptr;
+  const unsigned long long* vk = keys_staged ? staged_keys : gkeys;
 
   pdl_launch_dependents();
   pdl_wait();  // vkey / vall come from values_kernel
+  // max_f V keys, staging the V keys on the way. A group of frames' loads
+  // issue before any of their stores: shared and global pointers may alias as
+  // far as the compiler knows, so a store would otherwise hold the next load back.
+  constexpr int kFramesPerGroup = 8;
   for (int j = tid; j < Ns; j += blockDim.x) {
     unsigned long long mk = 0ull;
-    for (int f = 0; f < F; ++f) {
-      const unsigned long long u = gkeys[(long long)f * Ns + j];
-      if (staged_keys) staged_keys[(long long)f * Ns + j] = u;
-      mk = max(mk, u);
+    for (int f0 = 0; f0 < F; f0 += kFramesPerGroup) {
+      unsigned long long u[kFramesPerGroup];
+#pragma unroll
+      for (int t = 0; t < kFramesPerGroup; ++t)
+        u[t] = f0 + t < F ? gkeys[(long long)(f0 + t) * Ns + j] : 0ull;
+#pragma unroll
+      for (int t = 0; t < kFramesPerGroup; ++t) {
+        if (keys_staged && f0 + t < F) staged_keys[(long long)(f0 + t) * Ns + j] = u[t];
+        mk = max(mk, u[t]);
+      }
     }
     maxk[j] = mk;
   }
   __syncthreads();
   if (warp == 0) {
-    warp_top_k(
+    warp_top_k<R>(
         Ns, Ns - anchors, [](int) { return true; }, [&](int j) { return maxk[j]; },
         [&](int j, bool sel) { in_pool[j] = sel ? 1 : 0; });
   } else {
@@ -374,7 +467,7 @@ __global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long 
   for (int f = warp; f < F; f += nwarps) {
     const unsigned long long* row = vk + (long long)f * Ns;
     uint8_t* flag = cf + (long long)f * Ns;
-    warp_top_k(
+    warp_top_k<R>(
         Ns, core, [&](int j) { return in_pool[j] != 0; }, [&](int j) { return row[j]; },
         [&](int j, bool sel) { flag[j] = sel ? 1 : 0; });
   }
@@ -386,7 +479,7 @@ __global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long 
   }
   __syncthreads();
   if (warp == 0)
-    warp_top_k(
+    warp_top_k<R>(
         Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return stab[j]; },
         [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; });
   __syncthreads();
