@@ -32,6 +32,18 @@ void check_sizes(const at::Tensor& scores) {
               "scores (CUDA): shape ", scores.sizes(), " is too large");
 }
 
+// frame_stats_kernel over contiguous scores (B, L, F, Ns): a plain launch, so
+// it waits for whatever produced the scores.
+void launch_frame_stats(const at::Tensor& s, cuda::FrameStats* stats, cudaStream_t stream) {
+  const int64_t BL = s.size(0) * s.size(1), F = s.size(2), Ns = s.size(3);
+  const dim3 grid(static_cast<unsigned>(BL), static_cast<unsigned>(F));
+  const dim3 block(32 * cuda::frame_stats_warps(static_cast<int>(F)));
+  dispatch_scores(s, [&](auto* sp) {
+    cuda::frame_stats_kernel<<<grid, block, 0, stream>>>(sp, static_cast<int>(Ns), stats);
+    C10_CUDA_KERNEL_LAUNCH_CHECK();
+  });
+}
+
 }  // namespace
 
 std::tuple<at::Tensor, at::Tensor, at::Tensor> layer_quality_cuda(const at::Tensor& scores) {
@@ -42,13 +54,16 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> layer_quality_cuda(const at::Tens
   const int64_t B = s.size(0), L = s.size(1), F = s.size(2), Ns = s.size(3);
   const auto opts = scores.options().dtype(at::kFloat);
   at::Tensor R = at::empty({B, L}, opts), E = at::empty({B, L}, opts), Q = at::empty({B, L}, opts);
+  at::Tensor stats = at::empty({static_cast<int64_t>(B * L * F * sizeof(cuda::FrameStats))},
+                               scores.options().dtype(at::kByte));
+  auto* st = reinterpret_cast<cuda::FrameStats*>(stats.data_ptr());
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(scores.get_device()).stream();
-  dispatch_scores(s, [&](auto* sp) {
-    cuda::quality_kernel<<<static_cast<unsigned>(B * L), cuda::kQualityThreads, 0, stream>>>(
-        sp, static_cast<int>(F), static_cast<int>(Ns), R.data_ptr<float>(), E.data_ptr<float>(),
-        Q.data_ptr<float>(), nullptr);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
-  });
+  launch_frame_stats(s, st, stream);
+  const int BL = static_cast<int>(B * L);
+  cuda::launch_dependent(cuda::quality_kernel, dim3(cuda::ceil_div(BL, cuda::kQualityThreads)),
+                         dim3(cuda::kQualityThreads), 0, stream, static_cast<const cuda::FrameStats*>(st),
+                         BL, static_cast<int>(F), static_cast<int>(Ns), R.data_ptr<float>(),
+                         E.data_ptr<float>(), Q.data_ptr<float>());
   return {R, E, Q};
 }
 
@@ -79,15 +94,16 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
   const size_t rank_smem = cuda::rank_smem_bytes(iF, iNs, staged);
 
   at::Tensor out = at::empty({B, F, kept}, scores.options().dtype(at::kLong));
-  // One workspace: Q (B*L doubles), V keys and V_all (B*F*Ns each), then the
+  // One workspace: frame stats (B*L*F FrameStats), V keys and V_all (B*F*Ns each), then the
   // global homes of rank_kernel's arrays: max_f V keys and anchor keys (B*Ns
   // each), core flags (B*F*Ns bytes), pool/free/anchor flags (B*3*Ns bytes).
-  const int64_t n_q = B * L, n_v = B * F * Ns, n_pos = B * Ns;
-  const int64_t bytes = 8 * (n_q + 2 * n_v + 2 * n_pos) + n_v + 3 * n_pos;
+  const int64_t n_stats = B * L * F, n_v = B * F * Ns, n_pos = B * Ns;
+  const int64_t bytes = static_cast<int64_t>(sizeof(cuda::FrameStats)) * n_stats +
+                        8 * (2 * n_v + 2 * n_pos) + n_v + 3 * n_pos;
   at::Tensor ws = at::empty({bytes}, scores.options().dtype(at::kByte));
   auto* base = static_cast<uint8_t*>(ws.data_ptr());
-  auto* q64 = reinterpret_cast<double*>(base);
-  auto* vkey = reinterpret_cast<unsigned long long*>(q64 + n_q);
+  auto* st = reinterpret_cast<cuda::FrameStats*>(base);
+  auto* vkey = reinterpret_cast<unsigned long long*>(st + n_stats);
   auto* vall = reinterpret_cast<double*>(vkey + n_v);
   cuda::RankWorkspace rank_ws{};
   rank_ws.maxkey = reinterpret_cast<unsigned long long*>(vall + n_v);
@@ -96,17 +112,16 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
   rank_ws.flags = rank_ws.core + n_v;
 
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(scores.get_device()).stream();
-  // quality_kernel waits for whatever produced the scores (a plain launch);
+  // frame_stats_kernel waits for whatever produced the scores (a plain launch);
   // the next two are programmatic dependents of the one before.
+  launch_frame_stats(s, st, stream);
   dispatch_scores(s, [&](auto* sp) {
-    cuda::quality_kernel<<<static_cast<unsigned>(B * L), cuda::kQualityThreads, 0, stream>>>(
-        sp, iF, iNs, nullptr, nullptr, nullptr, q64);
-    C10_CUDA_KERNEL_LAUNCH_CHECK();
     auto* values = cuda::values_kernel<std::remove_const_t<std::remove_pointer_t<decltype(sp)>>>;
     cuda::allow_dynamic_smem(values, values_smem);
     cuda::launch_dependent(values,
                            dim3(cuda::ceil_div(Ns, TJ), static_cast<unsigned>(F), static_cast<unsigned>(B)),
-                           dim3(TJ), values_smem, stream, sp, q64, iL, iF, iNs, k_layers, vkey, vall);
+                           dim3(TJ), values_smem, stream, sp, static_cast<const cuda::FrameStats*>(st), iL,
+                           iF, iNs, k_layers, vkey, vall);
   });
   // One rank_kernel instance per (keys in registers or not, all staged or not).
   auto launch_rank = [&](auto kernel) {

@@ -14,7 +14,7 @@
 // warp-wide bitwise select of the threshold on the 64-bit keys plus an
 // index-ordered scan for the elements equal to it (warp_top_k).
 //
-// Three launches for select_tokens (one for layer_quality), chained with
+// Three launches for select_tokens (two for layer_quality), chained with
 // programmatic dependent launch (PDL): each kernel lets the next one start
 // early, and the next one does what it can (staging its inputs) before it
 // waits for its predecessor's results (griddepcontrol.wait), so launch latency
@@ -24,15 +24,20 @@
 // of each thread's chain of dependent loads, barriers and float64 operations,
 // so the work is spread over many small blocks where it is independent and
 // kept in one warp, without block barriers, where it is a sequence.
-//   1. quality_kernel  grid B*L          R, E, Q per (sample, layer): Q as float64
-//   2. values_kernel   grid (tiles, F, B) V (core layers) as an order key and
-//                                         V_all (all layers) per (f, j)
+//   1. frame_stats_kernel grid (B*L, F) mass and entropy of each frame of
+//                                         each (sample, layer), float64
+//   2. values_kernel   grid (tiles, F, B) Q of every layer from the frame stats
+//                                         (layer_quality_of), then V (core
+//                                         layers) as an order key and V_all (all
+//                                         layers) per (f, j)
 //   3. rank_kernel     grid B            candidate pool (top Ns-Ks of max_f V),
 //                                         each frame's Kc core tokens in it (one
 //                                         warp per frame), the anchors (top Ks of
 //                                         mu / (1 + lambda CV) outside every core
 //                                         set), then each frame's kept positions,
 //                                         ascending, into the output
+// layer_quality runs frame_stats_kernel, then quality_kernel (R, E, Q per
+// (sample, layer) from the frame stats).
 #pragma once
 
 #include "common.cuh"
@@ -46,79 +51,94 @@ __device__ __forceinline__ double load_sanitised(const T* p) {
 }
 
 // ---- 1. layer quality ---------------------------------------------------------------
-// One block per (b, l), kQualityThreads threads. The warps form teams of
-// W = nwarps / F warps (at least 1); team t takes frames t, t + nteams, ...,
-// and inside a frame its warps take 32-position slices in turn. Frame mass and
-// entropy go lane-strided, through a fixed xor tree, then over the team's
-// warps in order; the frames then in team order: deterministic. F = 8 at 1024
-// threads gives each lane about Ns/128 float64 divide+log terms: the pass is
-// latency-bound, so the width is what matters.
-constexpr int kQualityThreads = 1024;
+// 1a. frame_stats_kernel: grid (B*L, F), one block of W warps per (sample,
+// layer, frame), W = frame_stats_warps(F). It writes the frame's attention
+// mass and its entropy term sum_j Sbar log Sbar (float64). Lane-strided
+// partials over the frame's positions (warp u, lane x takes j = 32 u + x, then
+// every 32 W), a fixed xor tree, then the W warps in order: deterministic.
+// Many small blocks rather than one wide block per layer: the pass is a chain
+// of float64 divide and log per position, and spread over every SM the chains
+// run side by side (one 1024-thread block per layer used 56 of the H100's 132
+// SMs at Edge and was close to issue-bound there).
+constexpr int kFrameStatsMaxThreads = 1024;
+
+// Warps per frame block: at least 4; 32 / F for F < 8 (up to 1024 threads),
+// which is the partition of a 1024-thread block split evenly among F frames.
+__host__ __device__ inline int frame_stats_warps(int F) { return F >= 8 ? 4 : 32 / F; }
+
+struct FrameStats {
+  double mass;     // sum_j S[f, j]
+  double entropy;  // sum_j Sbar log Sbar, Sbar = S / mass (0 where mass == 0)
+};
 
 template <typename T>
-__global__ void __launch_bounds__(kQualityThreads) quality_kernel(const T* __restrict__ scores,
-                                                                  int F, int Ns, float* R,
-                                                                  float* E, float* Q,
-                                                                  double* Q64) {
-  __shared__ double warp_part[32], team_mass[32], team_ent[32];
+__global__ void __launch_bounds__(kFrameStatsMaxThreads) frame_stats_kernel(const T* __restrict__ scores,
+                                                                          int Ns, FrameStats* stats) {
+  __shared__ double warp_part[32];
   pdl_launch_dependents();  // the next kernel waits for this grid's completion anyway
-  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, nwarps = blockDim.x >> 5;
-  const int W = max(1, nwarps / F), nteams = nwarps / W;
-  const int team = warp / W, u = warp % W;
-  const long long bl = blockIdx.x;
-  const T* s = scores + bl * F * Ns;
-  double my_mass = 0.0, my_ent = 0.0;  // this team's frames, in order
-  for (int f0 = 0; f0 < F; f0 += nteams) {  // every thread runs the same rounds (barriers)
-    const int f = f0 + team;
-    const bool active = team < nteams && f < F;
-    const T* row = s + (long long)f * Ns;
-    // The sum of one value per lane over the team's warps (xor tree, then warps in order).
-    auto team_sum = [&](double x) {
-      x = warp_sum(x);
-      if (lane == 0) warp_part[warp] = x;
-      __syncthreads();
-      double t = 0.0;
-      if (active)
-        for (int v = 0; v < W; ++v) t = __dadd_rn(t, warp_part[team * W + v]);
-      __syncthreads();  // warp_part is rewritten by the next call
-      return t;
-    };
-    double m = 0.0;
-    if (active)
-      for (int j = u * 32 + lane; j < Ns; j += W * 32) m = __dadd_rn(m, load_sanitised(row + j));
-    const double fm = team_sum(m);
-    double e = 0.0;
-    if (active && fm > 0.0)
-      for (int j = u * 32 + lane; j < Ns; j += W * 32) {
-        const double sb = __ddiv_rn(load_sanitised(row + j), fm);
-        if (sb > 0.0) e = __dadd_rn(e, __dmul_rn(sb, log(sb)));
-      }
-    const double fe = team_sum(e);
-    if (active) {
-      my_mass = __dadd_rn(my_mass, fm);
-      my_ent = __dadd_rn(my_ent, fe);
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, W = blockDim.x >> 5;
+  const long long frame = (long long)blockIdx.x * gridDim.y + blockIdx.y;  // (b*L + l)*F + f
+  const T* row = scores + frame * Ns;
+  // The sum of one value per lane over the block's warps (xor tree, then warps in order).
+  auto block_sum = [&](double x) {
+    x = warp_sum(x);
+    if (lane == 0) warp_part[warp] = x;
+    __syncthreads();
+    double t = 0.0;
+    for (int v = 0; v < W; ++v) t = __dadd_rn(t, warp_part[v]);
+    __syncthreads();  // warp_part is rewritten by the next call
+    return t;
+  };
+  double m = 0.0;
+#pragma unroll 4
+  for (int j = warp * 32 + lane; j < Ns; j += W * 32) m = __dadd_rn(m, load_sanitised(row + j));
+  const double mass = block_sum(m);
+  double e = 0.0;
+  if (mass > 0.0) {
+    for (int j = warp * 32 + lane; j < Ns; j += W * 32) {
+      const double sb = __ddiv_rn(load_sanitised(row + j), mass);
+      if (sb > 0.0) e = __dadd_rn(e, __dmul_rn(sb, log(sb)));
     }
   }
-  if (u == 0 && lane == 0 && team < nteams) {
-    team_mass[team] = my_mass;
-    team_ent[team] = my_ent;
+  const double entropy = block_sum(e);
+  if (threadIdx.x == 0) stats[frame] = FrameStats{mass, entropy};
+}
+
+// 1b. R, E and Q of one (sample, layer) from its F frame stats, the frames
+// summed in order (reference: R = total mass / F, E = -entropy / (F log Ns),
+// Q = R (1 - E)).
+struct LayerQuality {
+  double r, e, q;
+};
+
+__device__ __forceinline__ LayerQuality layer_quality_of(const FrameStats* frames, int F, int Ns) {
+  double total = 0.0, ent = 0.0;
+  for (int f = 0; f < F; ++f) {
+    total = __dadd_rn(total, frames[f].mass);
+    ent = __dadd_rn(ent, frames[f].entropy);
   }
-  __syncthreads();
-  if (threadIdx.x == 0) {
-    double total = 0.0, ent = 0.0;
-    for (int t = 0; t < nteams; ++t) {
-      total = __dadd_rn(total, team_mass[t]);
-      ent = __dadd_rn(ent, team_ent[t]);
-    }
-    const double norm = Ns > 1 ? __dmul_rn(static_cast<double>(F), log(static_cast<double>(Ns))) : 1.0;
-    const double r = __ddiv_rn(total, static_cast<double>(F));
-    const double e = __ddiv_rn(-ent, norm);
-    const double q = __dmul_rn(r, __dsub_rn(1.0, e));
-    if (R) R[bl] = static_cast<float>(r);
-    if (E) E[bl] = static_cast<float>(e);
-    if (Q) Q[bl] = static_cast<float>(q);
-    if (Q64) Q64[bl] = q;
-  }
+  const double norm = Ns > 1 ? __dmul_rn(static_cast<double>(F), log(static_cast<double>(Ns))) : 1.0;
+  LayerQuality out;
+  out.r = __ddiv_rn(total, static_cast<double>(F));
+  out.e = __ddiv_rn(-ent, norm);
+  out.q = __dmul_rn(out.r, __dsub_rn(1.0, out.e));
+  return out;
+}
+
+// 1c. quality_kernel (the layer_quality op): one thread per (sample, layer),
+// a programmatic dependent of frame_stats_kernel.
+constexpr int kQualityThreads = 128;
+
+__global__ void __launch_bounds__(kQualityThreads) quality_kernel(const FrameStats* __restrict__ stats,
+                                                                  int BL, int F, int Ns, float* R,
+                                                                  float* E, float* Q) {
+  pdl_wait();  // stats come from frame_stats_kernel
+  const int bl = blockIdx.x * blockDim.x + threadIdx.x;
+  if (bl >= BL) return;
+  const LayerQuality lq = layer_quality_of(stats + (long long)bl * F, F, Ns);
+  R[bl] = static_cast<float>(lq.r);
+  E[bl] = static_cast<float>(lq.e);
+  Q[bl] = static_cast<float>(lq.q);
 }
 
 // ---- 2. V and V_all per position ------------------------------------------------------
@@ -127,7 +147,7 @@ __global__ void __launch_bounds__(kQualityThreads) quality_kernel(const T* __res
 // position's L scores are one column, read once). Dynamic shared memory, in
 // this order (values_smem_bytes): double Qs[L]; float tile[L][TJ]; int order[L].
 // Each thread first stages its own column of the scores (all layers) with
-// independent loads, before waiting for quality_kernel (PDL: the staging
+// independent loads, before waiting for frame_stats_kernel (PDL: the staging
 // overlaps it); the ordered sums over layers then read shared memory. The tile
 // holds the scores converted to float, which is exact for fp32/fp16/bf16
 // inputs; sanitising happens on use, as in load_sanitised.
@@ -139,7 +159,7 @@ inline size_t values_smem_bytes(int L, int TJ) {
 
 template <typename T>
 __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restrict__ scores,
-                                                     const double* __restrict__ Q64, int L, int F,
+                                                     const FrameStats* __restrict__ stats, int L, int F,
                                                      int Ns, int k_layers,
                                                      unsigned long long* vkey, double* vall) {
   extern __shared__ unsigned long long smem_u64[];
@@ -159,8 +179,8 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
     for (int l = 0; l < L; ++l) tile[l * TJ + t] = to_float(col[l * layer_stride]);
   }
   pdl_launch_dependents();
-  pdl_wait();  // Q64 comes from quality_kernel
-  for (int l = t; l < L; l += TJ) Qs[l] = Q64[(long long)b * L + l];
+  pdl_wait();  // the frame stats come from frame_stats_kernel
+  for (int l = t; l < L; l += TJ) Qs[l] = layer_quality_of(stats + ((long long)b * L + l) * F, F, Ns).q;
   __syncthreads();
   // Rank of each layer by Q (ties to the lower layer): order[rank] = layer.
   for (int l = t; l < L; l += TJ) {
