@@ -159,7 +159,7 @@ step selprof:pdl 60 "$PYW" scripts/profile_selection.py
 NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
 if [ -x "$NCU" ]; then
   step selprof:ncu 150 "$NCU" --target-processes all --launch-skip 3 --launch-count 3 \
-    --kernel-name regex:"quality_kernel|values_kernel|rank_kernel" \
+    --kernel-name regex:"frame_stats_kernel|quality_kernel|values_kernel|rank_kernel" \
     --section SpeedOfLight --section LaunchStats --section Occupancy --section WarpStateStats \
     --section SchedulerStats --section SourceCounters \
     "$PYW" scripts/profile_selection.py --once --shapes edge
