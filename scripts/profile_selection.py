@@ -8,7 +8,8 @@
 For each paper shape (bench/kernels.py's PRESETS, attention-mass-like random
 scores), prints torch.profiler's average device time of every kernel of one
 select_tokens call, and the median time of one call between CUDA events over
-back-to-back calls. With programmatic dependent launch on (the default), a
+back-to-back calls, on the host alone (launch cost) and replayed as one
+CUDA graph (device time without the host). With programmatic dependent launch on (the default), a
 kernel's span includes its wait for the previous kernel; SPARSE_WAM_RT_PDL=0
 makes the spans each kernel's own. Diagnostics, not a benchmark of record.
 """
@@ -19,6 +20,7 @@ import argparse
 import os
 import statistics
 import sys
+import time
 
 import torch
 
@@ -80,6 +82,35 @@ def main(argv=None) -> int:
             end.synchronize()
             ms.append(start.elapsed_time(end) / args.calls)
         print(f"  {1e3 * statistics.median(ms):8.2f} us  per call, back to back (median of 5 x {args.calls})")
+        # The host's share: launching alone, without waiting for the device.
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(args.calls):
+            call()
+        host_us = 1e6 * (time.perf_counter() - t0) / args.calls
+        torch.cuda.synchronize()
+        print(f"  {host_us:8.2f} us  per call on the host (launch only)")
+        # Device time alone: the calls recorded once as a CUDA graph and replayed.
+        graph = torch.cuda.CUDAGraph()
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            call()  # warm-up on the capture stream
+            with torch.cuda.graph(graph, stream=side):
+                for _ in range(args.calls):
+                    call()
+        torch.cuda.current_stream().wait_stream(side)
+        graph.replay()
+        torch.cuda.synchronize()
+        ms = []
+        for _ in range(5):
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            graph.replay()
+            end.record()
+            end.synchronize()
+            ms.append(start.elapsed_time(end) / args.calls)
+        print(f"  {1e3 * statistics.median(ms):8.2f} us  per call, graph replay (median of 5 x {args.calls})")
     return 0
 
 
