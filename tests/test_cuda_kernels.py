@@ -285,6 +285,10 @@ def test_select_is_deterministic_and_strided_input_ok(g):
     ((2, 3, 2, 9), 4, 3, 1),             # Ns = 9
     ((2, 17, 9, 131), 11, 13, 9),        # F = 9
     ((1, 40, 16, 601), 37, 41, 20),      # F = 16, Ns > 512
+    ((2, 6, 5, 128), 40, 50, 4),         # the most positions in 4 register slots
+    ((2, 6, 5, 129), 40, 50, 4),         # the fewest in 12
+    ((2, 6, 5, 384), 100, 120, 4),       # the most in 12
+    ((2, 6, 5, 385), 100, 120, 4),       # the fewest in 16
     ((2, 6, 5, 512), 150, 200, 4),       # the most positions ranked in registers
     ((2, 6, 5, 513), 150, 200, 4),       # the fewest ranked from memory
     ((3, 4, 3, 32), 9, 10, 2),           # one register slot per lane, all used

@@ -63,12 +63,14 @@ inline bool programmatic_launch_enabled() {
 // call pdl_wait() (common.cuh) before it reads that kernel's output (where
 // the launch is not programmatic, pdl_wait() returns at once). Works under
 // CUDA-graph capture (the edge becomes a programmatic dependency).
+// `overlap` false launches it plainly (for an edge where overlapping measured
+// slower); SPARSE_WAM_RT_PDL=0 turns every overlap off.
 template <typename... Params, typename... Args>
-void launch_dependent(void (*kernel)(Params...), dim3 grid, dim3 block, size_t smem,
+void launch_dependent(bool overlap, void (*kernel)(Params...), dim3 grid, dim3 block, size_t smem,
                       cudaStream_t stream, Args&&... args) {
   cudaLaunchAttribute attr[1];
   attr[0].id = cudaLaunchAttributeProgrammaticStreamSerialization;
-  attr[0].val.programmaticStreamSerializationAllowed = programmatic_launch_enabled() ? 1 : 0;
+  attr[0].val.programmaticStreamSerializationAllowed = overlap && programmatic_launch_enabled() ? 1 : 0;
   cudaLaunchConfig_t config{};
   config.gridDim = grid;
   config.blockDim = block;

@@ -60,7 +60,7 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> layer_quality_cuda(const at::Tens
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(scores.get_device()).stream();
   launch_frame_stats(s, st, stream);
   const int BL = static_cast<int>(B * L);
-  cuda::launch_dependent(cuda::quality_kernel, dim3(cuda::ceil_div(BL, cuda::kQualityThreads)),
+  cuda::launch_dependent(true, cuda::quality_kernel, dim3(cuda::ceil_div(BL, cuda::kQualityThreads)),
                          dim3(cuda::kQualityThreads), 0, stream, static_cast<const cuda::FrameStats*>(st),
                          BL, static_cast<int>(F), static_cast<int>(Ns), R.data_ptr<float>(),
                          E.data_ptr<float>(), Q.data_ptr<float>());
@@ -112,13 +112,19 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
   rank_ws.flags = rank_ws.core + n_v;
 
   const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(scores.get_device()).stream();
-  // frame_stats_kernel waits for whatever produced the scores (a plain launch);
-  // the next two are programmatic dependents of the one before.
+  // frame_stats_kernel waits for whatever produced the scores, and so does
+  // values_kernel for frame_stats_kernel (plain launches); rank_kernel is a
+  // programmatic dependent of values_kernel. Measured on an H100 (graph replay
+  // per call, bench/results/cuda_kernels_notes.md): overlapping values_kernel
+  // with frame_stats_kernel made the call about 9 us slower at the Edge and
+  // Nano shapes (values' early blocks waiting beside frame_stats' 448), while
+  // overlapping rank_kernel with values_kernel is neutral to 0.6 us faster.
+  constexpr bool overlap_values = false, overlap_rank = true;
   launch_frame_stats(s, st, stream);
   dispatch_scores(s, [&](auto* sp) {
     auto* values = cuda::values_kernel<std::remove_const_t<std::remove_pointer_t<decltype(sp)>>>;
     cuda::allow_dynamic_smem(values, values_smem);
-    cuda::launch_dependent(values,
+    cuda::launch_dependent(overlap_values, values,
                            dim3(cuda::ceil_div(Ns, TJ), static_cast<unsigned>(F), static_cast<unsigned>(B)),
                            dim3(TJ), values_smem, stream, sp, static_cast<const cuda::FrameStats*>(st), iL,
                            iF, iNs, k_layers, vkey, vall);
@@ -126,21 +132,24 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
   // One rank_kernel instance per (keys in registers or not, all staged or not).
   auto launch_rank = [&](auto kernel) {
     cuda::allow_dynamic_smem(kernel, rank_smem);
-    cuda::launch_dependent(kernel, dim3(static_cast<unsigned>(B)), dim3(cuda::kRankThreads),
+    cuda::launch_dependent(overlap_rank, kernel, dim3(static_cast<unsigned>(B)), dim3(cuda::kRankThreads),
                            rank_smem, stream, vkey, vall, iF, iNs, static_cast<int>(core),
                            static_cast<int>(anchors), static_cast<int>(kept), cv_penalty, staged,
                            rank_ws, reinterpret_cast<long long*>(out.data_ptr<int64_t>()));
   };
   const bool all_staged = staged == cuda::kStageAll;
-  if (Ns <= cuda::kRegisterRankMaxNs) {
+  auto launch_with = [&](auto keys_per_lane) {
+    constexpr int R = decltype(keys_per_lane)::value;
     if (all_staged)
-      launch_rank(cuda::rank_kernel<cuda::kRankRegisters, true>);
+      launch_rank(cuda::rank_kernel<R, true>);
     else
-      launch_rank(cuda::rank_kernel<cuda::kRankRegisters, false>);
-  } else if (all_staged) {
-    launch_rank(cuda::rank_kernel<0, true>);
-  } else {
-    launch_rank(cuda::rank_kernel<0, false>);
+      launch_rank(cuda::rank_kernel<R, false>);
+  };
+  switch (cuda::rank_registers_for(iNs)) {
+    case 4: launch_with(std::integral_constant<int, 4>{}); break;
+    case 12: launch_with(std::integral_constant<int, 12>{}); break;
+    case 16: launch_with(std::integral_constant<int, 16>{}); break;
+    default: launch_with(std::integral_constant<int, 0>{}); break;
   }
   return out;
 }

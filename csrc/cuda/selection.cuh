@@ -14,11 +14,14 @@
 // warp-wide bitwise select of the threshold on the 64-bit keys plus an
 // index-ordered scan for the elements equal to it (warp_top_k).
 //
-// Three launches for select_tokens (two for layer_quality), chained with
-// programmatic dependent launch (PDL): each kernel lets the next one start
-// early, and the next one does what it can (staging its inputs) before it
-// waits for its predecessor's results (griddepcontrol.wait), so launch latency
-// and prologues overlap the previous kernel's tail. At these sizes the stages
+// Three launches for select_tokens (two for layer_quality). Each kernel is
+// written to run as a programmatic dependent launch (PDL) of the one before:
+// it lets the next one start early, and does what it can (staging its inputs)
+// before it waits for its predecessor's results (griddepcontrol.wait), so
+// launch latency and prologues can overlap the previous kernel's tail. Which
+// edges actually overlap is the launcher's choice (selection.cu: measured, only
+// values -> rank pays off; pdl_wait returns at once after a plain launch).
+// At these sizes the stages
 // are latency-bound, not bandwidth- or compute-bound (Nsight Compute on an
 // H100, bench/results/cuda_kernels_notes.md): what sets the time is the length
 // of each thread's chain of dependent loads, barriers and float64 operations,
@@ -252,12 +255,13 @@ struct KeysInRegisters {
   __device__ __forceinline__ KeysInRegisters(int n_, Cand is_cand, Key key_of) : n(n_) {
     static_assert(R >= 1 && R <= 32, "one candidate bit per slot");
     const int lane = threadIdx.x & 31;
+    // Every key is loaded whether or not it is a candidate: the loads then
+    // issue back to back instead of each waiting for its candidate flag.
 #pragma unroll
     for (int r = 0; r < R; ++r) {
       const int i = lane + 32 * r;
-      const bool c = i < n && is_cand(i);
-      key[r] = c ? key_of(i) : 0ull;
-      cand |= (c ? 1u : 0u) << r;
+      key[r] = i < n ? key_of(i) : 0ull;
+      cand |= (i < n && is_cand(i) ? 1u : 0u) << r;
     }
   }
   template <class Fn>
@@ -403,16 +407,18 @@ struct RankWorkspace {
   uint8_t* flags;               // (B, 3, Ns)
 };
 
-// Ns <= kRegisterRankMaxNs: every ranking holds its keys in registers (R =
-// kRankRegisters per lane); larger Ns rereads them from memory (R = 0).
-constexpr int kRankRegisters = 16;
-constexpr int kRegisterRankMaxNs = 32 * kRankRegisters;
+// Keys per lane of the rankings (KeysInRegisters<R>): the smallest of 4, 12
+// and 16 slots that holds Ns (a ranking step costs a few instructions per
+// slot, used or not); past 512 positions they are reread from memory (R = 0).
+constexpr int rank_registers_for(int Ns) { return Ns <= 128 ? 4 : Ns <= 384 ? 12 : Ns <= 512 ? 16 : 0; }
 
-// kAllStaged: every array is in shared memory (staged == kStageAll), known at
-// compile time, so that their accesses compile to shared-memory instructions
-// rather than generic ones.
+// R: keys per lane (rank_registers_for(Ns), or 0). kAllStaged: every array
+// is in shared memory (staged == kStageAll), known at compile time, so that
+// their accesses compile to shared-memory instructions rather than generic
+// ones. One block per SM is all it needs (minBlocks 1): without it ptxas
+// capped some instances at 64 registers and spilled the keys.
 template <int R, bool kAllStaged>
-__global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long long* __restrict__ vkey,
+__global__ void __launch_bounds__(kRankThreads, 1) rank_kernel(const unsigned long long* __restrict__ vkey,
                                                             const double* __restrict__ vall, int F,
                                                             int Ns, int core, int anchors, int kept,
                                                             double lam, unsigned staged_arg,
