@@ -14,25 +14,33 @@
 // warp-wide bitwise select of the threshold on the 64-bit keys plus an
 // index-ordered scan for the elements equal to it (warp_top_k).
 //
-// Three launches for select_tokens (one for layer_quality), chained with
-// programmatic dependent launch (PDL): each kernel lets the next one start
-// early, and the next one does what it can (staging its inputs) before it
-// waits for its predecessor's results (griddepcontrol.wait), so launch latency
-// and prologues overlap the previous kernel's tail. At these sizes the stages
+// Three launches for select_tokens (two for layer_quality). Each kernel is
+// written to run as a programmatic dependent launch (PDL) of the one before:
+// it lets the next one start early, and does what it can (staging its inputs)
+// before it waits for its predecessor's results (griddepcontrol.wait), so
+// launch latency and prologues can overlap the previous kernel's tail. Which
+// edges actually overlap is the launcher's choice (selection.cu: measured, only
+// values -> rank pays off; pdl_wait returns at once after a plain launch).
+// At these sizes the stages
 // are latency-bound, not bandwidth- or compute-bound (Nsight Compute on an
 // H100, bench/results/cuda_kernels_notes.md): what sets the time is the length
 // of each thread's chain of dependent loads, barriers and float64 operations,
 // so the work is spread over many small blocks where it is independent and
 // kept in one warp, without block barriers, where it is a sequence.
-//   1. quality_kernel  grid B*L          R, E, Q per (sample, layer): Q as float64
-//   2. values_kernel   grid (tiles, F, B) V (core layers) as an order key and
-//                                         V_all (all layers) per (f, j)
+//   1. frame_stats_kernel grid (B*L, F) mass and entropy of each frame of
+//                                         each (sample, layer), float64
+//   2. values_kernel   grid (tiles, F, B) Q of every layer from the frame stats
+//                                         (layer_quality_of), then V (core
+//                                         layers) as an order key and V_all (all
+//                                         layers) per (f, j)
 //   3. rank_kernel     grid B            candidate pool (top Ns-Ks of max_f V),
 //                                         each frame's Kc core tokens in it (one
 //                                         warp per frame), the anchors (top Ks of
 //                                         mu / (1 + lambda CV) outside every core
 //                                         set), then each frame's kept positions,
 //                                         ascending, into the output
+// layer_quality runs frame_stats_kernel, then quality_kernel (R, E, Q per
+// (sample, layer) from the frame stats).
 #pragma once
 
 #include "common.cuh"
@@ -46,79 +54,94 @@ __device__ __forceinline__ double load_sanitised(const T* p) {
 }
 
 // ---- 1. layer quality ---------------------------------------------------------------
-// One block per (b, l), kQualityThreads threads. The warps form teams of
-// W = nwarps / F warps (at least 1); team t takes frames t, t + nteams, ...,
-// and inside a frame its warps take 32-position slices in turn. Frame mass and
-// entropy go lane-strided, through a fixed xor tree, then over the team's
-// warps in order; the frames then in team order: deterministic. F = 8 at 1024
-// threads gives each lane about Ns/128 float64 divide+log terms: the pass is
-// latency-bound, so the width is what matters.
-constexpr int kQualityThreads = 1024;
+// 1a. frame_stats_kernel: grid (B*L, F), one block of W warps per (sample,
+// layer, frame), W = frame_stats_warps(F). It writes the frame's attention
+// mass and its entropy term sum_j Sbar log Sbar (float64). Lane-strided
+// partials over the frame's positions (warp u, lane x takes j = 32 u + x, then
+// every 32 W), a fixed xor tree, then the W warps in order: deterministic.
+// Many small blocks rather than one wide block per layer: the pass is a chain
+// of float64 divide and log per position, and spread over every SM the chains
+// run side by side (one 1024-thread block per layer used 56 of the H100's 132
+// SMs at Edge and was close to issue-bound there).
+constexpr int kFrameStatsMaxThreads = 1024;
+
+// Warps per frame block: at least 4; 32 / F for F < 8 (up to 1024 threads),
+// which is the partition of a 1024-thread block split evenly among F frames.
+__host__ __device__ inline int frame_stats_warps(int F) { return F >= 8 ? 4 : 32 / F; }
+
+struct FrameStats {
+  double mass;     // sum_j S[f, j]
+  double entropy;  // sum_j Sbar log Sbar, Sbar = S / mass (0 where mass == 0)
+};
 
 template <typename T>
-__global__ void __launch_bounds__(kQualityThreads) quality_kernel(const T* __restrict__ scores,
-                                                                  int F, int Ns, float* R,
-                                                                  float* E, float* Q,
-                                                                  double* Q64) {
-  __shared__ double warp_part[32], team_mass[32], team_ent[32];
+__global__ void __launch_bounds__(kFrameStatsMaxThreads) frame_stats_kernel(const T* __restrict__ scores,
+                                                                          int Ns, FrameStats* stats) {
+  __shared__ double warp_part[32];
   pdl_launch_dependents();  // the next kernel waits for this grid's completion anyway
-  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, nwarps = blockDim.x >> 5;
-  const int W = max(1, nwarps / F), nteams = nwarps / W;
-  const int team = warp / W, u = warp % W;
-  const long long bl = blockIdx.x;
-  const T* s = scores + bl * F * Ns;
-  double my_mass = 0.0, my_ent = 0.0;  // this team's frames, in order
-  for (int f0 = 0; f0 < F; f0 += nteams) {  // every thread runs the same rounds (barriers)
-    const int f = f0 + team;
-    const bool active = team < nteams && f < F;
-    const T* row = s + (long long)f * Ns;
-    // The sum of one value per lane over the team's warps (xor tree, then warps in order).
-    auto team_sum = [&](double x) {
-      x = warp_sum(x);
-      if (lane == 0) warp_part[warp] = x;
-      __syncthreads();
-      double t = 0.0;
-      if (active)
-        for (int v = 0; v < W; ++v) t = __dadd_rn(t, warp_part[team * W + v]);
-      __syncthreads();  // warp_part is rewritten by the next call
-      return t;
-    };
-    double m = 0.0;
-    if (active)
-      for (int j = u * 32 + lane; j < Ns; j += W * 32) m = __dadd_rn(m, load_sanitised(row + j));
-    const double fm = team_sum(m);
-    double e = 0.0;
-    if (active && fm > 0.0)
-      for (int j = u * 32 + lane; j < Ns; j += W * 32) {
-        const double sb = __ddiv_rn(load_sanitised(row + j), fm);
-        if (sb > 0.0) e = __dadd_rn(e, __dmul_rn(sb, log(sb)));
-      }
-    const double fe = team_sum(e);
-    if (active) {
-      my_mass = __dadd_rn(my_mass, fm);
-      my_ent = __dadd_rn(my_ent, fe);
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, W = blockDim.x >> 5;
+  const long long frame = (long long)blockIdx.x * gridDim.y + blockIdx.y;  // (b*L + l)*F + f
+  const T* row = scores + frame * Ns;
+  // The sum of one value per lane over the block's warps (xor tree, then warps in order).
+  auto block_sum = [&](double x) {
+    x = warp_sum(x);
+    if (lane == 0) warp_part[warp] = x;
+    __syncthreads();
+    double t = 0.0;
+    for (int v = 0; v < W; ++v) t = __dadd_rn(t, warp_part[v]);
+    __syncthreads();  // warp_part is rewritten by the next call
+    return t;
+  };
+  double m = 0.0;
+#pragma unroll 4
+  for (int j = warp * 32 + lane; j < Ns; j += W * 32) m = __dadd_rn(m, load_sanitised(row + j));
+  const double mass = block_sum(m);
+  double e = 0.0;
+  if (mass > 0.0) {
+    for (int j = warp * 32 + lane; j < Ns; j += W * 32) {
+      const double sb = __ddiv_rn(load_sanitised(row + j), mass);
+      if (sb > 0.0) e = __dadd_rn(e, __dmul_rn(sb, log(sb)));
     }
   }
-  if (u == 0 && lane == 0 && team < nteams) {
-    team_mass[team] = my_mass;
-    team_ent[team] = my_ent;
+  const double entropy = block_sum(e);
+  if (threadIdx.x == 0) stats[frame] = FrameStats{mass, entropy};
+}
+
+// 1b. R, E and Q of one (sample, layer) from its F frame stats, the frames
+// summed in order (reference: R = total mass / F, E = -entropy / (F log Ns),
+// Q = R (1 - E)).
+struct LayerQuality {
+  double r, e, q;
+};
+
+__device__ __forceinline__ LayerQuality layer_quality_of(const FrameStats* frames, int F, int Ns) {
+  double total = 0.0, ent = 0.0;
+  for (int f = 0; f < F; ++f) {
+    total = __dadd_rn(total, frames[f].mass);
+    ent = __dadd_rn(ent, frames[f].entropy);
   }
-  __syncthreads();
-  if (threadIdx.x == 0) {
-    double total = 0.0, ent = 0.0;
-    for (int t = 0; t < nteams; ++t) {
-      total = __dadd_rn(total, team_mass[t]);
-      ent = __dadd_rn(ent, team_ent[t]);
-    }
-    const double norm = Ns > 1 ? __dmul_rn(static_cast<double>(F), log(static_cast<double>(Ns))) : 1.0;
-    const double r = __ddiv_rn(total, static_cast<double>(F));
-    const double e = __ddiv_rn(-ent, norm);
-    const double q = __dmul_rn(r, __dsub_rn(1.0, e));
-    if (R) R[bl] = static_cast<float>(r);
-    if (E) E[bl] = static_cast<float>(e);
-    if (Q) Q[bl] = static_cast<float>(q);
-    if (Q64) Q64[bl] = q;
-  }
+  const double norm = Ns > 1 ? __dmul_rn(static_cast<double>(F), log(static_cast<double>(Ns))) : 1.0;
+  LayerQuality out;
+  out.r = __ddiv_rn(total, static_cast<double>(F));
+  out.e = __ddiv_rn(-ent, norm);
+  out.q = __dmul_rn(out.r, __dsub_rn(1.0, out.e));
+  return out;
+}
+
+// 1c. quality_kernel (the layer_quality op): one thread per (sample, layer),
+// a programmatic dependent of frame_stats_kernel.
+constexpr int kQualityThreads = 128;
+
+__global__ void __launch_bounds__(kQualityThreads) quality_kernel(const FrameStats* __restrict__ stats,
+                                                                  int BL, int F, int Ns, float* R,
+                                                                  float* E, float* Q) {
+  pdl_wait();  // stats come from frame_stats_kernel
+  const int bl = blockIdx.x * blockDim.x + threadIdx.x;
+  if (bl >= BL) return;
+  const LayerQuality lq = layer_quality_of(stats + (long long)bl * F, F, Ns);
+  R[bl] = static_cast<float>(lq.r);
+  E[bl] = static_cast<float>(lq.e);
+  Q[bl] = static_cast<float>(lq.q);
 }
 
 // ---- 2. V and V_all per position ------------------------------------------------------
@@ -127,7 +150,7 @@ __global__ void __launch_bounds__(kQualityThreads) quality_kernel(const T* __res
 // position's L scores are one column, read once). Dynamic shared memory, in
 // this order (values_smem_bytes): double Qs[L]; float tile[L][TJ]; int order[L].
 // Each thread first stages its own column of the scores (all layers) with
-// independent loads, before waiting for quality_kernel (PDL: the staging
+// independent loads, before waiting for frame_stats_kernel (PDL: the staging
 // overlaps it); the ordered sums over layers then read shared memory. The tile
 // holds the scores converted to float, which is exact for fp32/fp16/bf16
 // inputs; sanitising happens on use, as in load_sanitised.
@@ -139,7 +162,7 @@ inline size_t values_smem_bytes(int L, int TJ) {
 
 template <typename T>
 __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restrict__ scores,
-                                                     const double* __restrict__ Q64, int L, int F,
+                                                     const FrameStats* __restrict__ stats, int L, int F,
                                                      int Ns, int k_layers,
                                                      unsigned long long* vkey, double* vall) {
   extern __shared__ unsigned long long smem_u64[];
@@ -159,8 +182,8 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
     for (int l = 0; l < L; ++l) tile[l * TJ + t] = to_float(col[l * layer_stride]);
   }
   pdl_launch_dependents();
-  pdl_wait();  // Q64 comes from quality_kernel
-  for (int l = t; l < L; l += TJ) Qs[l] = Q64[(long long)b * L + l];
+  pdl_wait();  // the frame stats come from frame_stats_kernel
+  for (int l = t; l < L; l += TJ) Qs[l] = layer_quality_of(stats + ((long long)b * L + l) * F, F, Ns).q;
   __syncthreads();
   // Rank of each layer by Q (ties to the lower layer): order[rank] = layer.
   for (int l = t; l < L; l += TJ) {
@@ -200,10 +223,10 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
 }
 
 // ---- warp-wide exact top-k ----------------------------------------------------------------
-// Among the candidates i in [0, n) (cand(i)), marks the k best by (key(i)
-// descending, i ascending): store(i, selected) is called once for every i in
-// [0, n), by some lane. One whole warp calls it with the same arguments; no
-// block barrier inside, so the warps of a block can each run their own.
+// Among the candidates i in [0, n), marks the k best by (key(i) descending, i
+// ascending): store(i, selected) is called once for every i in [0, n), by
+// some lane. One whole warp calls it with the same arguments; no block barrier
+// inside, so the warps of a block can each run their own.
 //
 // The k-th best key is found bit by bit from the highest bit in which the
 // candidates differ: `mask` covers the bits decided so far and `prefix` holds
@@ -212,18 +235,84 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
 // step counts the matching candidates with the next bit set; it stops as soon
 // as every matching candidate is needed (typically after about log2(n) steps),
 // or, all 64 bits decided, takes the first `need` equal keys by index.
-template <class Cand, class Key, class Store>
-__device__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
+//
+// Every step rereads all n keys, so where they are read from sets the time:
+// lane-owned registers (KeysInRegisters, position lane + 32 r in slot r, for
+// n <= 32 R) make a step a few ALU operations per key and one warp reduction;
+// KeysInMemory rereads them through cand/key (shared or global memory) for
+// larger n. Both present the same two walks to warp_select:
+//   for_each(fn):        fn(key) for each of this lane's candidates;
+//   for_each_chunk(fn):  fn(i, is_candidate, key) for i = base + lane, base =
+//                        0, 32, ... < n in order, on every lane (ballots inside).
+template <int R>
+struct KeysInRegisters {
+  static constexpr int kMaxN = 32 * R;
+  int n;
+  unsigned cand = 0u;  // bit r: position lane + 32 r is a candidate
+  unsigned long long key[R];
+
+  template <class Cand, class Key>
+  __device__ __forceinline__ KeysInRegisters(int n_, Cand is_cand, Key key_of) : n(n_) {
+    static_assert(R >= 1 && R <= 32, "one candidate bit per slot");
+    const int lane = threadIdx.x & 31;
+    // Every key is loaded whether or not it is a candidate: the loads then
+    // issue back to back instead of each waiting for its candidate flag.
+#pragma unroll
+    for (int r = 0; r < R; ++r) {
+      const int i = lane + 32 * r;
+      key[r] = i < n ? key_of(i) : 0ull;
+      cand |= (i < n && is_cand(i) ? 1u : 0u) << r;
+    }
+  }
+  template <class Fn>
+  __device__ __forceinline__ void for_each(Fn fn) const {
+#pragma unroll
+    for (int r = 0; r < R; ++r)
+      if ((cand >> r) & 1u) fn(key[r]);
+  }
+  template <class Fn>
+  __device__ __forceinline__ void for_each_chunk(Fn fn) const {
+    const int lane = threadIdx.x & 31;
+#pragma unroll
+    for (int r = 0; r < R; ++r) {
+      if (32 * r >= n) break;  // warp-uniform
+      fn(lane + 32 * r, ((cand >> r) & 1u) != 0u, key[r]);
+    }
+  }
+};
+
+template <class Cand, class Key>
+struct KeysInMemory {
+  int n;
+  Cand is_cand;
+  Key key_of;
+
+  template <class Fn>
+  __device__ __forceinline__ void for_each(Fn fn) const {
+#pragma unroll 4
+    for (int i = (threadIdx.x & 31); i < n; i += 32)
+      if (is_cand(i)) fn(key_of(i));
+  }
+  template <class Fn>
+  __device__ __forceinline__ void for_each_chunk(Fn fn) const {
+    for (int base = 0; base < n; base += 32) {
+      const int i = base + (threadIdx.x & 31);
+      const bool c = i < n && is_cand(i);
+      fn(i, c, c ? key_of(i) : 0ull);
+    }
+  }
+};
+
+template <class Keys, class Store>
+__device__ __forceinline__ void warp_select(const Keys& keys, int n, int k, Store store) {
   const int lane = threadIdx.x & 31;
   unsigned long long all_and = ~0ull, any_or = 0ull;
   unsigned int count = 0u;
-  for (int i = lane; i < n; i += 32)
-    if (cand(i)) {
-      const unsigned long long u = key(i);
-      all_and &= u;
-      any_or |= u;
-      ++count;
-    }
+  keys.for_each([&](unsigned long long u) {
+    all_and &= u;
+    any_or |= u;
+    ++count;
+  });
 #pragma unroll
   for (int off = 16; off > 0; off >>= 1) {
     all_and &= __shfl_xor_sync(kFullMask, all_and, off);
@@ -245,8 +334,7 @@ __device__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
     for (int bit = hb; bit >= 0 && match != need; --bit) {
       const unsigned long long m = mask | (1ull << bit), trial = prefix | (1ull << bit);
       unsigned int c = 0u;
-#pragma unroll 4
-      for (int i = lane; i < n; i += 32) c += (cand(i) && (key(i) & m) == trial) ? 1u : 0u;
+      keys.for_each([&](unsigned long long u) { c += (u & m) == trial ? 1u : 0u; });
       const int with_bit = static_cast<int>(__reduce_add_sync(kFullMask, c));
       if (with_bit >= need) {
         prefix = trial;
@@ -260,16 +348,24 @@ __device__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
   }
   // Selected: the candidates above the prefix, and the first `need` equal to it.
   int run = 0;
-  for (int base = 0; base < n; base += 32) {
-    const int i = base + lane;
-    const bool c = i < n && cand(i);
-    const unsigned long long u = c ? (key(i) & mask) : 0ull;
+  keys.for_each_chunk([&](int i, bool c, unsigned long long key) {
+    const unsigned long long u = key & mask;
     const bool eq = c && u == prefix;
     const unsigned int bal = __ballot_sync(kFullMask, eq);
     const int rank = run + __popc(bal & ((1u << lane) - 1u));
     if (i < n) store(i, c && (u > prefix || (eq && rank < need)));
     run += __popc(bal);
-  }
+  });
+}
+
+// The k best of the candidates in [0, n) (see warp_select), keys held in R
+// registers per lane when R > 0 (n <= 32 R), else reread from memory.
+template <int R, class Cand, class Key, class Store>
+__device__ __forceinline__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
+  if constexpr (R > 0)
+    warp_select(KeysInRegisters<R>(n, cand, key), n, k, store);
+  else
+    warp_select(KeysInMemory<Cand, Key>{n, cand, key}, n, k, store);
 }
 
 // ---- 3. pool, core tokens, anchors and the output rows -------------------------------------
@@ -311,12 +407,24 @@ struct RankWorkspace {
   uint8_t* flags;               // (B, 3, Ns)
 };
 
-__global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long long* __restrict__ vkey,
+// Keys per lane of the rankings (KeysInRegisters<R>): the smallest of 4, 12
+// and 16 slots that holds Ns (a ranking step costs a few instructions per
+// slot, used or not); past 512 positions they are reread from memory (R = 0).
+constexpr int rank_registers_for(int Ns) { return Ns <= 128 ? 4 : Ns <= 384 ? 12 : Ns <= 512 ? 16 : 0; }
+
+// R: keys per lane (rank_registers_for(Ns), or 0). kAllStaged: every array
+// is in shared memory (staged == kStageAll), known at compile time, so that
+// their accesses compile to shared-memory instructions rather than generic
+// ones. One block per SM is all it needs (minBlocks 1): without it ptxas
+// capped some instances at 64 registers and spilled the keys.
+template <int R, bool kAllStaged>
+__global__ void __launch_bounds__(kRankThreads, 1) rank_kernel(const unsigned long long* __restrict__ vkey,
                                                             const double* __restrict__ vall, int F,
                                                             int Ns, int core, int anchors, int kept,
-                                                            double lam, unsigned staged,
+                                                            double lam, unsigned staged_arg,
                                                             RankWorkspace ws, long long* out) {
   extern __shared__ unsigned long long rank_smem[];
+  const unsigned staged = kAllStaged ? static_cast<unsigned>(kStageAll) : staged_arg;
   const int b = blockIdx.x, tid = threadIdx.x;
   const int warp = tid >> 5, lane = tid & 31, nwarps = blockDim.x >> 5;
   const long long fns = (long long)F * Ns;
@@ -337,22 +445,33 @@ __global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long 
   uint8_t* in_pool = flags;
   uint8_t* is_free = flags + Ns;
   uint8_t* is_anchor = flags + 2 * Ns;
-  const unsigned long long* vk = staged_keys ? staged_keys : gkeys;
+  const bool keys_staged = kAllStaged || staged_keys != nullptr;
+  const unsigned long long* vk = keys_staged ? staged_keys : gkeys;
 
   pdl_launch_dependents();
   pdl_wait();  // vkey / vall come from values_kernel
+  // max_f V keys, staging the V keys on the way. A group of frames' loads
+  // issue before any of their stores: shared and global pointers may alias as
+  // far as the compiler knows, so a store would otherwise hold the next load back.
+  constexpr int kFramesPerGroup = 8;
   for (int j = tid; j < Ns; j += blockDim.x) {
     unsigned long long mk = 0ull;
-    for (int f = 0; f < F; ++f) {
-      const unsigned long long u = gkeys[(long long)f * Ns + j];
-      if (staged_keys) staged_keys[(long long)f * Ns + j] = u;
-      mk = max(mk, u);
+    for (int f0 = 0; f0 < F; f0 += kFramesPerGroup) {
+      unsigned long long u[kFramesPerGroup];
+#pragma unroll
+      for (int t = 0; t < kFramesPerGroup; ++t)
+        u[t] = f0 + t < F ? gkeys[(long long)(f0 + t) * Ns + j] : 0ull;
+#pragma unroll
+      for (int t = 0; t < kFramesPerGroup; ++t) {
+        if (keys_staged && f0 + t < F) staged_keys[(long long)(f0 + t) * Ns + j] = u[t];
+        mk = max(mk, u[t]);
+      }
     }
     maxk[j] = mk;
   }
   __syncthreads();
   if (warp == 0) {
-    warp_top_k(
+    warp_top_k<R>(
         Ns, Ns - anchors, [](int) { return true; }, [&](int j) { return maxk[j]; },
         [&](int j, bool sel) { in_pool[j] = sel ? 1 : 0; });
   } else {
@@ -374,7 +493,7 @@ __global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long 
   for (int f = warp; f < F; f += nwarps) {
     const unsigned long long* row = vk + (long long)f * Ns;
     uint8_t* flag = cf + (long long)f * Ns;
-    warp_top_k(
+    warp_top_k<R>(
         Ns, core, [&](int j) { return in_pool[j] != 0; }, [&](int j) { return row[j]; },
         [&](int j, bool sel) { flag[j] = sel ? 1 : 0; });
   }
@@ -386,7 +505,7 @@ __global__ void __launch_bounds__(kRankThreads) rank_kernel(const unsigned long 
   }
   __syncthreads();
   if (warp == 0)
-    warp_top_k(
+    warp_top_k<R>(
         Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return stab[j]; },
         [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; });
   __syncthreads();
