@@ -129,7 +129,7 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
                            dim3(TJ), values_smem, stream, sp, static_cast<const cuda::FrameStats*>(st), iL,
                            iF, iNs, k_layers, vkey, vall);
   });
-  // One rank_kernel instance per (keys in registers or not, all staged or not).
+  // One rank_kernel instance per (keys per lane, all staged or not).
   auto launch_rank = [&](auto kernel) {
     cuda::allow_dynamic_smem(kernel, rank_smem);
     cuda::launch_dependent(overlap_rank, kernel, dim3(static_cast<unsigned>(B)), dim3(cuda::kRankThreads),
