@@ -233,20 +233,29 @@ class Modulation:
     """
 
     def __init__(self, terms: torch.Tensor, n_clean: int, n_tokens: int):
-        self.terms = terms
-        self.parts = [(which, slice(a, b)) for which, (a, b) in enumerate(((0, n_clean), (n_clean, n_tokens)))
-                      if b > a]
+        # Every (segment, term) vector as a (B', 1, D) view, made by one unbind
+        # per segment: a handful of view ops per layer instead of three per use
+        # (eager steps of the smaller presets are bound by host time per op).
+        # A tensor over the stream splits into its non-empty segments with one
+        # split (none where a single segment covers it).
+        by_segment = terms.unsqueeze(-2).unbind(1)  # 2 x (B', k, 1, D)
+        used = [(which, b - a) for which, (a, b) in enumerate(((0, n_clean), (n_clean, n_tokens))) if b > a]
+        self.sizes = [size for _, size in used]
+        self.segment_terms = [by_segment[which].unbind(1) for which, _ in used]
+
+    def _segments(self, t: torch.Tensor):
+        return (t,) if len(self.sizes) == 1 else t.split(self.sizes, dim=1)
 
     def affine(self, h: torch.Tensor, scale: int, shift: int) -> torch.Tensor:
         """``h = h * terms[scale] + terms[shift]`` per segment, in place; returns ``h``."""
-        for which, rows in self.parts:
-            h[:, rows].mul_(self.terms[:, which, scale, None]).add_(self.terms[:, which, shift, None])
+        for seg, term in zip(self._segments(h), self.segment_terms):
+            seg.mul_(term[scale]).add_(term[shift])
         return h
 
     def gated_add(self, x: torch.Tensor, y: torch.Tensor, gate: int) -> torch.Tensor:
         """``x += y * terms[gate]`` per segment, in place; returns ``x``."""
-        for which, rows in self.parts:
-            x[:, rows].addcmul_(y[:, rows], self.terms[:, which, gate, None])
+        for xs, ys, term in zip(self._segments(x), self._segments(y), self.segment_terms):
+            xs.addcmul_(ys, term[gate])
         return x
 
 
