@@ -80,3 +80,16 @@ def test_profile_forward_sorts_kernels_by_kind():
     assert pf.kernel_kind("void pytorch_flash::flash_fwd_kernel<Flash_fwd_kernel_traits>") == "attention"
     assert pf.kernel_kind("void sparse_wam_rt::cuda::pack_kernel<uint4, long>") == "sparse_wam_rt"
     assert pf.kernel_kind("void at::native::vectorized_elementwise_kernel<4>") == "other"
+
+
+def test_count_ops_sees_pilots_ops_only_in_the_sparse_chunk(capsys):
+    co = _load(ROOT / "scripts" / "count_ops.py", "count_ops")
+    counts = co.count_chunk_ops("tiny", layers=2)
+    own = {"action_future_scores", "select_tokens", "pack_tokens", "scatter_merge"}
+    assert not own & set(counts["dense"])
+    assert own <= set(counts["sparse"])
+    # A chunk of 4 steps over 2 layers: one linear per projection at least, every step.
+    assert counts["dense"]["linear"] >= 4 * 2 * 3
+    assert co.main(["--preset", "tiny", "--layers", "2", "--top", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "tiny (2 layers, 4 steps) dense chunk:" in out and "sparse chunk:" in out
