@@ -8,7 +8,7 @@ from sparse_wam_rt.adapters import JointWAMAdapter
 from sparse_wam_rt.models import (JointWAM, WAMConfig, WAMInputs, build_model, chunk_flops, example_inputs,
                                   forward_flops, get_preset, prepare_flops, scaled_down)
 from sparse_wam_rt.models.flops import attention_pairs, scoring_flops
-from sparse_wam_rt.models.rope import apply_rope, rope_angles_1d, rope_table
+from sparse_wam_rt.models.rope import apply_rope, rope_angles_1d, rope_factors, rope_table, rotate
 from sparse_wam_rt.models.wam import Modulation
 from sparse_wam_rt.pilot.attention import attention_pairs as layout_pairs
 
@@ -147,6 +147,17 @@ def test_rope_is_relative_and_norm_preserving():
     dots = [(rotated(q, p + 3) * rotated(k, p)).sum() for p in (0, 5, 11)]
     assert torch.allclose(torch.stack(dots), dots[0].expand(3), atol=1e-5)
     assert torch.allclose(rotated(q, 7).norm(), q.norm(), atol=1e-5)
+
+
+def test_rope_table_shapes_are_checked():
+    d, N = 8, 5
+    table = rope_table(rope_angles_1d(torch.arange(N), d))[None]  # (1, N, 2, d)
+    x = torch.randn(2, N, 3, d)
+    assert torch.equal(rotate(x, *rope_factors(table)), apply_rope(x, table))
+    with pytest.raises(ValueError, match=r"rope_factors: table must be \(1 or B, N, 2, d\)"):
+        rope_factors(table[:, :, 0])
+    with pytest.raises(ValueError, match=r"rotate: rope factors must be .* = \(\., 4, 1, 8\)"):
+        rotate(x[:, :4], *rope_factors(table))
 
 
 def test_seeded_weights_and_checkpoint_round_trip():

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["video_positions", "rope_angles_1d", "rope_angles_3d", "rope_table", "apply_rope"]
+__all__ = ["video_positions", "rope_angles_1d", "rope_angles_3d", "rope_table", "rope_factors", "rotate",
+           "apply_rope"]
 
 
 def _ladder(pairs: int, theta: float) -> torch.Tensor:
@@ -61,16 +62,30 @@ def rope_table(angles: torch.Tensor, dtype: torch.dtype = torch.float32) -> torc
     return torch.stack([torch.cat([cos, cos], dim=-1), torch.cat([-sin, sin], dim=-1)], dim=1).to(dtype)
 
 
-def apply_rope(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-    """Rotates ``x`` (B, N, heads, d) by ``table`` (1 or B, N, 2, d) from :func:`rope_table`.
+def rope_factors(table: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(cos, sin)`` of a :func:`rope_table` (1 or B, N, 2, d), each a (1 or B, N, 1, d) view
+    that broadcasts over heads. Made once per forward and shared by every layer's
+    queries and keys (each view is a host-side op on the GPU's eager path)."""
+    if table.dim() != 4 or table.shape[2] != 2:
+        raise ValueError(f"rope_factors: table must be (1 or B, N, 2, d), got {tuple(table.shape)}")
+    return table[:, :, None, 0], table[:, :, None, 1]
+
+
+def rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """Rotates ``x`` (B, N, heads, d) by :func:`rope_factors` ``(cos, sin)`` (1 or B, N, 1, d).
 
     Tokens on dim 1, heads on dim 2 (the layout the QKV projection produces,
     so no transpose is needed). Returns a new tensor in ``x.dtype``.
     """
-    if table.dim() != 4 or table.shape[2] != 2 or table.shape[-1] != x.shape[-1] or table.shape[1] != x.shape[1]:
-        raise ValueError(f"apply_rope: table must be (1 or B, N, 2, d) = (., {x.shape[1]}, 2, {x.shape[-1]}), "
-                         f"got {tuple(table.shape)}")
+    if cos.shape[1] != x.shape[1] or cos.shape[-1] != x.shape[-1]:
+        raise ValueError(f"rotate: rope factors must be (1 or B, N, 1, d) = (., {x.shape[1]}, 1, {x.shape[-1]}), "
+                         f"got {tuple(cos.shape)}")
     half = x.shape[-1] // 2
-    cos, sin = table[:, :, None, 0], table[:, :, None, 1]
     rotated = torch.cat([x[..., half:], x[..., :half]], dim=-1)
     return torch.addcmul(x * cos, rotated, sin)
+
+
+def apply_rope(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+    """Rotates ``x`` (B, N, heads, d) by ``table`` (1 or B, N, 2, d) from :func:`rope_table`:
+    :func:`rotate` by its :func:`rope_factors`. Returns a new tensor in ``x.dtype``."""
+    return rotate(x, *rope_factors(table))

@@ -48,7 +48,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .rope import apply_rope, rope_angles_1d, rope_angles_3d, rope_table, video_positions
+from .rope import rope_angles_1d, rope_angles_3d, rope_factors, rope_table, rotate, video_positions
 
 __all__ = ["WAMConfig", "WAMInputs", "WAMContext", "JointWAM"]
 
@@ -361,7 +361,8 @@ class JointBlock(nn.Module):
 
         ``stream_terms[s]`` is (B', 2, 6, D_s) time terms (clean, noisy) with
         the scales' ``1 +``; the layer adds its own offset. ``clean_tokens[s]``:
-        clean tokens leading stream s.
+        clean tokens leading stream s. ``rope``: the forward's
+        :func:`~.rope.rope_factors` ``(cos, sin)``.
         """
         experts = self.experts()
         mods = [Modulation(t + expert.modulation, c, x.shape[1])
@@ -369,7 +370,7 @@ class JointBlock(nn.Module):
         parts = [expert.qkv_heads(x, m) for expert, x, m in zip(experts, streams, mods)]
         # Joint sequence in layout order, tokens on dim 1; one stream needs no copy.
         q, k, v = (t[0] if len(t) == 1 else torch.cat(t, dim=1) for t in zip(*parts))
-        q, k = apply_rope(q, rope), apply_rope(k, rope)
+        q, k = rotate(q, *rope), rotate(k, *rope)
         out = attend(layer, q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
         out = out.transpose(1, 2).flatten(2)  # (B, N, Nh*d)
         outs = out.split([x.shape[1] for x in streams], dim=1)
@@ -514,9 +515,10 @@ class JointWAM(nn.Module):
             stream_terms.append(e[:, :, :6])
             head_mods.append(Modulation(e[:, :, 6:], c, x.shape[1]))
 
+        rope = rope_factors(ctx.rope)
         for i, block in enumerate(self.blocks):
             kv = ctx.text_kv[i] if ctx.text_kv is not None else None
-            streams = block(streams, stream_terms, clean_tokens, ctx.rope, kv, attend, i)
+            streams = block(streams, stream_terms, clean_tokens, rope, kv, attend, i)
 
         outs = [m.affine(norm(x), 1, 0) for norm, x, m in zip(self.head_norms, streams, head_mods)]
         if cfg.mixture_of_transformers:
