@@ -116,6 +116,8 @@ def test_modulation_applies_clean_terms_to_the_leading_tokens_only():
         mod = Modulation(terms, clean, n)
         assert torch.allclose(mod.affine(h.clone(), 1, 0), h * per_token(1, clean) + per_token(0, clean))
         assert torch.allclose(mod.gated_add(x.clone(), y, 2), x + y * per_token(2, clean))
+        with pytest.raises(ValueError, match=f"expected {n} tokens on dim 1"):
+            mod.affine(h[:, 1:].clone(), 1, 0)
 
 
 def test_time_terms_of_clean_tokens_do_not_depend_on_sigma():

@@ -240,10 +240,13 @@ class Modulation:
         # split (none where a single segment covers it).
         by_segment = terms.unsqueeze(-2).unbind(1)  # 2 x (B', k, 1, D)
         used = [(which, b - a) for which, (a, b) in enumerate(((0, n_clean), (n_clean, n_tokens))) if b > a]
+        self.n_tokens = n_tokens
         self.sizes = [size for _, size in used]
         self.segment_terms = [by_segment[which].unbind(1) for which, _ in used]
 
     def _segments(self, t: torch.Tensor):
+        if t.shape[1] != self.n_tokens:
+            raise ValueError(f"Modulation: expected {self.n_tokens} tokens on dim 1, got shape {tuple(t.shape)}")
         return (t,) if len(self.sizes) == 1 else t.split(self.sizes, dim=1)
 
     def affine(self, h: torch.Tensor, scale: int, shift: int) -> torch.Tensor:
