@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import sys
 import time
 
@@ -28,6 +27,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from kernels import PRESETS, selection_scores  # noqa: E402
 
 import sparse_wam_rt as swr  # noqa: E402
+from sparse_wam_rt.timing import median_ms  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -72,21 +72,18 @@ def main(argv=None) -> int:
             total += us * ev.count / args.calls
             print(f"  {us:8.2f} us  x{ev.count // args.calls}  {ev.key[:100]}")
         print(f"  {total:8.2f} us  sum of the spans per call")
-        ms = []
-        for _ in range(5):
-            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            start.record()
+        def calls():
             for _ in range(args.calls):
                 call()
-            end.record()
-            end.synchronize()
-            ms.append(start.elapsed_time(end) / args.calls)
-        print(f"  {1e3 * statistics.median(ms):8.2f} us  per call, back to back (median of 5 x {args.calls})")
+
+        def us_per_call(fn) -> float:  # median of 5 event-timed runs of fn, per call
+            return 1e3 * median_ms(fn, "cuda", warmup=0, runs=5)[0] / args.calls
+
+        print(f"  {us_per_call(calls):8.2f} us  per call, back to back (median of 5 x {args.calls})")
         # The host's share: launching alone, without waiting for the device.
         torch.cuda.synchronize()
         t0 = time.perf_counter()
-        for _ in range(args.calls):
-            call()
+        calls()
         host_us = 1e6 * (time.perf_counter() - t0) / args.calls
         torch.cuda.synchronize()
         print(f"  {host_us:8.2f} us  per call on the host (launch only)")
@@ -97,20 +94,10 @@ def main(argv=None) -> int:
         with torch.cuda.stream(side):
             call()  # warm-up on the capture stream
             with torch.cuda.graph(graph, stream=side):
-                for _ in range(args.calls):
-                    call()
+                calls()
         torch.cuda.current_stream().wait_stream(side)
         graph.replay()
-        torch.cuda.synchronize()
-        ms = []
-        for _ in range(5):
-            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            start.record()
-            graph.replay()
-            end.record()
-            end.synchronize()
-            ms.append(start.elapsed_time(end) / args.calls)
-        print(f"  {1e3 * statistics.median(ms):8.2f} us  per call, graph replay (median of 5 x {args.calls})")
+        print(f"  {us_per_call(graph.replay):8.2f} us  per call, graph replay (median of 5 x {args.calls})")
     return 0
 
 

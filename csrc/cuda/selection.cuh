@@ -246,7 +246,6 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
 //                        0, 32, ... < n in order, on every lane (ballots inside).
 template <int R>
 struct KeysInRegisters {
-  static constexpr int kMaxN = 32 * R;
   int n;
   unsigned cand = 0u;  // bit r: position lane + 32 r is a candidate
   unsigned long long key[R];
@@ -304,8 +303,8 @@ struct KeysInMemory {
 };
 
 template <class Keys, class Store>
-__device__ __forceinline__ void warp_select(const Keys& keys, int n, int k, Store store) {
-  const int lane = threadIdx.x & 31;
+__device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store) {
+  const int lane = threadIdx.x & 31, n = keys.n;
   unsigned long long all_and = ~0ull, any_or = 0ull;
   unsigned int count = 0u;
   keys.for_each([&](unsigned long long u) {
@@ -363,9 +362,9 @@ __device__ __forceinline__ void warp_select(const Keys& keys, int n, int k, Stor
 template <int R, class Cand, class Key, class Store>
 __device__ __forceinline__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
   if constexpr (R > 0)
-    warp_select(KeysInRegisters<R>(n, cand, key), n, k, store);
+    warp_select(KeysInRegisters<R>(n, cand, key), k, store);
   else
-    warp_select(KeysInMemory<Cand, Key>{n, cand, key}, n, k, store);
+    warp_select(KeysInMemory<Cand, Key>{n, cand, key}, k, store);
 }
 
 // ---- 3. pool, core tokens, anchors and the output rows -------------------------------------
