@@ -23,7 +23,8 @@
 #
 # SWR_STEPS: space-separated step names to run (default: all of them; the
 #   wheel, install and import steps always run). Names: cuda-tests
-#   engine-tests bench memcheck racecheck selprof profile memory e2e all-tests.
+#   engine-tests bench memcheck racecheck selprof ncu profile memory e2e all-tests
+#   (ncu: Nsight Compute on one Edge select_tokens call).
 # SWR_E2E_PRESETS: "preset:backends:seconds" items for the e2e step, e.g.
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
@@ -153,12 +154,12 @@ fi
 # The kernel benchmark, after the kernels' correctness checks.
 step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
 # select_tokens kernel by kernel: torch.profiler spans with programmatic launch
-# off (each kernel's own time) and on, then Nsight Compute on one Edge call.
+# off (each kernel's own time) and on; Nsight Compute on one Edge call (step ncu).
 step selprof:own-times 60 env SPARSE_WAM_RT_PDL=0 "$PYW" scripts/profile_selection.py
 step selprof:pdl 60 "$PYW" scripts/profile_selection.py
 NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
 if [ -x "$NCU" ]; then
-  step selprof:ncu 150 "$NCU" --target-processes all --launch-skip 3 --launch-count 3 \
+  step ncu:selection 150 "$NCU" --target-processes all --launch-skip 3 --launch-count 3 \
     --kernel-name regex:"frame_stats_kernel|quality_kernel|values_kernel|rank_kernel" \
     --section SpeedOfLight --section LaunchStats --section Occupancy --section WarpStateStats \
     --section SchedulerStats --section SourceCounters \
