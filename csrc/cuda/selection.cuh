@@ -115,10 +115,20 @@ struct LayerQuality {
 };
 
 __device__ __forceinline__ LayerQuality layer_quality_of(const FrameStats* frames, int F, int Ns) {
+  // A batch's loads all issue before its (dependent, in-order) adds.
   double total = 0.0, ent = 0.0;
-  for (int f = 0; f < F; ++f) {
-    total = __dadd_rn(total, frames[f].mass);
-    ent = __dadd_rn(ent, frames[f].entropy);
+  constexpr int kBatch = 8;
+  for (int f0 = 0; f0 < F; f0 += kBatch) {
+    FrameStats fs[kBatch];
+#pragma unroll
+    for (int u = 0; u < kBatch; ++u) fs[u] = f0 + u < F ? frames[f0 + u] : FrameStats{0.0, 0.0};
+#pragma unroll
+    for (int u = 0; u < kBatch; ++u) {
+      if (f0 + u < F) {
+        total = __dadd_rn(total, fs[u].mass);
+        ent = __dadd_rn(ent, fs[u].entropy);
+      }
+    }
   }
   const double norm = Ns > 1 ? __dmul_rn(static_cast<double>(F), log(static_cast<double>(Ns))) : 1.0;
   LayerQuality out;
@@ -177,14 +187,27 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
   const bool valid = j < Ns;
   const long long layer_stride = (long long)F * Ns;
   if (valid) {
+    // All of a batch's loads issue before any of its stores (a store waits for
+    // its load, and the next load would wait behind it): one L2 round trip per
+    // 32 layers instead of one per unrolled group.
     const T* col = scores + (long long)b * L * layer_stride + (long long)f * Ns + j;
-#pragma unroll 8
-    for (int l = 0; l < L; ++l) tile[l * TJ + t] = to_float(col[l * layer_stride]);
+    constexpr int kBatch = 32;
+    for (int l0 = 0; l0 < L; l0 += kBatch) {
+      float v[kBatch];
+#pragma unroll
+      for (int u = 0; u < kBatch; ++u) v[u] = l0 + u < L ? to_float(col[(l0 + u) * layer_stride]) : 0.f;
+#pragma unroll
+      for (int u = 0; u < kBatch; ++u)
+        if (l0 + u < L) tile[(l0 + u) * TJ + t] = v[u];
+    }
   }
   pdl_launch_dependents();
   pdl_wait();  // the frame stats come from frame_stats_kernel
   for (int l = t; l < L; l += TJ) Qs[l] = layer_quality_of(stats + ((long long)b * L + l) * F, F, Ns).q;
   __syncthreads();
+  // The total over all layers needs no ranking: the block's last thread (in
+  // another warp than the ranking threads where TJ > 32 >= L) adds it up beside it.
+  if (t == TJ - 1) tot_all = ordered_sum(L, [&](int l) { return Qs[l]; });
   // Rank of each layer by Q (ties to the lower layer): order[rank] = layer.
   for (int l = t; l < L; l += TJ) {
     int rank = 0;
@@ -192,10 +215,7 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
     order[rank] = l;
   }
   __syncthreads();
-  if (t == 0) {
-    tot_core = ordered_sum(k_layers, [&](int r) { return Qs[order[r]]; });
-    tot_all = ordered_sum(L, [&](int l) { return Qs[l]; });
-  }
+  if (t == 0) tot_core = ordered_sum(k_layers, [&](int r) { return Qs[order[r]]; });
   __syncthreads();
   if (!valid) return;
 
