@@ -92,16 +92,30 @@ __global__ void __launch_bounds__(kFrameStatsMaxThreads) frame_stats_kernel(cons
     __syncthreads();  // warp_part is rewritten by the next call
     return t;
   };
+  // A thread's first kHeld positions (all of them up to Ns = kHeld * 32 W) are
+  // loaded at once and kept in registers for the entropy pass, whose divides
+  // and logs then run side by side; only the adds are a chain.
+  constexpr int kHeld = 4;
+  const int j0 = warp * 32 + lane, stride = W * 32;
+  double held[kHeld];
+#pragma unroll
+  for (int u = 0; u < kHeld; ++u) held[u] = j0 + u * stride < Ns ? load_sanitised(row + j0 + u * stride) : 0.0;
   double m = 0.0;
-#pragma unroll 4
-  for (int j = warp * 32 + lane; j < Ns; j += W * 32) m = __dadd_rn(m, load_sanitised(row + j));
+#pragma unroll
+  for (int u = 0; u < kHeld; ++u)
+    if (j0 + u * stride < Ns) m = __dadd_rn(m, held[u]);
+  for (int j = j0 + kHeld * stride; j < Ns; j += stride) m = __dadd_rn(m, load_sanitised(row + j));
   const double mass = block_sum(m);
   double e = 0.0;
   if (mass > 0.0) {
-    for (int j = warp * 32 + lane; j < Ns; j += W * 32) {
-      const double sb = __ddiv_rn(load_sanitised(row + j), mass);
+    auto add_entropy = [&](double x) {
+      const double sb = __ddiv_rn(x, mass);
       if (sb > 0.0) e = __dadd_rn(e, __dmul_rn(sb, log(sb)));
-    }
+    };
+#pragma unroll
+    for (int u = 0; u < kHeld; ++u)
+      if (j0 + u * stride < Ns) add_entropy(held[u]);
+    for (int j = j0 + kHeld * stride; j < Ns; j += stride) add_entropy(load_sanitised(row + j));
   }
   const double entropy = block_sum(e);
   if (threadIdx.x == 0) stats[frame] = FrameStats{mass, entropy};
