@@ -92,30 +92,16 @@ __global__ void __launch_bounds__(kFrameStatsMaxThreads) frame_stats_kernel(cons
     __syncthreads();  // warp_part is rewritten by the next call
     return t;
   };
-  // A thread's first kHeld positions (all of them up to Ns = kHeld * 32 W) are
-  // loaded at once and kept in registers for the entropy pass, whose divides
-  // and logs then run side by side; only the adds are a chain.
-  constexpr int kHeld = 4;
-  const int j0 = warp * 32 + lane, stride = W * 32;
-  double held[kHeld];
-#pragma unroll
-  for (int u = 0; u < kHeld; ++u) held[u] = j0 + u * stride < Ns ? load_sanitised(row + j0 + u * stride) : 0.0;
   double m = 0.0;
-#pragma unroll
-  for (int u = 0; u < kHeld; ++u)
-    if (j0 + u * stride < Ns) m = __dadd_rn(m, held[u]);
-  for (int j = j0 + kHeld * stride; j < Ns; j += stride) m = __dadd_rn(m, load_sanitised(row + j));
+#pragma unroll 4
+  for (int j = warp * 32 + lane; j < Ns; j += W * 32) m = __dadd_rn(m, load_sanitised(row + j));
   const double mass = block_sum(m);
   double e = 0.0;
   if (mass > 0.0) {
-    auto add_entropy = [&](double x) {
-      const double sb = __ddiv_rn(x, mass);
+    for (int j = warp * 32 + lane; j < Ns; j += W * 32) {
+      const double sb = __ddiv_rn(load_sanitised(row + j), mass);
       if (sb > 0.0) e = __dadd_rn(e, __dmul_rn(sb, log(sb)));
-    };
-#pragma unroll
-    for (int u = 0; u < kHeld; ++u)
-      if (j0 + u * stride < Ns) add_entropy(held[u]);
-    for (int j = j0 + kHeld * stride; j < Ns; j += stride) add_entropy(load_sanitised(row + j));
+    }
   }
   const double entropy = block_sum(e);
   if (threadIdx.x == 0) stats[frame] = FrameStats{mass, entropy};
@@ -262,33 +248,24 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
 // some lane. One whole warp calls it with the same arguments; no block barrier
 // inside, so the warps of a block can each run their own.
 //
-// The k-th best key is found digit by digit, from the highest bit in which the
-// candidates differ, two bits a step (a radix-4 select): `mask` covers the
-// bits decided so far and `prefix` holds them; `match` candidates agree with
-// the prefix on the mask and `need` of them are still to be taken (those above
-// the prefix are all taken). Each step counts the matching candidates of each
-// nonzero digit value in one warp reduction (three 10-bit fields of one word:
-// counts below 1024, so n < 1024), and stops as soon as every matching
-// candidate is needed (typically after about log4(n) steps), or, all 64 bits
-// decided, takes the first `need` equal keys by index. A step is a chain of
-// a few ALU operations per key and one reduction, so two bits a step halves
-// the chain of a one-bit select for about 1.5x the ALU work.
+// The k-th best key is found bit by bit from the highest bit in which the
+// candidates differ: `mask` covers the bits decided so far and `prefix` holds
+// them; `match` candidates agree with the prefix on the mask and `need` of
+// them are still to be taken (those above the prefix are all taken). Each
+// step counts the matching candidates with the next bit set; it stops as soon
+// as every matching candidate is needed (typically after about log2(n) steps),
+// or, all 64 bits decided, takes the first `need` equal keys by index.
 //
 // Every step rereads all n keys, so where they are read from sets the time:
 // lane-owned registers (KeysInRegisters, position lane + 32 r in slot r, for
 // n <= 32 R) make a step a few ALU operations per key and one warp reduction;
 // KeysInMemory rereads them through cand/key (shared or global memory) for
 // larger n. Both present the same two walks to warp_select:
-//   for_each(fn):        fn(key, is_candidate) for each of this lane's
-//                        positions (key is to be ignored where is_candidate
-//                        is false);
-//   sum(fn):             the sum of the unsigned fn(key, is_candidate) over them;
+//   for_each(fn):        fn(key) for each of this lane's candidates;
 //   for_each_chunk(fn):  fn(i, is_candidate, key) for i = base + lane, base =
-//                        0, 32, ... < n in order, on every lane (ballots inside);
-// and kMaxN, a bound on n known at compile time.
+//                        0, 32, ... < n in order, on every lane (ballots inside).
 template <int R>
 struct KeysInRegisters {
-  static constexpr int kMaxN = 32 * R;
   int n;
   unsigned cand = 0u;  // bit r: position lane + 32 r is a candidate
   unsigned long long key[R];
@@ -306,24 +283,11 @@ struct KeysInRegisters {
       cand |= (i < n && is_cand(i) ? 1u : 0u) << r;
     }
   }
-  // Branch-free: every slot is visited, non-candidates with is_candidate false.
   template <class Fn>
   __device__ __forceinline__ void for_each(Fn fn) const {
 #pragma unroll
-    for (int r = 0; r < R; ++r) fn(key[r], ((cand >> r) & 1u) != 0u);
-  }
-  // The sum of fn(key, is_candidate) over the slots, added as a pairwise tree:
-  // a step's chain of dependent instructions grows with log2(R), not R.
-  template <class Fn>
-  __device__ __forceinline__ unsigned sum(Fn fn) const {
-    unsigned v[R];
-#pragma unroll
-    for (int r = 0; r < R; ++r) v[r] = fn(key[r], ((cand >> r) & 1u) != 0u);
-#pragma unroll
-    for (int w = 1; w < R; w *= 2)
-#pragma unroll
-      for (int r = 0; r + w < R; r += 2 * w) v[r] += v[r + w];
-    return v[0];
+    for (int r = 0; r < R; ++r)
+      if ((cand >> r) & 1u) fn(key[r]);
   }
   template <class Fn>
   __device__ __forceinline__ void for_each_chunk(Fn fn) const {
@@ -338,7 +302,6 @@ struct KeysInRegisters {
 
 template <class Cand, class Key>
 struct KeysInMemory {
-  static constexpr int kMaxN = 0x7fffffff;
   int n;
   Cand is_cand;
   Key key_of;
@@ -346,16 +309,8 @@ struct KeysInMemory {
   template <class Fn>
   __device__ __forceinline__ void for_each(Fn fn) const {
 #pragma unroll 4
-    for (int i = (threadIdx.x & 31); i < n; i += 32) {
-      const bool c = is_cand(i);
-      fn(c ? key_of(i) : 0ull, c);
-    }
-  }
-  template <class Fn>
-  __device__ __forceinline__ unsigned sum(Fn fn) const {
-    unsigned total = 0u;
-    for_each([&](unsigned long long u, bool c) { total += fn(u, c); });
-    return total;
+    for (int i = (threadIdx.x & 31); i < n; i += 32)
+      if (is_cand(i)) fn(key_of(i));
   }
   template <class Fn>
   __device__ __forceinline__ void for_each_chunk(Fn fn) const {
@@ -367,50 +322,16 @@ struct KeysInMemory {
   }
 };
 
-// Warp-wide counts of the candidates whose key agrees with `prefix` on `mask`,
-// by the value (1, 2 or 3) of their digit (key >> lo) & digit_mask.
-struct DigitCounts {
-  int c1, c2, c3;
-};
-
-template <class Keys>
-__device__ __forceinline__ DigitCounts count_digits(const Keys& keys, unsigned long long mask,
-                                                    unsigned long long prefix, int lo,
-                                                    unsigned digit_mask) {
-  if (Keys::kMaxN < 1024 || keys.n < 1024) {
-    // One word, 10 bits per digit value: a match adds 1 << 10 (d - 1) for d >= 1,
-    // written as (1 << 10 d) >> 10 so that d == 0 adds nothing.
-    unsigned packed = keys.sum([&](unsigned long long u, bool c) {
-      const unsigned d = static_cast<unsigned>(u >> lo) & digit_mask;
-      const unsigned hit = (c && (u & mask) == prefix) ? 1u : 0u;
-      return (hit << (10u * d)) >> 10;
-    });
-    packed = __reduce_add_sync(kFullMask, packed);
-    return {static_cast<int>(packed & 1023u), static_cast<int>((packed >> 10) & 1023u),
-            static_cast<int>(packed >> 20)};
-  }
-  unsigned c1 = 0u, c2 = 0u, c3 = 0u;
-  keys.for_each([&](unsigned long long u, bool c) {
-    const unsigned d = static_cast<unsigned>(u >> lo) & digit_mask;
-    const bool hit = c && (u & mask) == prefix;
-    c1 += (hit && d == 1u) ? 1u : 0u;
-    c2 += (hit && d == 2u) ? 1u : 0u;
-    c3 += (hit && d == 3u) ? 1u : 0u;
-  });
-  return {static_cast<int>(__reduce_add_sync(kFullMask, c1)),
-          static_cast<int>(__reduce_add_sync(kFullMask, c2)),
-          static_cast<int>(__reduce_add_sync(kFullMask, c3))};
-}
-
 template <class Keys, class Store>
 __device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store) {
   const int lane = threadIdx.x & 31, n = keys.n;
   unsigned long long all_and = ~0ull, any_or = 0ull;
-  keys.for_each([&](unsigned long long u, bool c) {
-    all_and &= c ? u : ~0ull;
-    any_or |= c ? u : 0ull;
+  unsigned int count = 0u;
+  keys.for_each([&](unsigned long long u) {
+    all_and &= u;
+    any_or |= u;
+    ++count;
   });
-  const unsigned count = keys.sum([](unsigned long long, bool c) { return c ? 1u : 0u; });
 #pragma unroll
   for (int off = 16; off > 0; off >>= 1) {
     all_and &= __shfl_xor_sync(kFullMask, all_and, off);
@@ -429,25 +350,19 @@ __device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store
     prefix = all_and & mask;
     need = k;
     int match = cnt;
-    // Digits of bits (bit, bit - 1), the last one a single bit if hb is even.
-    for (int bit = hb; bit >= 0 && match != need; bit -= 2) {
-      const int lo = bit > 0 ? bit - 1 : 0;
-      const unsigned digit_mask = bit > 0 ? 3u : 1u;
-      const DigitCounts dc = count_digits(keys, mask, prefix, lo, digit_mask);
-      const int c0 = match - dc.c1 - dc.c2 - dc.c3;
-      // The largest digit value whose matching candidates reach `need`; those above it are taken.
-      unsigned digit;
-      if (dc.c3 >= need) {
-        digit = 3u, match = dc.c3;
-      } else if (dc.c2 >= need - dc.c3) {
-        need -= dc.c3, digit = 2u, match = dc.c2;
-      } else if (dc.c1 >= need - dc.c3 - dc.c2) {
-        need -= dc.c3 + dc.c2, digit = 1u, match = dc.c1;
+    for (int bit = hb; bit >= 0 && match != need; --bit) {
+      const unsigned long long m = mask | (1ull << bit), trial = prefix | (1ull << bit);
+      unsigned int c = 0u;
+      keys.for_each([&](unsigned long long u) { c += (u & m) == trial ? 1u : 0u; });
+      const int with_bit = static_cast<int>(__reduce_add_sync(kFullMask, c));
+      if (with_bit >= need) {
+        prefix = trial;
+        match = with_bit;
       } else {
-        need -= dc.c3 + dc.c2 + dc.c1, digit = 0u, match = c0;
+        need -= with_bit;
+        match -= with_bit;
       }
-      prefix |= static_cast<unsigned long long>(digit) << lo;
-      mask |= static_cast<unsigned long long>(digit_mask) << lo;
+      mask = m;
     }
   }
   // Selected: the candidates above the prefix, and the first `need` equal to it.
