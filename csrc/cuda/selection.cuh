@@ -289,6 +289,37 @@ struct KeysInRegisters {
     for (int r = 0; r < R; ++r)
       if ((cand >> r) & 1u) fn(key[r]);
   }
+  // Decides the threshold's bits hb down to lo = max(hb - 30, 0) on one
+  // 32-bit word per slot: key bits hb..lo, and the candidate flag as bit 31,
+  // kept in the mask and the prefix so that a non-candidate never matches. A
+  // step is then an AND, a compare and an add per slot (the adds a pairwise
+  // tree), against about twice that on whole keys with a flag test. Every
+  // candidate agrees above hb, so the window's bits above hb (hb < 30) need no
+  // masking. Updates mask/prefix (64-bit) with the bits decided; returns lo.
+  static constexpr bool kWindows = true;
+  __device__ __forceinline__ int refine_window(int hb, unsigned long long& mask, unsigned long long& prefix,
+                                               int& need, int& match) const {
+    const int lo = hb > 30 ? hb - 30 : 0;
+    constexpr unsigned kFlag = 0x80000000u;
+    unsigned w[R];
+#pragma unroll
+    for (int r = 0; r < R; ++r)
+      w[r] = (((cand >> r) & 1u) << 31) | (static_cast<unsigned>(key[r] >> lo) & ~kFlag);
+    unsigned wmask = kFlag, wprefix = kFlag;
+    refine_bits<unsigned>(hb - lo, 0, wmask, wprefix, need, match, [&](unsigned m, unsigned trial) {
+      unsigned v[R];
+#pragma unroll
+      for (int r = 0; r < R; ++r) v[r] = (w[r] & m) == trial ? 1u : 0u;
+#pragma unroll
+      for (int step = 1; step < R; step *= 2)
+#pragma unroll
+        for (int r = 0; r + step < R; r += 2 * step) v[r] += v[r + step];
+      return static_cast<int>(__reduce_add_sync(kFullMask, v[0]));
+    });
+    mask |= static_cast<unsigned long long>(wmask & ~kFlag) << lo;
+    prefix |= static_cast<unsigned long long>(wprefix & ~kFlag) << lo;
+    return lo;
+  }
   template <class Fn>
   __device__ __forceinline__ void for_each_chunk(Fn fn) const {
     const int lane = threadIdx.x & 31;
@@ -302,6 +333,7 @@ struct KeysInRegisters {
 
 template <class Cand, class Key>
 struct KeysInMemory {
+  static constexpr bool kWindows = false;  // keys are reread at every step: whole keys only
   int n;
   Cand is_cand;
   Key key_of;
@@ -321,6 +353,27 @@ struct KeysInMemory {
     }
   }
 };
+
+// Decides the threshold's bits hi down to lo (one a step, while the matching
+// candidates are more than those needed) on keys of type K: 64-bit keys, or
+// 32-bit windows of them. count(m, t): how many candidates have key & m == t,
+// warp-wide.
+template <class K, class Count>
+__device__ __forceinline__ void refine_bits(int hi, int lo, K& mask, K& prefix, int& need, int& match,
+                                            Count count) {
+  for (int bit = hi; bit >= lo && match != need; --bit) {
+    const K one = static_cast<K>(1) << bit, m = mask | one, trial = prefix | one;
+    const int with_bit = count(m, trial);
+    if (with_bit >= need) {
+      prefix = trial;
+      match = with_bit;
+    } else {
+      need -= with_bit;
+      match -= with_bit;
+    }
+    mask = m;
+  }
+}
 
 template <class Keys, class Store>
 __device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store) {
@@ -350,20 +403,16 @@ __device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store
     prefix = all_and & mask;
     need = k;
     int match = cnt;
-    for (int bit = hb; bit >= 0 && match != need; --bit) {
-      const unsigned long long m = mask | (1ull << bit), trial = prefix | (1ull << bit);
-      unsigned int c = 0u;
-      keys.for_each([&](unsigned long long u) { c += (u & m) == trial ? 1u : 0u; });
-      const int with_bit = static_cast<int>(__reduce_add_sync(kFullMask, c));
-      if (with_bit >= need) {
-        prefix = trial;
-        match = with_bit;
-      } else {
-        need -= with_bit;
-        match -= with_bit;
-      }
-      mask = m;
-    }
+    // Keys in registers decide the first 31 bits (all but near-ties need) on
+    // 32-bit windows; whole keys decide the rest.
+    int below = hb;
+    if constexpr (Keys::kWindows) below = keys.refine_window(hb, mask, prefix, need, match) - 1;
+    refine_bits<unsigned long long>(below, 0, mask, prefix, need, match,
+                                    [&](unsigned long long m, unsigned long long trial) {
+                                      unsigned c = 0u;
+                                      keys.for_each([&](unsigned long long u) { c += (u & m) == trial ? 1u : 0u; });
+                                      return static_cast<int>(__reduce_add_sync(kFullMask, c));
+                                    });
   }
   // Selected: the candidates above the prefix, and the first `need` equal to it.
   int run = 0;
