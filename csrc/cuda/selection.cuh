@@ -115,20 +115,10 @@ struct LayerQuality {
 };
 
 __device__ __forceinline__ LayerQuality layer_quality_of(const FrameStats* frames, int F, int Ns) {
-  // A batch's loads all issue before its (dependent, in-order) adds.
   double total = 0.0, ent = 0.0;
-  constexpr int kBatch = 8;
-  for (int f0 = 0; f0 < F; f0 += kBatch) {
-    FrameStats fs[kBatch];
-#pragma unroll
-    for (int u = 0; u < kBatch; ++u) fs[u] = f0 + u < F ? frames[f0 + u] : FrameStats{0.0, 0.0};
-#pragma unroll
-    for (int u = 0; u < kBatch; ++u) {
-      if (f0 + u < F) {
-        total = __dadd_rn(total, fs[u].mass);
-        ent = __dadd_rn(ent, fs[u].entropy);
-      }
-    }
+  for (int f = 0; f < F; ++f) {
+    total = __dadd_rn(total, frames[f].mass);
+    ent = __dadd_rn(ent, frames[f].entropy);
   }
   const double norm = Ns > 1 ? __dmul_rn(static_cast<double>(F), log(static_cast<double>(Ns))) : 1.0;
   LayerQuality out;
@@ -187,27 +177,14 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
   const bool valid = j < Ns;
   const long long layer_stride = (long long)F * Ns;
   if (valid) {
-    // All of a batch's loads issue before any of its stores (a store waits for
-    // its load, and the next load would wait behind it): one L2 round trip per
-    // 32 layers instead of one per unrolled group.
     const T* col = scores + (long long)b * L * layer_stride + (long long)f * Ns + j;
-    constexpr int kBatch = 32;
-    for (int l0 = 0; l0 < L; l0 += kBatch) {
-      float v[kBatch];
-#pragma unroll
-      for (int u = 0; u < kBatch; ++u) v[u] = l0 + u < L ? to_float(col[(l0 + u) * layer_stride]) : 0.f;
-#pragma unroll
-      for (int u = 0; u < kBatch; ++u)
-        if (l0 + u < L) tile[(l0 + u) * TJ + t] = v[u];
-    }
+#pragma unroll 8
+    for (int l = 0; l < L; ++l) tile[l * TJ + t] = to_float(col[l * layer_stride]);
   }
   pdl_launch_dependents();
   pdl_wait();  // the frame stats come from frame_stats_kernel
   for (int l = t; l < L; l += TJ) Qs[l] = layer_quality_of(stats + ((long long)b * L + l) * F, F, Ns).q;
   __syncthreads();
-  // The total over all layers needs no ranking: the block's last thread (in
-  // another warp than the ranking threads where TJ > 32 >= L) adds it up beside it.
-  if (t == TJ - 1) tot_all = ordered_sum(L, [&](int l) { return Qs[l]; });
   // Rank of each layer by Q (ties to the lower layer): order[rank] = layer.
   for (int l = t; l < L; l += TJ) {
     int rank = 0;
@@ -215,7 +192,10 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
     order[rank] = l;
   }
   __syncthreads();
-  if (t == 0) tot_core = ordered_sum(k_layers, [&](int r) { return Qs[order[r]]; });
+  if (t == 0) {
+    tot_core = ordered_sum(k_layers, [&](int r) { return Qs[order[r]]; });
+    tot_all = ordered_sum(L, [&](int l) { return Qs[l]; });
+  }
   __syncthreads();
   if (!valid) return;
 
@@ -289,37 +269,6 @@ struct KeysInRegisters {
     for (int r = 0; r < R; ++r)
       if ((cand >> r) & 1u) fn(key[r]);
   }
-  // Decides the threshold's bits hb down to lo = max(hb - 30, 0) on one
-  // 32-bit word per slot: key bits hb..lo, and the candidate flag as bit 31,
-  // kept in the mask and the prefix so that a non-candidate never matches. A
-  // step is then an AND, a compare and an add per slot (the adds a pairwise
-  // tree), against about twice that on whole keys with a flag test. Every
-  // candidate agrees above hb, so the window's bits above hb (hb < 30) need no
-  // masking. Updates mask/prefix (64-bit) with the bits decided; returns lo.
-  static constexpr bool kWindows = true;
-  __device__ __forceinline__ int refine_window(int hb, unsigned long long& mask, unsigned long long& prefix,
-                                               int& need, int& match) const {
-    const int lo = hb > 30 ? hb - 30 : 0;
-    constexpr unsigned kFlag = 0x80000000u;
-    unsigned w[R];
-#pragma unroll
-    for (int r = 0; r < R; ++r)
-      w[r] = (((cand >> r) & 1u) << 31) | (static_cast<unsigned>(key[r] >> lo) & ~kFlag);
-    unsigned wmask = kFlag, wprefix = kFlag;
-    refine_bits<unsigned>(hb - lo, 0, wmask, wprefix, need, match, [&](unsigned m, unsigned trial) {
-      unsigned v[R];
-#pragma unroll
-      for (int r = 0; r < R; ++r) v[r] = (w[r] & m) == trial ? 1u : 0u;
-#pragma unroll
-      for (int step = 1; step < R; step *= 2)
-#pragma unroll
-        for (int r = 0; r + step < R; r += 2 * step) v[r] += v[r + step];
-      return static_cast<int>(__reduce_add_sync(kFullMask, v[0]));
-    });
-    mask |= static_cast<unsigned long long>(wmask & ~kFlag) << lo;
-    prefix |= static_cast<unsigned long long>(wprefix & ~kFlag) << lo;
-    return lo;
-  }
   template <class Fn>
   __device__ __forceinline__ void for_each_chunk(Fn fn) const {
     const int lane = threadIdx.x & 31;
@@ -333,7 +282,6 @@ struct KeysInRegisters {
 
 template <class Cand, class Key>
 struct KeysInMemory {
-  static constexpr bool kWindows = false;  // keys are reread at every step: whole keys only
   int n;
   Cand is_cand;
   Key key_of;
@@ -353,27 +301,6 @@ struct KeysInMemory {
     }
   }
 };
-
-// Decides the threshold's bits hi down to lo (one a step, while the matching
-// candidates are more than those needed) on keys of type K: 64-bit keys, or
-// 32-bit windows of them. count(m, t): how many candidates have key & m == t,
-// warp-wide.
-template <class K, class Count>
-__device__ __forceinline__ void refine_bits(int hi, int lo, K& mask, K& prefix, int& need, int& match,
-                                            Count count) {
-  for (int bit = hi; bit >= lo && match != need; --bit) {
-    const K one = static_cast<K>(1) << bit, m = mask | one, trial = prefix | one;
-    const int with_bit = count(m, trial);
-    if (with_bit >= need) {
-      prefix = trial;
-      match = with_bit;
-    } else {
-      need -= with_bit;
-      match -= with_bit;
-    }
-    mask = m;
-  }
-}
 
 template <class Keys, class Store>
 __device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store) {
@@ -403,16 +330,20 @@ __device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store
     prefix = all_and & mask;
     need = k;
     int match = cnt;
-    // Keys in registers decide the first 31 bits (all but near-ties need) on
-    // 32-bit windows; whole keys decide the rest.
-    int below = hb;
-    if constexpr (Keys::kWindows) below = keys.refine_window(hb, mask, prefix, need, match) - 1;
-    refine_bits<unsigned long long>(below, 0, mask, prefix, need, match,
-                                    [&](unsigned long long m, unsigned long long trial) {
-                                      unsigned c = 0u;
-                                      keys.for_each([&](unsigned long long u) { c += (u & m) == trial ? 1u : 0u; });
-                                      return static_cast<int>(__reduce_add_sync(kFullMask, c));
-                                    });
+    for (int bit = hb; bit >= 0 && match != need; --bit) {
+      const unsigned long long m = mask | (1ull << bit), trial = prefix | (1ull << bit);
+      unsigned int c = 0u;
+      keys.for_each([&](unsigned long long u) { c += (u & m) == trial ? 1u : 0u; });
+      const int with_bit = static_cast<int>(__reduce_add_sync(kFullMask, c));
+      if (with_bit >= need) {
+        prefix = trial;
+        match = with_bit;
+      } else {
+        need -= with_bit;
+        match -= with_bit;
+      }
+      mask = m;
+    }
   }
   // Selected: the candidates above the prefix, and the first `need` equal to it.
   int run = 0;
@@ -566,25 +497,16 @@ __global__ void __launch_bounds__(kRankThreads, 1) rank_kernel(const unsigned lo
         [&](int j, bool sel) { flag[j] = sel ? 1 : 0; });
   }
   __syncthreads();
-  // The anchor candidates: positions in no frame's core set.
-  auto in_no_core = [&](int j) {
+  for (int j = tid; j < Ns; j += blockDim.x) {
     uint8_t taken = 0;
     for (int f = 0; f < F; ++f) taken |= cf[(long long)f * Ns + j];
-    return taken == 0;
-  };
-  auto anchor_key = [&](int j) { return stab[j]; };
-  auto mark_anchor = [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; };
-  if constexpr (R > 0) {
-    // Keys in registers test each position once, as warp 0 loads them: no
-    // pass and barrier of their own.
-    if (warp == 0) warp_top_k<R>(Ns, anchors, in_no_core, anchor_key, mark_anchor);
-  } else {
-    // Keys in memory test their candidates at every step: flag them once.
-    for (int j = tid; j < Ns; j += blockDim.x) is_free[j] = in_no_core(j) ? 1 : 0;
-    __syncthreads();
-    if (warp == 0)
-      warp_top_k<R>(Ns, anchors, [&](int j) { return is_free[j] != 0; }, anchor_key, mark_anchor);
+    is_free[j] = taken ? 0 : 1;
   }
+  __syncthreads();
+  if (warp == 0)
+    warp_top_k<R>(
+        Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return stab[j]; },
+        [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; });
   __syncthreads();
   // Frame f keeps core(f) | anchors, emitted in ascending order by a ballot scan.
   for (int f = warp; f < F; f += nwarps) {
