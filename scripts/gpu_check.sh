@@ -24,7 +24,10 @@
 # SWR_STEPS: space-separated step names to run (default: all of them; the
 #   wheel, install and import steps always run). Names: cuda-tests
 #   engine-tests bench memcheck racecheck selprof ncu profile memory e2e all-tests
-#   (ncu: Nsight Compute on one Edge select_tokens call).
+#   ab (ncu: Nsight Compute on one Edge select_tokens call; ab: see SWR_AB_PATCH).
+# SWR_AB_PATCH: a patch of this tree (git apply / patch -p1) to A/B against it
+#   in the same call, e.g. an untested one kept in bench/results/:
+#   SWR_STEPS="ab" SWR_AB_PATCH=bench/results/untested_selection_2026-12-16.patch
 # SWR_E2E_PRESETS: "preset:backends:seconds" items for the e2e step, e.g.
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
@@ -164,6 +167,40 @@ if [ -x "$NCU" ]; then
     --section SpeedOfLight --section LaunchStats --section Occupancy --section WarpStateStats \
     --section SchedulerStats --section SourceCounters \
     "$PYW" scripts/profile_selection.py --once --shapes edge
+fi
+# A/B of a kernel change on the same card (step ab, SWR_AB_PATCH): the patched
+# tree built into a second target, its kernel tests and sanitizer runs, then
+# profile_selection.py against this tree's build and the patched one, in turn, twice.
+if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
+  ABDIR=/tmp/swr_ab
+  ABPATCH=$(realpath "$SWR_AB_PATCH")
+  rm -rf "$ABDIR" && mkdir -p "$ABDIR/src"
+  cp -r CMakeLists.txt pyproject.toml README.md csrc python "$ABDIR/src/"
+  if (cd "$ABDIR/src" && { git apply "$ABPATCH" 2>/dev/null || patch -p1 --quiet < "$ABPATCH"; }); then
+    echo "ab: $SWR_AB_PATCH applied to a copy of this tree in $ABDIR/src"
+    step ab:build 300 "$PY" -m pip install --no-build-isolation --no-deps --no-index --no-compile -q \
+      --target "$ABDIR/target" "$ABDIR/src"
+    ABENV=(env PYTHONPATH="$ABDIR/target:$SITE")
+    step ab:import 30 "${ABENV[@]}" "$PYW" -c "
+import os, sparse_wam_rt as s
+assert os.path.realpath(s.__file__).startswith(os.path.realpath('$ABDIR/target')), s.__file__
+print('patched build:', s.__file__, '| CUDA kernels:', s.cuda_kernels_built())"
+    step ab:cuda-tests 200 "${ABENV[@]}" "$PYW" -m pytest tests/test_cuda_kernels.py tests/test_ops.py \
+      tests/test_selection_properties.py -q -p no:cacheprovider -rfE $XDIST ${SWR_CUDA_K:+-k "$SWR_CUDA_K"}
+    if [ -x "$SAN" ]; then
+      for tool in memcheck racecheck; do
+        step "ab:$tool" 120 "${ABENV[@]}" "$SAN" --tool "$tool" --error-exitcode 3 --report-api-errors no \
+          --print-limit 20 "$PYW" scripts/sanitize_kernels.py
+      done
+    fi
+    for round in 1 2; do
+      step ab:selprof-this-tree 60 "$PYW" scripts/profile_selection.py
+      step ab:selprof-patched 60 "${ABENV[@]}" "$PYW" scripts/profile_selection.py
+    done
+  else
+    echo "ab: $SWR_AB_PATCH does not apply to this tree"
+    NAMES+=(ab:apply); RESULTS+=("FAIL"); SECS+=(0)
+  fi
 fi
 # The engine on the card: graph replay and compiled steps against eager.
 step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py -k "${SWR_ENGINE_K:-cuda}" -v \
