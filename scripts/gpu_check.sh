@@ -113,12 +113,16 @@ else
   PYW="$PY"
 fi
 export PYTHONPATH="$TARGET:$SITE"
-step import 30 "$PYW" -c "
+# The check that an interpreter imports the build installed in directory $1, with CUDA kernels.
+install_check() {
+  echo "
 import os, sparse_wam_rt as s, torch
 print('sparse_wam_rt from', s.__file__, '| _C from', s._C.__file__)
-assert os.path.realpath(s.__file__).startswith(os.path.realpath('$TARGET')), 'not the wheel in the target dir'
+assert os.path.realpath(s.__file__).startswith(os.path.realpath('$1')), 'not the build in $1'
 assert s.cuda_kernels_built(), 'no CUDA kernels in this build'
-print('the wheel in $TARGET, with CUDA kernels')"
+print('the build in $1, with CUDA kernels')"
+}
+step import 30 "$PYW" -c "$(install_check "$TARGET")"
 
 # SASS sanity of the hot kernels: tensor-core (HMMA) and 16-byte loads, no local memory.
 SO=$(ls "$TARGET"/sparse_wam_rt/_C*.so 2>/dev/null | head -1)
@@ -141,14 +145,15 @@ fi
 # ---- the steps, most important first (all against the installed wheel) -----------------------
 XDIST=$("$PYW" -c "import xdist" 2>/dev/null && echo "-n 8" || true)
 # The kernel tests: the CUDA-specific file and the device-parametrised op tests (CUDA cases).
-step cuda-tests 200 "$PYW" -m pytest tests/test_cuda_kernels.py tests/test_ops.py tests/test_selection_properties.py \
-  -q -p no:cacheprovider -rfE --durations=8 $XDIST ${SWR_CUDA_K:+-k "$SWR_CUDA_K"}
+KERNEL_TESTS=(-m pytest tests/test_cuda_kernels.py tests/test_ops.py tests/test_selection_properties.py
+              -q -p no:cacheprovider -rfE --durations=8 $XDIST ${SWR_CUDA_K:+-k "$SWR_CUDA_K"})
+step cuda-tests 200 "$PYW" "${KERNEL_TESTS[@]}"
 # compute-sanitizer over every kernel (scripts/sanitize_kernels.py), before any timing.
 SAN=$(command -v compute-sanitizer || echo /usr/local/cuda/bin/compute-sanitizer)
+SANITIZE=("$SAN" --error-exitcode 3 --report-api-errors no --print-limit 20)
 if [ -x "$SAN" ]; then
   for tool in memcheck racecheck; do
-    step "$tool" 120 "$SAN" --tool "$tool" --error-exitcode 3 --report-api-errors no --print-limit 20 \
-      "$PYW" scripts/sanitize_kernels.py
+    step "$tool" 120 "${SANITIZE[@]}" --tool "$tool" "$PYW" scripts/sanitize_kernels.py
   done
 else
   echo "compute-sanitizer not found"
@@ -181,16 +186,11 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
     step ab:build 300 "$PY" -m pip install --no-build-isolation --no-deps --no-index --no-compile -q \
       --target "$ABDIR/target" "$ABDIR/src"
     ABENV=(env PYTHONPATH="$ABDIR/target:$SITE")
-    step ab:import 30 "${ABENV[@]}" "$PYW" -c "
-import os, sparse_wam_rt as s
-assert os.path.realpath(s.__file__).startswith(os.path.realpath('$ABDIR/target')), s.__file__
-print('patched build:', s.__file__, '| CUDA kernels:', s.cuda_kernels_built())"
-    step ab:cuda-tests 200 "${ABENV[@]}" "$PYW" -m pytest tests/test_cuda_kernels.py tests/test_ops.py \
-      tests/test_selection_properties.py -q -p no:cacheprovider -rfE $XDIST ${SWR_CUDA_K:+-k "$SWR_CUDA_K"}
+    step ab:import 30 "${ABENV[@]}" "$PYW" -c "$(install_check "$ABDIR/target")"
+    step ab:cuda-tests 200 "${ABENV[@]}" "$PYW" "${KERNEL_TESTS[@]}"
     if [ -x "$SAN" ]; then
       for tool in memcheck racecheck; do
-        step "ab:$tool" 120 "${ABENV[@]}" "$SAN" --tool "$tool" --error-exitcode 3 --report-api-errors no \
-          --print-limit 20 "$PYW" scripts/sanitize_kernels.py
+        step "ab:$tool" 120 "${ABENV[@]}" "${SANITIZE[@]}" --tool "$tool" "$PYW" scripts/sanitize_kernels.py
       done
     fi
     for round in 1 2; do
