@@ -27,7 +27,9 @@
 #   ab (ncu: Nsight Compute on one Edge select_tokens call; ab: see SWR_AB_PATCH).
 # SWR_AB_PATCH: a patch of this tree (git apply / patch -p1) to A/B against it
 #   in the same call, e.g. an untested one kept in bench/results/:
-#   SWR_STEPS="ab" SWR_AB_PATCH=bench/results/untested_selection_2026-12-16.patch
+#   SWR_STEPS="ab" SWR_AB_PATCH=bench/results/untested_kernels_2026-12-16.patch
+# SWR_AB_TIMING: what the ab step times with each build: "selection scoring"
+#   (default) or either one.
 # SWR_E2E_PRESETS: "preset:backends:seconds" items for the e2e step, e.g.
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
@@ -193,9 +195,19 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
         step "ab:$tool" 120 "${ABENV[@]}" "${SANITIZE[@]}" --tool "$tool" "$PYW" scripts/sanitize_kernels.py
       done
     fi
+    # SWR_AB_TIMING: which kernels to time (selection: profile_selection.py;
+    # scoring: bench/kernels.py's scoring section with its profiler spans).
+    SCORES_BENCH=(bench/kernels.py --device cuda --quick --no-dense --sections scoring --profile)
     for round in 1 2; do
-      step ab:selprof-this-tree 60 "$PYW" scripts/profile_selection.py
-      step ab:selprof-patched 60 "${ABENV[@]}" "$PYW" scripts/profile_selection.py
+      for what in ${SWR_AB_TIMING:-selection scoring}; do
+        case "$what" in
+          selection) timing=(scripts/profile_selection.py) ;;
+          scoring) timing=("${SCORES_BENCH[@]}") ;;
+          *) echo "ab: SWR_AB_TIMING: unknown '$what' (selection, scoring)"; continue ;;
+        esac
+        step "ab:$what-this-tree" 90 "$PYW" "${timing[@]}"
+        step "ab:$what-patched" 90 "${ABENV[@]}" "$PYW" "${timing[@]}"
+      done
     done
   else
     echo "ab: $SWR_AB_PATCH does not apply to this tree"

@@ -27,6 +27,8 @@ for dtype in (torch.bfloat16, torch.float16):
     scores(dtype, 128, misalign=True)             # element-wise loads
     scores(dtype, 64, Nh=8, Nkv=1, H=8, F=2)      # 32 rows: two row tiles
     scores(dtype, 128, Nh=4, Nkv=4, H=32, F=2, Ns=300, vis=False, B=3)
+    scores(dtype, 128, Nh=16, Nkv=8, H=32, F=8, Ns=340, vis=False)  # the Edge shape
+    scores(dtype, 128, Nh=40, Nkv=40, H=8, F=2, Ns=150)              # several kv heads per warp
 for d in (128, 20):
     scores(torch.float32, d)
 scores(torch.float32, 64, misalign=True)
