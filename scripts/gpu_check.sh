@@ -29,7 +29,7 @@
 #   in the same call, e.g. an untested one kept in bench/results/:
 #   SWR_STEPS="ab" SWR_AB_PATCH=bench/results/untested_kernels_2026-12-16.patch
 # SWR_AB_TIMING: what the ab step times with each build: "selection scoring"
-#   (default) or either one.
+#   (default) or either one; SWR_AB_ROUNDS: how many times, in turn (2).
 # SWR_E2E_PRESETS: "preset:backends:seconds" items for the e2e step, e.g.
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
@@ -198,7 +198,7 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
     # SWR_AB_TIMING: which kernels to time (selection: profile_selection.py;
     # scoring: bench/kernels.py's scoring section with its profiler spans).
     SCORES_BENCH=(bench/kernels.py --device cuda --quick --no-dense --sections scoring --profile)
-    for round in 1 2; do
+    for round in $(seq "${SWR_AB_ROUNDS:-2}"); do
       for what in ${SWR_AB_TIMING:-selection scoring}; do
         case "$what" in
           selection) timing=(scripts/profile_selection.py) ;;
