@@ -176,8 +176,9 @@ if [ -x "$NCU" ]; then
     "$PYW" scripts/profile_selection.py --once --shapes edge
 fi
 # A/B of a kernel change on the same card (step ab, SWR_AB_PATCH): the patched
-# tree built into a second target, its kernel tests and sanitizer runs, then
-# profile_selection.py against this tree's build and the patched one, in turn, twice.
+# tree built into a second target, its kernel tests and sanitizer runs, then the
+# timings of SWR_AB_TIMING against this tree's build and the patched one, in
+# turn, SWR_AB_ROUNDS times.
 if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
   ABDIR=/tmp/swr_ab
   ABPATCH=$(realpath "$SWR_AB_PATCH")
@@ -195,8 +196,8 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
         step "ab:$tool" 120 "${ABENV[@]}" "${SANITIZE[@]}" --tool "$tool" "$PYW" scripts/sanitize_kernels.py
       done
     fi
-    # SWR_AB_TIMING: which kernels to time (selection: profile_selection.py;
-    # scoring: bench/kernels.py's scoring section with its profiler spans).
+    # selection: profile_selection.py; scoring: bench/kernels.py's scoring
+    # section with its profiler spans.
     SCORES_BENCH=(bench/kernels.py --device cuda --quick --no-dense --sections scoring --profile)
     for round in $(seq "${SWR_AB_ROUNDS:-2}"); do
       for what in ${SWR_AB_TIMING:-selection scoring}; do
