@@ -25,11 +25,16 @@
 #   wheel, install and import steps always run). Names: cuda-tests
 #   engine-tests bench memcheck racecheck selprof ncu profile memory e2e all-tests
 #   ab (ncu: Nsight Compute on one Edge select_tokens call; ab: see SWR_AB_PATCH).
-# SWR_AB_PATCH: a patch of this tree (git apply / patch -p1) to A/B against it
-#   in the same call, e.g. an untested one kept in bench/results/:
-#   SWR_STEPS="ab" SWR_AB_PATCH=bench/results/untested_kernels_2026-12-16.patch
-# SWR_AB_TIMING: what the ab step times with each build: "selection scoring"
-#   (default) or either one; SWR_AB_ROUNDS: how many times, in turn (2).
+# SWR_AB_PATCH: space-separated patches of this tree (git apply / patch -p1),
+#   each "file" or "file=what[,what]", to A/B against this tree in the same
+#   call, e.g. the untested ones kept in bench/results/:
+#   SWR_STEPS="ab" SWR_AB_PATCH="bench/results/untested_selection_2026-12-16.patch=selection
+#     bench/results/untested_scoring_2026-12-16.patch=scoring"
+#   Each is applied to its own copy of the tree (tests and scripts included)
+#   and built in the background from the start; then its kernel tests and
+#   sanitizer runs (from the patched tree), then the timings.
+# SWR_AB_TIMING: what a patch without "=what" is timed with: "selection
+#   scoring" (default) or either one; SWR_AB_ROUNDS: how many times, in turn (2).
 # SWR_E2E_PRESETS: "preset:backends:seconds" items for the e2e step, e.g.
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
@@ -90,6 +95,35 @@ echo "gpu_check: $(date -u +%FT%TZ) on $(hostname)"
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm,clocks.max.mem --format=csv || true
 "$PY" -c "import torch, sys; print('python', sys.version.split()[0], 'torch', torch.__version__, 'cuda', torch.version.cuda, torch.cuda.get_device_name())"
 nvcc --version | tail -2
+
+# ---- A/B patches (step ab): each applied to its own copy of this tree and
+# built into its own target in the background now, while this tree's wheel builds.
+AB_PATCHES=(); AB_TIMING=(); AB_LABEL=(); AB_BUILT=()
+ABROOT=/tmp/swr_ab
+IN_DIR=(bash -c 'cd "$1" && shift && exec "$@"' _)  # run a command in another directory
+if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
+  rm -rf "$ABROOT"
+  for item in $SWR_AB_PATCH; do
+    file=${item%%=*}
+    what=${SWR_AB_TIMING:-selection scoring}
+    [[ "$item" == *=* ]] && what=${item#*=}; what=${what//,/ }
+    n=${#AB_PATCHES[@]}
+    dir="$ABROOT/$n"
+    mkdir -p "$dir/src"
+    cp -r CMakeLists.txt pyproject.toml README.md csrc python tests scripts bench "$dir/src/"
+    label=$(basename "$file" .patch | sed -e 's/^untested_//' -e 's/_[0-9-]*$//')
+    abs=$(realpath "$file")
+    if (cd "$dir/src" && { git apply "$abs" || patch -p1 --quiet --forward < "$abs"; } >"$dir/apply.log" 2>&1); then
+      echo "ab: $file (times: $what) applied to $dir/src; building it in the background"
+      ( "$PY" -m pip install --no-build-isolation --no-deps --no-index --no-compile -q \
+          --target "$dir/target" "$dir/src" >"$dir/build.log" 2>&1; echo $? >"$dir/build.rc" ) &
+      AB_PATCHES+=("$file"); AB_TIMING+=("$what"); AB_LABEL+=("$label")
+    else
+      echo "ab: $file does not apply to this tree:"; cat "$dir/apply.log"
+      NAMES+=("ab:$label:apply"); RESULTS+=("FAIL"); SECS+=(0)
+    fi
+  done
+fi
 
 # ---- build: one wheel, installed into a clean target --------------------------------
 rm -rf "$TARGET" "$OUT/wheel"
@@ -175,45 +209,45 @@ if [ -x "$NCU" ]; then
     --section SchedulerStats --section SourceCounters \
     "$PYW" scripts/profile_selection.py --once --shapes edge
 fi
-# A/B of a kernel change on the same card (step ab, SWR_AB_PATCH): the patched
-# tree built into a second target, its kernel tests and sanitizer runs, then the
-# timings of SWR_AB_TIMING against this tree's build and the patched one, in
-# turn, SWR_AB_ROUNDS times.
-if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
-  ABDIR=/tmp/swr_ab
-  ABPATCH=$(realpath "$SWR_AB_PATCH")
-  rm -rf "$ABDIR" && mkdir -p "$ABDIR/src"
-  cp -r CMakeLists.txt pyproject.toml README.md csrc python "$ABDIR/src/"
-  if (cd "$ABDIR/src" && { git apply "$ABPATCH" 2>/dev/null || patch -p1 --quiet < "$ABPATCH"; }); then
-    echo "ab: $SWR_AB_PATCH applied to a copy of this tree in $ABDIR/src"
-    step ab:build 300 "$PY" -m pip install --no-build-isolation --no-deps --no-index --no-compile -q \
-      --target "$ABDIR/target" "$ABDIR/src"
-    ABENV=(env PYTHONPATH="$ABDIR/target:$SITE")
-    step ab:import 30 "${ABENV[@]}" "$PYW" -c "$(install_check "$ABDIR/target")"
-    step ab:cuda-tests 200 "${ABENV[@]}" "$PYW" "${KERNEL_TESTS[@]}"
+# A/B of kernel changes on the same card (step ab, SWR_AB_PATCH): each patched
+# tree (built in the background since the start, see ab_start_builds) gets its
+# kernel tests (the patched tests, run from the patched tree) and sanitizer
+# runs; then, SWR_AB_ROUNDS times in turn, each timing of SWR_AB_TIMING runs
+# against this tree's build and against every patch that asks for it.
+if [ ${#AB_PATCHES[@]} -gt 0 ]; then
+  for n in "${!AB_PATCHES[@]}"; do
+    dir="$ABROOT/$n"
+    step "ab:${AB_LABEL[$n]}:build" 300 bash -c 'while [ ! -f "$1/build.rc" ]; do sleep 1; done; tail -5 "$1/build.log"; exit "$(cat "$1/build.rc")"' _ "$dir" || continue
+    ABENV=(env PYTHONPATH="$dir/target:$SITE")
+    step "ab:${AB_LABEL[$n]}:import" 30 "${ABENV[@]}" "$PYW" -c "$(install_check "$dir/target")" || continue
+    AB_BUILT[$n]=1
+    step "ab:${AB_LABEL[$n]}:cuda-tests" 200 "${IN_DIR[@]}" "$dir/src" "${ABENV[@]}" "$PYW" "${KERNEL_TESTS[@]}"
     if [ -x "$SAN" ]; then
       for tool in memcheck racecheck; do
-        step "ab:$tool" 120 "${ABENV[@]}" "${SANITIZE[@]}" --tool "$tool" "$PYW" scripts/sanitize_kernels.py
+        step "ab:${AB_LABEL[$n]}:$tool" 120 "${IN_DIR[@]}" "$dir/src" "${ABENV[@]}" "${SANITIZE[@]}" --tool "$tool" "$PYW" scripts/sanitize_kernels.py
       done
     fi
-    # selection: profile_selection.py; scoring: bench/kernels.py's scoring
-    # section with its profiler spans.
-    SCORES_BENCH=(bench/kernels.py --device cuda --quick --no-dense --sections scoring --profile)
-    for round in $(seq "${SWR_AB_ROUNDS:-2}"); do
-      for what in ${SWR_AB_TIMING:-selection scoring}; do
-        case "$what" in
-          selection) timing=(scripts/profile_selection.py) ;;
-          scoring) timing=("${SCORES_BENCH[@]}") ;;
-          *) echo "ab: SWR_AB_TIMING: unknown '$what' (selection, scoring)"; continue ;;
-        esac
-        step "ab:$what-this-tree" 90 "$PYW" "${timing[@]}"
-        step "ab:$what-patched" 90 "${ABENV[@]}" "$PYW" "${timing[@]}"
+  done
+  # selection: profile_selection.py; scoring: bench/kernels.py's scoring
+  # section with its profiler spans.
+  SCORES_BENCH=(bench/kernels.py --device cuda --quick --no-dense --sections scoring --profile)
+  for round in $(seq "${SWR_AB_ROUNDS:-2}"); do
+    for what in selection scoring; do
+      case "$what" in
+        selection) timing=(scripts/profile_selection.py) ;;
+        scoring) timing=("${SCORES_BENCH[@]}") ;;
+      esac
+      users=()
+      for n in "${!AB_PATCHES[@]}"; do
+        [[ " ${AB_TIMING[$n]} " == *" $what "* && -n "${AB_BUILT[$n]:-}" ]] && users+=("$n")
+      done
+      [ ${#users[@]} -eq 0 ] && continue
+      step "ab:this-tree:$what" 90 "$PYW" "${timing[@]}"
+      for n in "${users[@]}"; do
+        step "ab:${AB_LABEL[$n]}:$what" 90 "${IN_DIR[@]}" "$ABROOT/$n/src" env PYTHONPATH="$ABROOT/$n/target:$SITE" "$PYW" "${timing[@]}"
       done
     done
-  else
-    echo "ab: $SWR_AB_PATCH does not apply to this tree"
-    NAMES+=(ab:apply); RESULTS+=("FAIL"); SECS+=(0)
-  fi
+  done
 fi
 # The engine on the card: graph replay and compiled steps against eager.
 step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py -k "${SWR_ENGINE_K:-cuda}" -v \
