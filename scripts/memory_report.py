@@ -9,8 +9,11 @@ recording Python stacks, and then reads what is still allocated between
 chunks: weights, static graph buffers, graph outputs, caches. The blocks are
 grouped by their innermost allocation frame inside sparse_wam_rt
 (file:line function), and the sites where the two differ are printed,
-largest difference first, with the totals and the peaks. This is what
-decides the "sparse peak <= dense peak" comparison of bench/e2e.py.
+largest difference first, with the totals and the peaks. Then the same for
+what was live at each policy's peak, rebuilt from the allocator's trace of
+allocations and frees (peak_from_trace), with the allocation that set it:
+this is what decides the "sparse peak <= dense peak" comparison of
+bench/e2e.py.
 Diagnostics only: recording stacks slows every allocation, so do not time
 anything here.
 """
@@ -29,6 +32,7 @@ from sparse_wam_rt.models import build_model, example_inputs, get_preset
 from sparse_wam_rt.pilot import SparseConfig, enable
 
 PACKAGE_DIR = os.sep + "sparse_wam_rt" + os.sep
+TRACE_ENTRIES = 1_000_000  # allocator trace entries kept; a full buffer has lost its oldest
 
 
 def site_of(frames: list[dict]) -> str:
@@ -49,11 +53,71 @@ def live_by_site() -> collections.Counter:
     return sites
 
 
+def peak_from_trace(live: dict, events: list[dict]) -> dict:
+    """The moment of most allocated bytes in an allocator trace, and what was live then.
+
+    Args:
+        live: {address: (bytes, site)} of the blocks allocated when the trace
+            starts (it is not modified).
+        events: the trace's entries after that moment, oldest first, as in
+            ``torch.cuda.memory._snapshot()["device_traces"][device]``: an
+            ``alloc`` adds a block, a ``free_requested`` removes it (the
+            allocator's allocated-bytes statistic drops then, not at
+            ``free_completed``); other actions do not change it.
+
+    Returns:
+        dict(peak=bytes, sites=Counter of live bytes per site at the peak,
+        setter=site of the allocation that reached it, or "(before the trace)").
+    """
+    def replay(stop: int | None):
+        blocks = dict(live)
+        total = sum(size for size, _ in blocks.values())
+        best, best_at = total, -1
+        for i, ev in enumerate(events if stop is None else events[:stop + 1]):
+            if ev["action"] == "alloc":
+                blocks[ev["addr"]] = (ev["size"], site_of(ev.get("frames", [])))
+                total += ev["size"]
+                if total > best:
+                    best, best_at = total, i
+            elif ev["action"] == "free_requested" and ev["addr"] in blocks:
+                total -= blocks.pop(ev["addr"])[0]
+        return best, best_at, blocks
+
+    peak, at, _ = replay(None)
+    _, _, blocks = replay(at) if at >= 0 else (0, 0, dict(live))
+    sites: collections.Counter = collections.Counter()
+    for size, site in blocks.values():
+        sites[site] += size
+    setter = site_of(events[at].get("frames", [])) if at >= 0 else "(before the trace)"
+    return dict(peak=peak, sites=sites, setter=setter)
+
+
+def trace_of_device() -> list[dict]:
+    """The allocator trace of the current device (oldest first), [] if none."""
+    traces = torch.cuda.memory._snapshot().get("device_traces", [])
+    dev = torch.cuda.current_device()
+    return list(traces[dev]) if dev < len(traces) else []
+
+
+def live_blocks() -> dict:
+    """{address: (bytes, site)} of every allocated block now."""
+    blocks = {}
+    for seg in torch.cuda.memory._snapshot()["segments"]:
+        for blk in seg["blocks"]:
+            if blk["state"] == "active_allocated":
+                # Requested bytes, as the trace's entries give them (the allocator's
+                # statistics count rounded block sizes: a rebuilt peak can differ
+                # from max_memory_allocated() by that rounding).
+                blocks[blk["address"]] = (blk.get("requested_size", blk["size"]), site_of(blk.get("frames", [])))
+    return blocks
+
+
 def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> dict:
     """Runs ``chunks`` chunks on a fresh policy; the allocator's view afterwards."""
     gc.collect()
     torch.cuda.empty_cache()
     torch.cuda.reset_peak_memory_stats()
+    start_live, start_events = live_blocks(), len(trace_of_device())
     policy = enable(model, config)
     noise = policy.engine.initial_noise(1, torch.Generator().manual_seed(2))
     for _ in range(chunks):
@@ -61,15 +125,28 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> d
     del out
     gc.collect()
     torch.cuda.synchronize()
+    events = trace_of_device()
+    truncated = len(events) >= TRACE_ENTRIES
     result = dict(sites=live_by_site(), allocated=torch.cuda.memory_allocated(),
                   peak_allocated=torch.cuda.max_memory_allocated(),
-                  peak_reserved=torch.cuda.max_memory_reserved())
+                  peak_reserved=torch.cuda.max_memory_reserved(),
+                  at_peak=None if truncated else peak_from_trace(start_live, events[start_events:]))
     del policy
     return result
 
 
 def mib(n: float) -> str:
     return f"{n / 2**20:10.3f}"
+
+
+def print_site_diff(dense: dict, sparse: dict, top: int) -> None:
+    """The sites whose bytes differ, largest difference first."""
+    diff = {s: sparse.get(s, 0) - dense.get(s, 0) for s in set(dense) | set(sparse)}
+    print(f"  {'sparse - dense':>14} {'dense':>10} {'sparse':>10}  allocation site")
+    for s in sorted(diff, key=lambda s: -abs(diff[s]))[:top]:
+        if diff[s] == 0:
+            break
+        print(f"  {mib(diff[s]):>14} {mib(dense.get(s, 0))} {mib(sparse.get(s, 0))}  {s}")
 
 
 def main(argv=None) -> int:
@@ -89,7 +166,7 @@ def main(argv=None) -> int:
     model = build_model(cfg, seed=0, device="cuda", dtype=torch.bfloat16).eval()
     inputs = example_inputs(cfg, 1, generator=torch.Generator().manual_seed(1), device="cuda")
     base = SparseConfig.for_preset(args.preset)
-    torch.cuda.memory._record_memory_history(max_entries=200_000)
+    torch.cuda.memory._record_memory_history(max_entries=TRACE_ENTRIES)
     print(f"memory_report: {args.preset} on {torch.cuda.get_device_name()}, bf16, batch 1, "
           f"{args.chunks} chunks per policy; MiB")
     for backend in [b for b in args.backends.split(",") if b]:
@@ -101,13 +178,14 @@ def main(argv=None) -> int:
               f" ({mib(sparse['allocated'] - dense['allocated'])}); peak allocated {mib(dense['peak_allocated'])}"
               f" / {mib(sparse['peak_allocated'])}; peak reserved {mib(dense['peak_reserved'])}"
               f" / {mib(sparse['peak_reserved'])}")
-        diff = {s: sparse["sites"].get(s, 0) - dense["sites"].get(s, 0)
-                for s in set(dense["sites"]) | set(sparse["sites"])}
-        print(f"  {'sparse - dense':>14} {'dense':>10} {'sparse':>10}  allocation site")
-        for s in sorted(diff, key=lambda s: -abs(diff[s]))[:args.top]:
-            if diff[s] == 0:
-                break
-            print(f"  {mib(diff[s]):>14} {mib(dense['sites'].get(s, 0))} {mib(sparse['sites'].get(s, 0))}  {s}")
+        print_site_diff(dense["sites"], sparse["sites"], args.top)
+        if dense["at_peak"] is None or sparse["at_peak"] is None:
+            print(f"  at the peaks: the allocator trace filled its {TRACE_ENTRIES} entries; not rebuilt")
+            continue
+        dp, sp = dense["at_peak"], sparse["at_peak"]
+        print(f"  at the peaks (rebuilt from the trace: dense {mib(dp['peak'])}, sparse {mib(sp['peak'])};"
+              f" reached by dense {dp['setter']}, sparse {sp['setter']}):")
+        print_site_diff(dp["sites"], sp["sites"], args.top)
     torch.cuda.memory._record_memory_history(enabled=None)
     return 0
 

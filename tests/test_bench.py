@@ -93,3 +93,30 @@ def test_count_ops_sees_pilots_ops_only_in_the_sparse_chunk(capsys):
     assert co.main(["--preset", "tiny", "--layers", "2", "--top", "3"]) == 0
     out = capsys.readouterr().out
     assert "tiny (2 layers, 4 steps) dense chunk:" in out and "sparse chunk:" in out
+
+
+def test_memory_report_rebuilds_the_peak_from_an_allocator_trace():
+    mr = _load(ROOT / "scripts" / "memory_report.py", "memory_report")
+
+    def frames(name):
+        return [{"filename": f"/x/sparse_wam_rt/pilot/{name}.py", "line": 7, "name": name}]
+
+    live = {0x100: (1000, "weights")}
+    events = [
+        {"action": "alloc", "addr": 0x200, "size": 300, "frames": frames("a")},
+        {"action": "alloc", "addr": 0x300, "size": 500, "frames": frames("b")},  # peak: 1800
+        {"action": "free_requested", "addr": 0x300, "size": 500},
+        {"action": "free_completed", "addr": 0x300, "size": 500},  # no change to allocated bytes
+        {"action": "segment_alloc", "addr": 0x900, "size": 4096},
+        {"action": "alloc", "addr": 0x400, "size": 400, "frames": frames("c")},  # 1700, below the peak
+        {"action": "free_requested", "addr": 0x100, "size": 1000},  # a block from before the trace
+    ]
+    got = mr.peak_from_trace(live, events)
+    assert got["peak"] == 1800
+    assert got["setter"] == "pilot/b.py:7 b"
+    assert dict(got["sites"]) == {"weights": 1000, "pilot/a.py:7 a": 300, "pilot/b.py:7 b": 500}
+    assert live == {0x100: (1000, "weights")}  # left as it was
+    # No allocation above the starting level: the peak is the start.
+    start = mr.peak_from_trace(live, events[6:])
+    assert start["peak"] == 1000 and start["setter"] == "(before the trace)"
+    assert dict(start["sites"]) == {"weights": 1000}
