@@ -107,6 +107,9 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
     file=${item%%=*}
     what=${SWR_AB_TIMING:-selection scoring}
     [[ "$item" == *=* ]] && what=${item#*=}; what=${what//,/ }
+    for w in $what; do
+      case "$w" in selection|scoring) ;; *) echo "ab: $item: unknown timing '$w' (selection, scoring)"; NAMES+=("ab:timing-name"); RESULTS+=("FAIL"); SECS+=(0) ;; esac
+    done
     n=${#AB_PATCHES[@]}
     dir="$ABROOT/$n"
     mkdir -p "$dir/src"
@@ -210,7 +213,7 @@ if [ -x "$NCU" ]; then
     "$PYW" scripts/profile_selection.py --once --shapes edge
 fi
 # A/B of kernel changes on the same card (step ab, SWR_AB_PATCH): each patched
-# tree (built in the background since the start, see ab_start_builds) gets its
+# tree (built in the background since the start: "A/B patches" above) gets its
 # kernel tests (the patched tests, run from the patched tree) and sanitizer
 # runs; then, SWR_AB_ROUNDS times in turn, each timing of SWR_AB_TIMING runs
 # against this tree's build and against every patch that asks for it.
