@@ -43,13 +43,11 @@ def site_of(frames: list[dict]) -> str:
     return "(outside sparse_wam_rt)" if frames else "(no stack recorded)"
 
 
-def live_by_site() -> collections.Counter:
-    """Bytes of every live (allocated) block, summed per allocation site."""
+def by_site(blocks: dict) -> collections.Counter:
+    """Bytes of {address: (bytes, site)} blocks, summed per allocation site."""
     sites: collections.Counter = collections.Counter()
-    for seg in torch.cuda.memory._snapshot()["segments"]:
-        for blk in seg["blocks"]:
-            if blk["state"] == "active_allocated":
-                sites[site_of(blk.get("frames", []))] += blk.get("requested_size", blk["size"])
+    for size, site in blocks.values():
+        sites[site] += size
     return sites
 
 
@@ -84,32 +82,25 @@ def peak_from_trace(live: dict, events: list[dict]) -> dict:
         return best, best_at, blocks
 
     peak, at, _ = replay(None)
-    _, _, blocks = replay(at) if at >= 0 else (0, 0, dict(live))
-    sites: collections.Counter = collections.Counter()
-    for size, site in blocks.values():
-        sites[site] += size
+    _, _, blocks = replay(at)  # at == -1 (no allocation above the start): replays nothing
     setter = site_of(events[at].get("frames", [])) if at >= 0 else "(before the trace)"
-    return dict(peak=peak, sites=sites, setter=setter)
+    return dict(peak=peak, sites=by_site(blocks), setter=setter)
 
 
-def trace_of_device() -> list[dict]:
-    """The allocator trace of the current device (oldest first), [] if none."""
-    traces = torch.cuda.memory._snapshot().get("device_traces", [])
-    dev = torch.cuda.current_device()
-    return list(traces[dev]) if dev < len(traces) else []
-
-
-def live_blocks() -> dict:
-    """{address: (bytes, site)} of every allocated block now."""
+def allocator_state() -> tuple[dict, list[dict]]:
+    """One allocator snapshot: {address: (bytes, site)} of every allocated block,
+    and the current device's trace (oldest first; [] if none is recorded)."""
+    snap = torch.cuda.memory._snapshot()
     blocks = {}
-    for seg in torch.cuda.memory._snapshot()["segments"]:
+    for seg in snap["segments"]:
         for blk in seg["blocks"]:
             if blk["state"] == "active_allocated":
                 # Requested bytes, as the trace's entries give them (the allocator's
                 # statistics count rounded block sizes: a rebuilt peak can differ
                 # from max_memory_allocated() by that rounding).
                 blocks[blk["address"]] = (blk.get("requested_size", blk["size"]), site_of(blk.get("frames", [])))
-    return blocks
+    traces, dev = snap.get("device_traces", []), torch.cuda.current_device()
+    return blocks, (list(traces[dev]) if dev < len(traces) else [])
 
 
 def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> dict:
@@ -117,7 +108,7 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> d
     gc.collect()
     torch.cuda.empty_cache()
     torch.cuda.reset_peak_memory_stats()
-    start_live, start_events = live_blocks(), len(trace_of_device())
+    start_live, start_trace = allocator_state()
     policy = enable(model, config)
     noise = policy.engine.initial_noise(1, torch.Generator().manual_seed(2))
     for _ in range(chunks):
@@ -125,12 +116,12 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> d
     del out
     gc.collect()
     torch.cuda.synchronize()
-    events = trace_of_device()
+    live, events = allocator_state()
     truncated = len(events) >= TRACE_ENTRIES
-    result = dict(sites=live_by_site(), allocated=torch.cuda.memory_allocated(),
+    result = dict(sites=by_site(live), allocated=torch.cuda.memory_allocated(),
                   peak_allocated=torch.cuda.max_memory_allocated(),
                   peak_reserved=torch.cuda.max_memory_reserved(),
-                  at_peak=None if truncated else peak_from_trace(start_live, events[start_events:]))
+                  at_peak=None if truncated else peak_from_trace(start_live, events[len(start_trace):]))
     del policy
     return result
 
