@@ -67,6 +67,7 @@ RESULTS=()
 SECS=()
 STEPS=" ${SWR_STEPS:-all} "
 wanted() { [[ "$STEPS" == *" all "* || "$STEPS" == *" $1 "* ]]; }
+record() { NAMES+=("$1"); RESULTS+=("$2"); SECS+=("${3:-0}"); }  # record NAME RESULT [seconds]
 step() {  # step NAME timeout_s command...
   local name=$1 limit=$2
   shift 2
@@ -74,7 +75,7 @@ step() {  # step NAME timeout_s command...
   local left=$((DEADLINE - SECONDS))
   if [ $left -lt 20 ]; then
     echo "=================== [$name] skipped: ${left}s left of the ${DEADLINE}s deadline"
-    NAMES+=("$name"); RESULTS+=("SKIPPED"); SECS+=(0)
+    record "$name" SKIPPED
     return 99
   fi
   [ "$limit" -gt "$left" ] && limit=$left
@@ -83,9 +84,7 @@ step() {  # step NAME timeout_s command...
   local t0=$SECONDS
   timeout --kill-after=10 "$limit" "$@"
   local rc=$?
-  NAMES+=("$name")
-  SECS+=($((SECONDS - t0)))
-  if [ $rc -eq 0 ]; then RESULTS+=("ok"); else RESULTS+=("FAIL(rc=$rc)"); fi
+  if [ $rc -eq 0 ]; then record "$name" ok $((SECONDS - t0)); else record "$name" "FAIL(rc=$rc)" $((SECONDS - t0)); fi
   echo "=================== [$name] rc=$rc in $((SECONDS - t0))s"
   return $rc
 }
@@ -108,7 +107,7 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
     what=${SWR_AB_TIMING:-selection scoring}
     [[ "$item" == *=* ]] && what=${item#*=}; what=${what//,/ }
     for w in $what; do
-      case "$w" in selection|scoring) ;; *) echo "ab: $item: unknown timing '$w' (selection, scoring)"; NAMES+=("ab:timing-name"); RESULTS+=("FAIL"); SECS+=(0) ;; esac
+      case "$w" in selection|scoring) ;; *) echo "ab: $item: unknown timing '$w' (selection, scoring)"; record ab:timing-name FAIL ;; esac
     done
     n=${#AB_PATCHES[@]}
     dir="$ABROOT/$n"
@@ -123,7 +122,7 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
       AB_PATCHES+=("$file"); AB_TIMING+=("$what"); AB_LABEL+=("$label")
     else
       echo "ab: $file does not apply to this tree:"; cat "$dir/apply.log"
-      NAMES+=("ab:$label:apply"); RESULTS+=("FAIL"); SECS+=(0)
+      record "ab:$label:apply" FAIL
     fi
   done
 fi
@@ -196,7 +195,7 @@ if [ -x "$SAN" ]; then
   done
 else
   echo "compute-sanitizer not found"
-  NAMES+=(sanitizer); RESULTS+=("MISSING"); SECS+=(0)
+  record sanitizer MISSING
 fi
 # The kernel benchmark, after the kernels' correctness checks.
 step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
