@@ -48,6 +48,7 @@ class TwinTowerConfig:
 
 
 def timestep_features(t, dim=64):
+    """Sinusoidal features (..., dim) of timesteps t (...,) in [0, 1]."""
     half = dim // 2
     freq = torch.exp(torch.arange(half, device=t.device) * (-math.log(10000.0) / half))
     angle = t.float().unsqueeze(-1) * 1000.0 * freq
@@ -55,12 +56,15 @@ def timestep_features(t, dim=64):
 
 
 class TimeMLP(nn.Module):
+    """Timestep -> ``terms`` modulation vectors of ``width`` (shift/scale/gate terms)."""
+
     def __init__(self, width, terms):
         super().__init__()
         self.terms = terms
         self.net = nn.Sequential(nn.Linear(64, width), nn.GELU(), nn.Linear(width, terms * width))
 
-    def forward(self, t):                      # t: (...,) -> (..., terms, width)
+    def forward(self, t):
+        """t (...,) -> (..., terms, width)."""
         out = self.net(timestep_features(t))
         return out.unflatten(-1, (self.terms, -1))
 
@@ -72,6 +76,8 @@ def rotate(x, freqs):
 
 
 class VideoExpert(nn.Module):
+    """One layer's weights for the video tokens (observation and future frames)."""
+
     def __init__(self, cfg: TwinTowerConfig):
         super().__init__()
         w, h, d = cfg.video_width, cfg.heads, cfg.head_dim
@@ -86,18 +92,22 @@ class VideoExpert(nn.Module):
         self.kv_heads, self.heads, self.d = cfg.kv_heads, h, d
 
     def qkv(self, x, shift, scale):
+        """x (B, Nv, Wv) -> q (B, Nv, h, d), k and v (B, Nv, kv_heads, d), q/k normed."""
         y = self.ln1(x) * (1 + scale) + shift
         q = self.q_ln(self.to_q(y).unflatten(-1, (self.heads, self.d)))
         k, v = self.to_kv(y).unflatten(-1, (2, self.kv_heads, self.d)).unbind(-3)
         return q, self.k_ln(k), v
 
     def update(self, x, attn, mod):
+        """Gated residual updates of x after attention (attn (B, Nv, h*d)), then the MLP."""
         x = x + mod[..., 2, :] * self.proj(attn)
         y = self.ln2(x) * (1 + mod[..., 4, :]) + mod[..., 3, :]
         return x + mod[..., 5, :] * self.mlp(y)
 
 
 class ActionExpert(nn.Module):
+    """One layer's weights for the action tokens (narrower than the video expert)."""
+
     def __init__(self, cfg: TwinTowerConfig):
         super().__init__()
         w, h, d = cfg.action_width, cfg.heads, cfg.head_dim
@@ -114,12 +124,14 @@ class ActionExpert(nn.Module):
         self.heads, self.kv_heads, self.d = h, cfg.kv_heads, d
 
     def qkv(self, a, shift, scale):
+        """a (B, H, Wa) -> q (B, H, h, d), k and v (B, H, kv_heads, d), q/k normed."""
         y = self.norm(a) * (1 + scale) + shift
         q = self.qn(self.q(y).unflatten(-1, (self.heads, self.d)))
         k = self.kn(self.k(y).unflatten(-1, (self.kv_heads, self.d)))
         return q, k, self.v(y).unflatten(-1, (self.kv_heads, self.d))
 
     def update(self, a, attn, mod):
+        """Gated residual updates of a after attention (attn (B, H, h*d)), then the FFN."""
         a = a + mod[..., 2, :] * self.o(attn)
         y = self.norm2(a) * (1 + mod[..., 4, :]) + mod[..., 3, :]
         return a + mod[..., 5, :] * self.fc2(F.gelu(self.fc1(y)))
@@ -133,6 +145,7 @@ class JointSelfAttention(nn.Module):
         self.groups = cfg.heads // cfg.kv_heads
 
     def forward(self, qa, ka, va, qv, kv, vv, freqs, mask):
+        """Per-expert q/k/v (tokens on dim 1) -> attention outputs (B, H, h*d), (B, Nv, h*d)."""
         q = rotate(torch.cat([qa, qv], 1), freqs)
         k = rotate(torch.cat([ka, kv], 1), freqs)
         v = torch.cat([va, vv], 1)
@@ -145,6 +158,8 @@ class JointSelfAttention(nn.Module):
 
 
 class TwinLayer(nn.Module):
+    """Both experts of one layer around their joint attention."""
+
     def __init__(self, cfg: TwinTowerConfig):
         super().__init__()
         self.video = VideoExpert(cfg)
@@ -154,6 +169,7 @@ class TwinLayer(nn.Module):
         self.action_mod = nn.Parameter(torch.zeros(6, cfg.action_width))
 
     def forward(self, a, v, ea, ev, freqs, mask):
+        """(actions (B, H, Wa), video (B, Nv, Wv)) -> the same, one layer on."""
         ma, mv = ea + self.action_mod, ev + self.video_mod
         qa, ka, va = self.action.qkv(a, ma[..., 0, :], ma[..., 1, :])
         qv, kv, vv = self.video.qkv(v, mv[..., 0, :], mv[..., 1, :])
@@ -208,6 +224,7 @@ class TwinTowerWAM(nn.Module):
         return self.freqs(torch.cat([act, self.video_grid()]))
 
     def joint_mask(self, n_act, n_obs, n_fut, device=None):
+        """bool (N, N), True where a query (row) sees a key (column) of [actions | obs | future]."""
         n = n_act + n_obs + n_fut
         mask = torch.ones(n, n, dtype=torch.bool, device=device)
         mask[n_act:, :n_act] = False                      # video tokens do not see actions
@@ -215,6 +232,7 @@ class TwinTowerWAM(nn.Module):
         return mask
 
     def forward(self, obs, future, actions, t):
+        """See the class docstring."""
         B = obs.shape[0]
         video = self.video_in(torch.cat([obs, future], 1))
         a = self.action_in(actions)

@@ -278,6 +278,7 @@ class FeedForward(nn.Module):
         self.down = nn.Linear(inner, hidden)
 
     def forward(self, x):
+        """x (..., hidden) -> (..., hidden)."""
         if self.gate is not None:
             return self.down(F.silu(self.gate(x)) * self.up(x))
         return self.down(F.gelu(self.up(x), approximate="tanh"))
@@ -305,6 +306,7 @@ class TextCrossAttention(nn.Module):
         return self.k_norm(self._heads(self.k(text))), self._heads(self.v(text))
 
     def forward(self, x, kv):
+        """x (B, n, hidden), kv from :meth:`text_kv` -> (B, n, hidden)."""
         q = self.q_norm(self._heads(self.q(self.norm(x))))
         o = F.scaled_dot_product_attention(q, kv[0], kv[1])
         return self.out(o.transpose(1, 2).flatten(2))
@@ -550,5 +552,6 @@ class JointWAM(nn.Module):
         gqa = cfg.num_kv_heads != cfg.num_heads
 
         def attend(layer, q, k, v):
+            """Masked SDPA over the whole sequence, as the model's plain forward runs it."""
             return F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=gqa)
         return attend
