@@ -27,9 +27,10 @@
 #   ab (ncu: Nsight Compute on one Edge select_tokens call; ab: see SWR_AB_PATCH).
 # SWR_AB_PATCH: space-separated patches of this tree (git apply / patch -p1),
 #   each "file" or "file=what[,what]", to A/B against this tree in the same
-#   call, e.g. the untested ones kept in bench/results/:
-#   SWR_STEPS="ab" SWR_AB_PATCH="bench/results/untested_selection_2026-12-16.patch=selection
-#     bench/results/untested_scoring_2026-12-16.patch=scoring"
+#   call, e.g. one patch timed with the selection profile and one with the
+#   scoring bench:
+#   SWR_STEPS="ab" SWR_AB_PATCH="bench/results/select.patch=selection bench/results/scores.patch=scoring"
+#   (patch files inside the tree, so that they travel to the GPU machine)
 #   Each is applied to its own copy of the tree (tests and scripts included)
 #   and built in the background from the start; then its kernel tests and
 #   sanitizer runs (from the patched tree), then the timings.
