@@ -26,7 +26,8 @@
 #   engine-tests bench memcheck racecheck selprof ncu profile memory e2e all-tests
 #   ab (ncu: Nsight Compute on one Edge select_tokens call; ab: see SWR_AB_PATCH).
 # SWR_AB_PATCH: space-separated patches of this tree (git apply / patch -p1),
-#   each "file" or "file=what[,what]", to A/B against this tree in the same
+#   each "file" or "file=what[,what]" (file may stack patches, applied in
+#   order: "a.patch+b.patch"), to A/B against this tree in the same
 #   call, e.g. one patch timed with the selection profile and one with the
 #   scoring bench:
 #   SWR_STEPS="ab" SWR_AB_PATCH="bench/results/select.patch=selection bench/results/scores.patch=scoring"
@@ -101,6 +102,16 @@ nvcc --version | tail -2
 AB_PATCHES=(); AB_TIMING=(); AB_LABEL=(); AB_BUILT=()
 ABROOT=/tmp/swr_ab
 IN_DIR=(bash -c 'cd "$1" && shift && exec "$@"' _)  # run a command in another directory
+# Applies "a.patch[+b.patch...]" to the tree in $1, in that order.
+apply_patches() {
+  local tree=$1 p abs
+  local -a files
+  IFS=+ read -ra files <<<"$2"
+  for p in "${files[@]}"; do
+    abs=$(realpath "$p") || return 1
+    (cd "$tree" && { git apply "$abs" || patch -p1 --quiet --forward < "$abs"; }) || return 1
+  done
+}
 if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
   rm -rf "$ABROOT"
   for item in $SWR_AB_PATCH; do
@@ -114,9 +125,8 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
     dir="$ABROOT/$n"
     mkdir -p "$dir/src"
     cp -r CMakeLists.txt pyproject.toml README.md csrc python tests scripts bench "$dir/src/"
-    label=$(basename "$file" .patch | sed -e 's/^untested_//' -e 's/_[0-9-]*$//')
-    abs=$(realpath "$file")
-    if (cd "$dir/src" && { git apply "$abs" || patch -p1 --quiet --forward < "$abs"; } >"$dir/apply.log" 2>&1); then
+    label=$(basename "${file##*+}" .patch | sed -e 's/^untested_//' -e 's/_[0-9-]*$//')
+    if apply_patches "$dir/src" "$file" >"$dir/apply.log" 2>&1; then
       echo "ab: $file (times: $what) applied to $dir/src; building it in the background"
       ( "$PY" -m pip install --no-build-isolation --no-deps --no-index --no-compile -q \
           --target "$dir/target" "$dir/src" >"$dir/build.log" 2>&1; echo $? >"$dir/build.rc" ) &
