@@ -32,6 +32,7 @@ import argparse
 import json
 import math
 import platform
+import re
 import statistics
 import sys
 import time
@@ -154,6 +155,29 @@ class Timer:
     def sync(self):
         if self.cuda:
             torch.cuda.synchronize()
+
+
+def count_gpu_ops(fn) -> int:
+    """Number of GPU operations (kernels, memsets, copies) one call of fn issues."""
+    from torch.profiler import ProfilerActivity, profile as tprofile
+
+    fn()
+    torch.cuda.synchronize()
+    with tprofile(activities=[ProfilerActivity.CUDA]) as pr:
+        fn()
+        torch.cuda.synchronize()
+    return sum(1 for ev in pr.events() if ev.device_type is not None and "CUDA" in str(ev.device_type))
+
+
+def launch_floor_us(timer: Timer, n: int, device) -> float | None:
+    """Graph replay time of n back-to-back one-element kernels: the launch cost alone."""
+    tiny = torch.zeros(1, device=device)
+
+    def trivial_kernels():
+        for _ in range(n):
+            tiny.add_(1.0)
+
+    return timer.graph_us(trivial_kernels) if n > 0 else 0.0
 
 
 def copy_bandwidth(timer: Timer, device) -> tuple[float, int]:
@@ -431,15 +455,24 @@ def main(argv=None):
         eager_us = timer.time_us(work)
         graph_us = timer.graph_us(work)
         pilot = min(v for v in (eager_us, graph_us) if v is not None)
+        # What the launches alone cost: a graph of as many trivial kernels as the
+        # chunk's work issues. No per-launch design of this work can go below it.
+        try:
+            n_kernels = count_gpu_ops(work)
+            floor_us = launch_floor_us(timer, n_kernels, device)
+        except Exception as exc:  # noqa: BLE001  (the floor is context, not a target)
+            print(f"launch floor failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+            n_kernels, floor_us = None, None
         entry = dict(preset=name, pilot_us=pilot, pilot_eager_us=eager_us, pilot_graph_us=graph_us,
                      layers=L, sparse_steps=T - 1, pack_shape=[B, N, M, hidden], dense_us=None,
-                     pct_dense=None)
+                     pct_dense=None, kernels=n_kernels, launch_floor_us=floor_us, floor_pct_dense=None)
         del layers, x, vel
         if device.type == "cuda" and not args.no_dense:
             torch.cuda.empty_cache()
             try:
                 dus, S, hid = dense_forward_us(c, device, args.quick)
-                entry.update(dense_us=dus, tokens=S, hidden=hid, pct_dense=100.0 * pilot / dus)
+                entry.update(dense_us=dus, tokens=S, hidden=hid, pct_dense=100.0 * pilot / dus,
+                             floor_pct_dense=None if floor_us is None else 100.0 * floor_us / dus)
             except Exception as exc:  # noqa: BLE001
                 print(f"dense forward failed: {type(exc).__name__}: {exc}", file=sys.stderr)
                 torch.cuda.empty_cache()
@@ -514,7 +547,8 @@ def main(argv=None):
 
     # ---- report ------------------------------------------------------------------------
     def f(v, fmt):
-        width = int(fmt.split(".")[0]) if fmt[0].isdigit() else 0
+        digits = re.match(r"\d*", fmt).group()
+        width = int(digits) if digits else 0
         return "-".rjust(width) if v is None else format(v, fmt)
 
     print()
@@ -528,10 +562,11 @@ def main(argv=None):
               f"{r['GBps']:7.0f} {r['pct_copy']:6.1f}" + (f"  ({r['note']})" if r["note"] else ""))
     print()
     print(f"{'per chunk':10s} {'L':>3s} {'T-1':>4s} {'Pilot eager us':>15s} {'Pilot graph us':>15s} "
-          f"{'dense fwd us':>13s} {'% dense':>8s}")
+          f"{'dense fwd us':>13s} {'% dense':>8s} {'kernels':>8s} {'floor us':>9s} {'floor %':>8s}")
     for e in chunk:
         print(f"{e['preset']:10s} {e['layers']:3d} {e['sparse_steps']:4d} {f(e['pilot_eager_us'], '15.1f')} "
-              f"{f(e['pilot_graph_us'], '15.1f')} {f(e['dense_us'], '13.0f')} {f(e['pct_dense'], '8.2f')}")
+              f"{f(e['pilot_graph_us'], '15.1f')} {f(e['dense_us'], '13.0f')} {f(e['pct_dense'], '8.2f')} "
+              f"{f(e['kernels'], '8d')} {f(e['launch_floor_us'], '9.1f')} {f(e['floor_pct_dense'], '8.2f')}")
     print()
     for t in targets:
         mark = {True: "MET", False: "MISSED", None: "n/a"}[t["met"]]
@@ -546,6 +581,8 @@ def main(argv=None):
                           "Pilot per chunk = L x scoring (distinct per-layer tensors) + stack + 1 selection + "
                           "(T-1) x (pack + merge) of the future tokens at D = hidden (an upper bound), timed as "
                           "one unit: min(eager, CUDA graph replay), L2 flushed before each run",
+                          "launch floor: CUDA graph replay of as many one-element add_ kernels as one Pilot "
+                          "chunk launches (counted with torch.profiler), L2 flushed before each replay",
                           "dense forward: bf16 block stack, hidden = Nh*d, FFN 4x, SDPA (GQA), LayerNorm, "
                           "tokens = (F+1)*Ns + H, inference_mode, CUDA events median"])
         with open(args.json, "w") as fh:
