@@ -45,7 +45,7 @@ def resolve_backend(backend: str, device: torch.device | str) -> str:
     On a GPU, dense and sparse steps both ran fastest compiled and replayed
     (H100, cosmos3-edge per chunk: dense 176.2 ms against 242.5 ms with graphs
     alone, Sparse-WAM 125.8 ms against 170.8 ms; nano and fastwam-joint dense
-    likewise, ``bench/RESULTS.md``, 2026-12-15). The price is compile time at
+    likewise, ``bench/results/HISTORY.md``, 2026-12-15). The price is compile time at
     the first chunk: one to two and a half minutes per compiled step shape
     there.
     """
