@@ -116,6 +116,50 @@ def test_scores_fully_masked_rows_give_zero(device, gen):
     assert (got[:, 1] == 0).all() and (got[:, 0] > 0).all()
 
 
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+@pytest.mark.parametrize("d,Ns", [(1, 1), (3, 67), (13, 5), (100, 130)])
+def test_scores_odd_head_dims_and_tile_edges(device, gen, dtype, d, Ns):
+    # Head dims off the 8-wide vectors and key counts off the 4-key passes,
+    # the 8-wide exp groups and the 64-key tiles.
+    inp = scoring_inputs(gen, B=2, Nh=4, Nkv=2, H=6, d=d, F=3, Ns=Ns, obs=3, dtype=dtype,
+                         with_visible=True)
+    expected = ref.action_future_scores(inp["q_act"], inp["k_fut"], inp["lse"], inp["alpha"],
+                                        visible=inp["visible"])
+    dev = to(inp, device)
+    got = swr.action_future_scores(dev["q_act"], dev["k_fut"], dev["lse"], dev["alpha"],
+                                   visible=dev["visible"])
+    torch.testing.assert_close(got.cpu(), expected, rtol=2e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_scores_keys_with_padded_rows_or_a_strided_head_dim(device, gen, dtype):
+    inp = scoring_inputs(gen, B=2, Nh=4, Nkv=2, H=4, d=20, F=2, Ns=37, dtype=dtype)
+    k = inp["k_fut"]
+    padded = torch.randn(*k.shape[:3], 27, generator=gen).to(dtype)
+    padded[..., :20] = k  # rows 27 apart, unit stride along d: read in place
+    stepped = torch.randn(*k.shape[:3], 40, generator=gen).to(dtype)
+    stepped[..., ::2] = k  # stride 2 along d: copied first
+    expected = ref.action_future_scores(inp["q_act"], k, inp["lse"], inp["alpha"])
+    dev = to(inp, device)
+    for view in (padded[..., :20], stepped[..., ::2]):
+        got = swr.action_future_scores(dev["q_act"], view.to(device), dev["lse"], dev["alpha"])
+        torch.testing.assert_close(got.cpu(), expected, rtol=2e-5, atol=1e-7)
+
+
+def test_scores_propagate_nan_and_keep_overflow_and_underflow(device, gen):
+    inp = scoring_inputs(gen, B=3, Nh=2, Nkv=2, H=4, d=16, F=2, Ns=21)
+    q, lse = inp["q_act"].clone(), inp["lse"].clone()
+    q[0, 1, 0, 3] = float("nan")  # a query of frame 0 in sample 0: its frame's scores are NaN
+    lse[1] -= 200.0  # exp(logit - lse) past float32's range: +inf
+    lse[2] += 300.0  # below float32's range: exactly 0
+    expected = ref.action_future_scores(q, inp["k_fut"], lse, inp["alpha"])
+    got = swr.action_future_scores(q.to(device), inp["k_fut"].to(device), lse.to(device),
+                                   inp["alpha"].to(device)).cpu()
+    assert got[0, 0].isnan().all() and got[0, 1].isfinite().all()
+    assert (got[1] == float("inf")).all() and (got[2] == 0).all()
+    torch.testing.assert_close(got, expected, rtol=2e-5, atol=1e-7, equal_nan=True)
+
+
 # --------------------------------------------------------------------------
 # layer_quality
 # --------------------------------------------------------------------------

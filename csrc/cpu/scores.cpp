@@ -1,14 +1,22 @@
 // CPU kernel of action_future_scores (ALGORITHM.md section 1).
 //
-// Work item = (sample b, frame f, tile of kKeyTile keys). For each item the
-// tile's partial sums stay in a small local array while every head and every
-// query of frame f's own group passes over it, so each key row is read from
-// memory once per head and the output is written once.
+// Work item = (sample b, frame f, tile of kKeyTile keys). For each kv head, the
+// tile's keys are converted once to float32 in a thread-local buffer, straight
+// from k_fut's own layout (any strides with a unit stride along d, any of the
+// three dtypes), and every query head of that kv head and every query of frame
+// f's own group passes over them. The tile's partial sums stay in a small local
+// array and the output is written once. Heads are visited in ascending order
+// (kv head, then its query heads), so the sums follow the reference's order.
+#include <ATen/Dispatch.h>
+#include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
-#include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
 #include <vector>
 
 #include "checks.h"
@@ -18,60 +26,149 @@ namespace sparse_wam_rt {
 namespace {
 
 constexpr int64_t kKeyTile = 64;
+constexpr int kKeysPerPass = 4;  // keys whose dot products share one pass over the query
 
-// Dot product with eight independent accumulators: lets the compiler keep the
-// loop in vector registers without -ffast-math reassociation.
-__attribute__((always_inline)) inline float dot(const float* a, const float* b, int64_t n) {
-  float acc[8] = {0, 0, 0, 0, 0, 0, 0, 0};
-  int64_t i = 0;
-  for (; i + 8 <= n; i += 8)
-    for (int r = 0; r < 8; ++r) acc[r] += a[i + r] * b[i + r];
-  float tail = 0.f;
-  for (; i < n; ++i) tail += a[i] * b[i];
-  return ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7])) + tail;
+// Eight floats as one value: an AVX register in the AVX2 build, two SSE
+// registers in the baseline one. Named variables of this type stay in
+// registers, where an array of accumulators would round-trip through the stack.
+typedef float Float8 __attribute__((vector_size(32)));
+
+__attribute__((always_inline)) inline Float8 load8(const float* p) {
+  Float8 v;
+  std::memcpy(&v, p, sizeof(v));  // unaligned load
+  return v;
 }
 
-struct ScoreArgs {
-  const float *q, *k, *lse, *alpha;
-  const bool* visible;
-  float* out;
-  ScoreDims s;
-  int64_t tiles;
+__attribute__((always_inline)) inline float reduce8(Float8 a) {
+  return ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
+}
+
+// Dot products of one query with kKeysPerPass = 4 keys (rows of `keys`, `d`
+// apart), eight lanes of partial sums per key: the query's loads are shared by
+// the keys. No -ffast-math reassociation is needed, and per key the additions
+// are in the same order as a one-key loop of eight accumulators would do them.
+__attribute__((always_inline)) inline void dot_keys(const float* query, const float* keys, int64_t d,
+                                                    float (&out)[kKeysPerPass]) {
+  static_assert(kKeysPerPass == 4, "four accumulators below");
+  Float8 a0 = {}, a1 = {}, a2 = {}, a3 = {};
+  int64_t i = 0;
+  for (; i + 8 <= d; i += 8) {
+    const Float8 qv = load8(query + i);
+    a0 += qv * load8(keys + i);
+    a1 += qv * load8(keys + d + i);
+    a2 += qv * load8(keys + 2 * d + i);
+    a3 += qv * load8(keys + 3 * d + i);
+  }
+  const Float8 acc[kKeysPerPass] = {a0, a1, a2, a3};
+  for (int t = 0; t < kKeysPerPass; ++t) {
+    float tail = 0.f;
+    for (int64_t e = i; e < d; ++e) tail += query[e] * keys[t * d + e];
+    out[t] = reduce8(acc[t]) + tail;
+  }
+}
+
+// What add_kv_head needs of one (work item, kv head): the item's sample, frame
+// and tile of keys (j0, nj keys), and the kv head.
+struct TileTask {
+  const float* q;      // (B, Nh, H, d) float32, contiguous
+  const float* lse;    // (B, Nh, H)
+  const float* alpha;  // (F, G)
+  const bool* visible; // (H, F*Ns) or null
+  int64_t b, f, kv, j0, nj;
   float scale;
 };
 
-// Scores of work items [begin, end): item = (sample b, frame f, tile of keys).
-// Built for AVX2 as well as the baseline ISA; the loader picks the best the CPU
-// has (the 8-wide accumulators then fill one AVX register).
-__attribute__((target_clones("avx2", "default"))) void score_items(const ScoreArgs& a,
-                                                                  int64_t begin, int64_t end) {
-  const ScoreDims& s = a.s;
+typedef int32_t Int8 __attribute__((vector_size(32)));
+
+// exp of eight floats at once (Cephes' expf: x = n ln2 + r with ln2 in two
+// parts, a degree-7 polynomial for e^r on |r| <= ln2/2, 2^n built in the
+// exponent bits): under 1 ulp from the exact value over the normal range (every
+// eighth float from -87.3 to 88.7 checked against double-precision exp, in the
+// AVX2 and the baseline builds). Below the smallest normal result it returns 0 (the true value is a
+// subnormal under 1.2e-38); above FLT_MAX's log, +inf; NaN stays NaN. Written
+// on vectors so that the AVX2 build does eight lanes per instruction, which
+// scalar std::exp calls cannot.
+__attribute__((always_inline)) inline Float8 exp8(Float8 x) {
+  const Float8 lo = Float8{} - 87.3365447f, hi = Float8{} + 88.7228391f;
+  const Int8 under = x < lo, over = x > hi;
+  const Float8 xc = under ? lo : (over ? hi : x);  // NaN compares false: stays NaN
+  const Float8 magic = Float8{} + 12582912.f;      // 1.5 * 2^23: adding it rounds to an integer
+  const Float8 n = (xc * 1.44269504088896341f + magic) - magic;
+  const Float8 r = (xc - n * 0.693359375f) - n * -2.12194440e-4f;
+  Float8 p = Float8{} + 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * (r * r) + r + 1.f;
+  // 2^n as 2^(n/2) * 2^(n - n/2): n runs from -126 to 128, and 2^128 has no
+  // float exponent; each half does, and both factors are exact.
+  const Int8 ni = __builtin_convertvector(n, Int8), n1 = ni >> 1, n2 = ni - n1;
+  const Int8 bits1 = (n1 + 127) << 23, bits2 = (n2 + 127) << 23;
+  Float8 s1, s2;
+  std::memcpy(&s1, &bits1, sizeof(s1));
+  std::memcpy(&s2, &bits2, sizeof(s2));
+  const Float8 inf = Float8{} + std::numeric_limits<float>::infinity();
+  return under ? Float8{} : (over ? inf : (p * s1) * s2);
+}
+
+// One kv head's contribution to a tile's sums: for every query head h of the
+// kv head and every query g of frame f's group, acc[j] += alpha[f, g] *
+// exp(scale <q, k_j> - lse) over the tile's visible keys. `keys` holds the
+// tile as float32 rows (nj rows of d, padded to a multiple of kKeysPerPass).
+// Built for AVX2 as well as the baseline ISA; the loader picks the best the
+// CPU has.
+__attribute__((target_clones("avx2", "default"))) void add_kv_head(const ScoreDims& s, const TileTask& t,
+                                                                 const float* keys, float* acc) {
+  static_assert(kKeyTile % 8 == 0 && kKeyTile % kKeysPerPass == 0, "whole passes and exp8 groups");
   const int64_t heads_per_kv = s.Nh / s.Nkv;
-  const int64_t keys = s.F * s.Ns;
-  float acc[kKeyTile];
-  for (int64_t item = begin; item < end; ++item) {
-    const int64_t b = item / (s.F * a.tiles);
-    const int64_t f = (item / a.tiles) % s.F;
-    const int64_t j0 = (item % a.tiles) * kKeyTile;
-    const int64_t nj = std::min(kKeyTile, s.Ns - j0);
-    for (int64_t j = 0; j < nj; ++j) acc[j] = 0.f;
-    for (int64_t h = 0; h < s.Nh; ++h) {
-      const int64_t kv = h / heads_per_kv;
-      const float* key0 = a.k + ((b * s.Nkv + kv) * keys + f * s.Ns + j0) * s.d;
-      for (int64_t g = 0; g < s.G; ++g) {
-        const int64_t row = f * s.G + g;  // action query of frame f's group
-        const float* query = a.q + ((b * s.Nh + h) * s.H + row) * s.d;
-        const float row_lse = a.lse[(b * s.Nh + h) * s.H + row];
-        const float weight = a.alpha[f * s.G + g];
-        const bool* row_vis = a.visible ? a.visible + row * keys + f * s.Ns + j0 : nullptr;
-        for (int64_t j = 0; j < nj; ++j) {
-          if (row_vis && !row_vis[j]) continue;
-          acc[j] += weight * std::exp(a.scale * dot(query, key0 + j * s.d, s.d) - row_lse);
-        }
+  const int64_t keys_total = s.F * s.Ns;
+  float logit[kKeyTile];
+  for (int64_t h = t.kv * heads_per_kv; h < (t.kv + 1) * heads_per_kv; ++h) {
+    for (int64_t g = 0; g < s.G; ++g) {
+      const int64_t row = t.f * s.G + g;  // action query of frame f's group
+      const float* query = t.q + ((t.b * s.Nh + h) * s.H + row) * s.d;
+      const float row_lse = t.lse[(t.b * s.Nh + h) * s.H + row];
+      const float weight = t.alpha[t.f * s.G + g];
+      const bool* row_vis = t.visible ? t.visible + row * keys_total + t.f * s.Ns + t.j0 : nullptr;
+      for (int64_t j = 0; j < t.nj; j += kKeysPerPass) {
+        float dots[kKeysPerPass];
+        dot_keys(query, keys + j * s.d, s.d, dots);
+        for (int u = 0; u < kKeysPerPass; ++u) logit[j + u] = dots[u];
+      }
+      for (int64_t j = 0; j < t.nj; j += 8) {
+        const Float8 e = exp8(load8(logit + j) * t.scale - row_lse) * weight;
+        for (int u = 0; u < 8 && j + u < t.nj; ++u)
+          if (!row_vis || row_vis[j + u]) acc[j + u] += e[u];
       }
     }
-    float* dst = a.out + (b * s.F + f) * s.Ns + j0;
-    for (int64_t j = 0; j < nj; ++j) dst[j] = acc[j] / static_cast<float>(s.Nh);
+  }
+}
+
+// Scores of work items [begin, end): item = (sample b, frame f, tile of keys).
+// k is read through its element strides (k_sb, k_sh, k_sl; unit stride along d).
+template <typename T>
+void score_items(const ScoreDims& s, const float* q, const T* k, int64_t k_sb, int64_t k_sh,
+                 int64_t k_sl, const float* lse, const float* alpha, const bool* visible, float* out,
+                 float scale, int64_t tiles, int64_t begin, int64_t end) {
+  const int64_t padded = (kKeyTile + kKeysPerPass - 1) / kKeysPerPass * kKeysPerPass;
+  // Rows past a short tile's nj hold stale keys: their dots are computed, never added.
+  std::vector<float> keys(static_cast<size_t>(padded * s.d), 0.f);
+  float acc[kKeyTile];
+  for (int64_t item = begin; item < end; ++item) {
+    TileTask task{q, lse, alpha, visible, item / (s.F * tiles), (item / tiles) % s.F, 0,
+                  (item % tiles) * kKeyTile, 0, scale};
+    task.nj = std::min(kKeyTile, s.Ns - task.j0);
+    std::fill(acc, acc + task.nj, 0.f);
+    for (task.kv = 0; task.kv < s.Nkv; ++task.kv) {
+      const T* src = k + task.b * k_sb + task.kv * k_sh + (task.f * s.Ns + task.j0) * k_sl;
+      for (int64_t j = 0; j < task.nj; ++j)
+        for (int64_t e = 0; e < s.d; ++e) keys[j * s.d + e] = static_cast<float>(src[j * k_sl + e]);
+      add_kv_head(s, task, keys.data(), acc);
+    }
+    float* dst = out + (task.b * s.F + task.f) * s.Ns + task.j0;
+    for (int64_t j = 0; j < task.nj; ++j) dst[j] = acc[j] / static_cast<float>(s.Nh);
   }
 }
 
@@ -81,19 +178,25 @@ at::Tensor action_future_scores_cpu(const at::Tensor& q_act, const at::Tensor& k
                                     const at::Tensor& lse, const at::Tensor& alpha,
                                     double scale, const std::optional<at::Tensor>& visible) {
   const ScoreDims s = check_scores_args(q_act, k_fut, lse, alpha, visible);
+  // The queries are few (B*Nh*H rows): one float32 copy. The keys are read in
+  // place, tile by tile; only a unit stride along d is needed.
   const at::Tensor q = q_act.to(at::kFloat).contiguous();
-  const at::Tensor k = k_fut.to(at::kFloat).contiguous();
+  const at::Tensor k = k_fut.stride(3) == 1 ? k_fut : k_fut.contiguous();
   const at::Tensor l = lse.to(at::kFloat).contiguous();
   const at::Tensor a = alpha.to(at::kFloat).contiguous();
   const at::Tensor vis = visible.has_value() ? visible->contiguous() : at::Tensor();
   at::Tensor out = at::empty({s.B, s.F, s.Ns}, q_act.options().dtype(at::kFloat));
 
-  const ScoreArgs args{q.data_ptr<float>(), k.data_ptr<float>(), l.data_ptr<float>(),
-                       a.data_ptr<float>(), vis.defined() ? vis.data_ptr<bool>() : nullptr,
-                       out.data_ptr<float>(), s, (s.Ns + kKeyTile - 1) / kKeyTile,
-                       static_cast<float>(scale)};
-  at::parallel_for(0, s.B * s.F * args.tiles, 1,
-                   [&](int64_t begin, int64_t end) { score_items(args, begin, end); });
+  const int64_t tiles = (s.Ns + kKeyTile - 1) / kKeyTile;
+  const bool* vis_ptr = vis.defined() ? vis.data_ptr<bool>() : nullptr;
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, k.scalar_type(), "action_future_scores_cpu", [&] {
+    const scalar_t* kp = k.data_ptr<scalar_t>();
+    at::parallel_for(0, s.B * s.F * tiles, 1, [&](int64_t begin, int64_t end) {
+      score_items<scalar_t>(s, q.data_ptr<float>(), kp, k.stride(0), k.stride(1), k.stride(2),
+                            l.data_ptr<float>(), a.data_ptr<float>(), vis_ptr, out.data_ptr<float>(),
+                            static_cast<float>(scale), tiles, begin, end);
+    });
+  });
   return out;
 }
 
