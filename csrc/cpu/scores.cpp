@@ -1,7 +1,7 @@
 // CPU kernel of action_future_scores (ALGORITHM.md section 1).
 //
 // Work item = (sample b, frame f, tile of kKeyTile keys). For each kv head, the
-// tile's keys are converted once to float32 in a thread-local buffer, straight
+// tile's keys are converted once to float32 in the worker's own buffer, straight
 // from k_fut's own layout (any strides with a unit stride along d, any of the
 // three dtypes), and every query head of that kv head and every query of frame
 // f's own group passes over them. The tile's partial sums stay in a small local
@@ -82,12 +82,12 @@ typedef int32_t Int8 __attribute__((vector_size(32)));
 
 // exp of eight floats at once (Cephes' expf: x = n ln2 + r with ln2 in two
 // parts, a degree-7 polynomial for e^r on |r| <= ln2/2, 2^n built in the
-// exponent bits): under 1 ulp from the exact value over the normal range (every
-// eighth float from -87.3 to 88.7 checked against double-precision exp, in the
-// AVX2 and the baseline builds). Below the smallest normal result it returns 0 (the true value is a
-// subnormal under 1.2e-38); above FLT_MAX's log, +inf; NaN stays NaN. Written
-// on vectors so that the AVX2 build does eight lanes per instruction, which
-// scalar std::exp calls cannot.
+// exponent bits). Under 1 ulp from the exact value over the normal range:
+// every eighth float from -87.3 to 88.7 was checked against double-precision
+// exp, in the AVX2 and the baseline builds. Below the smallest normal result
+// it returns 0 (the true value is a subnormal under 1.2e-38); above FLT_MAX's
+// log, +inf; NaN stays NaN. Written on vectors so that the AVX2 build does
+// eight lanes per instruction, which scalar std::exp calls cannot.
 __attribute__((always_inline)) inline Float8 exp8(Float8 x) {
   const Float8 lo = Float8{} - 87.3365447f, hi = Float8{} + 88.7228391f;
   const Int8 under = x < lo, over = x > hi;
@@ -116,7 +116,7 @@ __attribute__((always_inline)) inline Float8 exp8(Float8 x) {
 // One kv head's contribution to a tile's sums: for every query head h of the
 // kv head and every query g of frame f's group, acc[j] += alpha[f, g] *
 // exp(scale <q, k_j> - lse) over the tile's visible keys. `keys` holds the
-// tile as float32 rows (nj rows of d, padded to a multiple of kKeysPerPass).
+// tile as float32 rows (kKeyTile rows of d, of which the first nj are the tile's).
 // Built for AVX2 as well as the baseline ISA; the loader picks the best the
 // CPU has.
 __attribute__((target_clones("avx2", "default"))) void add_kv_head(const ScoreDims& s, const TileTask& t,
@@ -152,9 +152,10 @@ template <typename T>
 void score_items(const ScoreDims& s, const float* q, const T* k, int64_t k_sb, int64_t k_sh,
                  int64_t k_sl, const float* lse, const float* alpha, const bool* visible, float* out,
                  float scale, int64_t tiles, int64_t begin, int64_t end) {
-  const int64_t padded = (kKeyTile + kKeysPerPass - 1) / kKeysPerPass * kKeysPerPass;
-  // Rows past a short tile's nj hold stale keys: their dots are computed, never added.
-  std::vector<float> keys(static_cast<size_t>(padded * s.d), 0.f);
+  // This worker's float32 copy of one tile of one kv head's keys. A short
+  // tile's last pass reads rows past nj (zero or a previous tile's keys): their
+  // dots are computed and never added.
+  std::vector<float> keys(static_cast<size_t>(kKeyTile * s.d), 0.f);
   float acc[kKeyTile];
   for (int64_t item = begin; item < end; ++item) {
     TileTask task{q, lse, alpha, visible, item / (s.F * tiles), (item / tiles) % s.F, 0,
