@@ -23,7 +23,9 @@ scoring shape (F*Ns = 32768 keys), pack/merge at B 2, N 3000, D 3072 bf16 with
 M = 60% of N, and per chunk the Pilot work (scoring of every layer, one
 selection, and per sparse step one pack and one merge of the future tokens at
 D = hidden, an upper bound) against one dense forward of a same-shape bf16
-block stack (hidden = Nh*d, FFN 4x, SDPA, L layers; tokens = (F+1)*Ns + H).
+block stack (hidden = Nh*d, FFN 4x, SDPA, L layers; tokens = (F+1)*Ns + H),
+with its launch floor: a CUDA graph of as many one-element kernels as that
+work launches (counted with torch.profiler).
 """
 
 from __future__ import annotations
