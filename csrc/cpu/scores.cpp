@@ -32,6 +32,11 @@ constexpr int kKeysPerPass = 4;  // keys whose dot products share one pass over 
 // registers in the baseline one. Named variables of this type stay in
 // registers, where an array of accumulators would round-trip through the stack.
 typedef float Float8 __attribute__((vector_size(32)));
+// The helpers below return Float8 by value (and take it by reference). GCC
+// warns that the baseline build returns 32-byte vectors differently from an
+// AVX build; the helpers are always inlined into functions of this file, so
+// no call ever crosses that ABI.
+#pragma GCC diagnostic ignored "-Wpsabi"
 
 __attribute__((always_inline)) inline Float8 load8(const float* p) {
   Float8 v;
@@ -39,7 +44,7 @@ __attribute__((always_inline)) inline Float8 load8(const float* p) {
   return v;
 }
 
-__attribute__((always_inline)) inline float reduce8(Float8 a) {
+__attribute__((always_inline)) inline float reduce8(const Float8& a) {
   return ((a[0] + a[1]) + (a[2] + a[3])) + ((a[4] + a[5]) + (a[6] + a[7]));
 }
 
@@ -88,7 +93,7 @@ typedef int32_t Int8 __attribute__((vector_size(32)));
 // it returns 0 (the true value is a subnormal under 1.2e-38); above FLT_MAX's
 // log, +inf; NaN stays NaN. Written on vectors so that the AVX2 build does
 // eight lanes per instruction, which scalar std::exp calls cannot.
-__attribute__((always_inline)) inline Float8 exp8(Float8 x) {
+__attribute__((always_inline)) inline Float8 exp8(const Float8& x) {
   const Float8 lo = Float8{} - 87.3365447f, hi = Float8{} + 88.7228391f;
   const Int8 under = x < lo, over = x > hi;
   const Float8 xc = under ? lo : (over ? hi : x);  // NaN compares false: stays NaN
