@@ -159,6 +159,11 @@ class Timer:
             torch.cuda.synchronize()
 
 
+def is_gpu_event(ev) -> bool:
+    """Whether a torch.profiler event ran on the GPU (a kernel, memset or copy)."""
+    return ev.device_type is not None and "CUDA" in str(ev.device_type)
+
+
 def count_gpu_ops(fn) -> int:
     """Number of GPU operations (kernels, memsets, copies) one call of fn issues."""
     from torch.profiler import ProfilerActivity, profile as tprofile
@@ -168,7 +173,7 @@ def count_gpu_ops(fn) -> int:
     with tprofile(activities=[ProfilerActivity.CUDA]) as pr:
         fn()
         torch.cuda.synchronize()
-    return sum(1 for ev in pr.events() if ev.device_type is not None and "CUDA" in str(ev.device_type))
+    return sum(1 for ev in pr.events() if is_gpu_event(ev))
 
 
 def launch_floor_us(timer: Timer, n: int, device) -> float | None:
@@ -494,7 +499,7 @@ def main(argv=None):
                     fn()
                 torch.cuda.synchronize()
             for ev in pr.key_averages():
-                if ev.device_type is not None and "CUDA" in str(ev.device_type) and ev.count >= n:
+                if is_gpu_event(ev) and ev.count >= n:
                     us = getattr(ev, "device_time", None) or getattr(ev, "cuda_time", 0.0)
                     profile.append(dict(case=label, kernel=ev.key[:90], calls=ev.count // n, avg_us=us))
 

@@ -49,11 +49,11 @@ __attribute__((always_inline)) inline float reduce8(const Float8& a) {
 }
 
 // Dot products of one query with kKeysPerPass = 4 keys (rows of `keys`, `d`
-// apart), eight lanes of partial sums per key: the query's loads are shared by
+// apart) into out[0..3], eight lanes of partial sums per key: the query's loads are shared by
 // the keys. No -ffast-math reassociation is needed, and per key the additions
 // are in the same order as a one-key loop of eight accumulators would do them.
 __attribute__((always_inline)) inline void dot_keys(const float* query, const float* keys, int64_t d,
-                                                    float (&out)[kKeysPerPass]) {
+                                                    float* out) {
   static_assert(kKeysPerPass == 4, "four accumulators below");
   Float8 a0 = {}, a1 = {}, a2 = {}, a3 = {};
   int64_t i = 0;
@@ -137,11 +137,7 @@ __attribute__((target_clones("avx2", "default"))) void add_kv_head(const ScoreDi
       const float row_lse = t.lse[(t.b * s.Nh + h) * s.H + row];
       const float weight = t.alpha[t.f * s.G + g];
       const bool* row_vis = t.visible ? t.visible + row * keys_total + t.f * s.Ns + t.j0 : nullptr;
-      for (int64_t j = 0; j < t.nj; j += kKeysPerPass) {
-        float dots[kKeysPerPass];
-        dot_keys(query, keys + j * s.d, s.d, dots);
-        for (int u = 0; u < kKeysPerPass; ++u) logit[j + u] = dots[u];
-      }
+      for (int64_t j = 0; j < t.nj; j += kKeysPerPass) dot_keys(query, keys + j * s.d, s.d, logit + j);
       for (int64_t j = 0; j < t.nj; j += 8) {
         const Float8 e = exp8(load8(logit + j) * t.scale - row_lse) * weight;
         for (int u = 0; u < 8 && j + u < t.nj; ++u)
@@ -152,19 +148,21 @@ __attribute__((target_clones("avx2", "default"))) void add_kv_head(const ScoreDi
 }
 
 // Scores of work items [begin, end): item = (sample b, frame f, tile of keys).
-// k is read through its element strides (k_sb, k_sh, k_sl; unit stride along d).
+// `common` holds the inputs every item shares; k is read through its element
+// strides (k_sb, k_sh, k_sl; unit stride along d).
 template <typename T>
-void score_items(const ScoreDims& s, const float* q, const T* k, int64_t k_sb, int64_t k_sh,
-                 int64_t k_sl, const float* lse, const float* alpha, const bool* visible, float* out,
-                 float scale, int64_t tiles, int64_t begin, int64_t end) {
+void score_items(const ScoreDims& s, const TileTask& common, const T* k, int64_t k_sb, int64_t k_sh,
+                 int64_t k_sl, float* out, int64_t tiles, int64_t begin, int64_t end) {
   // This worker's float32 copy of one tile of one kv head's keys. A short
   // tile's last pass reads rows past nj (zero or a previous tile's keys): their
   // dots are computed and never added.
   std::vector<float> keys(static_cast<size_t>(kKeyTile * s.d), 0.f);
   float acc[kKeyTile];
   for (int64_t item = begin; item < end; ++item) {
-    TileTask task{q, lse, alpha, visible, item / (s.F * tiles), (item / tiles) % s.F, 0,
-                  (item % tiles) * kKeyTile, 0, scale};
+    TileTask task = common;
+    task.b = item / (s.F * tiles);
+    task.f = (item / tiles) % s.F;
+    task.j0 = (item % tiles) * kKeyTile;
     task.nj = std::min(kKeyTile, s.Ns - task.j0);
     std::fill(acc, acc + task.nj, 0.f);
     for (task.kv = 0; task.kv < s.Nkv; ++task.kv) {
@@ -194,13 +192,17 @@ at::Tensor action_future_scores_cpu(const at::Tensor& q_act, const at::Tensor& k
   at::Tensor out = at::empty({s.B, s.F, s.Ns}, q_act.options().dtype(at::kFloat));
 
   const int64_t tiles = (s.Ns + kKeyTile - 1) / kKeyTile;
-  const bool* vis_ptr = vis.defined() ? vis.data_ptr<bool>() : nullptr;
+  TileTask common{};
+  common.q = q.data_ptr<float>();
+  common.lse = l.data_ptr<float>();
+  common.alpha = a.data_ptr<float>();
+  common.visible = vis.defined() ? vis.data_ptr<bool>() : nullptr;
+  common.scale = static_cast<float>(scale);
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, k.scalar_type(), "action_future_scores_cpu", [&] {
     const scalar_t* kp = k.data_ptr<scalar_t>();
     at::parallel_for(0, s.B * s.F * tiles, 1, [&](int64_t begin, int64_t end) {
-      score_items<scalar_t>(s, q.data_ptr<float>(), kp, k.stride(0), k.stride(1), k.stride(2),
-                            l.data_ptr<float>(), a.data_ptr<float>(), vis_ptr, out.data_ptr<float>(),
-                            static_cast<float>(scale), tiles, begin, end);
+      score_items<scalar_t>(s, common, kp, k.stride(0), k.stride(1), k.stride(2), out.data_ptr<float>(),
+                            tiles, begin, end);
     });
   });
   return out;
