@@ -208,7 +208,20 @@ else
   echo "compute-sanitizer not found"
   record sanitizer MISSING
 fi
+# Timings wait for the A/B trees' background builds (step ab): nvcc on every
+# core beside a launch-bound timing would slow its host side. Bounded by the
+# deadline; a build that never ends is reported by its own ab step.
+await_ab_builds() {
+  [ ${#AB_PATCHES[@]} -gt 0 ] || return 0
+  local n t0=$SECONDS
+  for n in "${!AB_PATCHES[@]}"; do
+    while [ ! -f "$ABROOT/$n/build.rc" ] && [ $SECONDS -lt "$DEADLINE" ]; do sleep 1; done
+  done
+  [ $((SECONDS - t0)) -gt 0 ] && echo "waited $((SECONDS - t0))s for the A/B builds before timing"
+  return 0
+}
 # The kernel benchmark, after the kernels' correctness checks.
+{ wanted bench || wanted selprof; } && await_ab_builds
 step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
 # select_tokens kernel by kernel: torch.profiler spans with programmatic launch
 # off (each kernel's own time) and on; Nsight Compute on one Edge call (step ncu).
