@@ -129,7 +129,9 @@ __attribute__((target_clones("avx2", "default"))) void add_kv_head(const ScoreDi
   static_assert(kKeyTile % 8 == 0 && kKeyTile % kKeysPerPass == 0, "whole passes and exp8 groups");
   const int64_t heads_per_kv = s.Nh / s.Nkv;
   const int64_t keys_total = s.F * s.Ns;
-  float logit[kKeyTile];
+  // Zeroed once: a short tile's exp8 groups read up to 7 slots past nj, which
+  // the 4-key passes may not have written (their results are never added).
+  float logit[kKeyTile] = {};
   for (int64_t h = t.kv * heads_per_kv; h < (t.kv + 1) * heads_per_kv; ++h) {
     for (int64_t g = 0; g < s.G; ++g) {
       const int64_t row = t.f * s.G + g;  // action query of frame f's group
