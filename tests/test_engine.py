@@ -140,6 +140,41 @@ def test_omitted_tokens_take_the_cached_velocity_and_actions_are_recomputed():
     assert all(not torch.equal(a, b) for a, b in zip(actions, actions[1:]))
 
 
+def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
+    """A replayed CUDA graph returns the same output tensors at every replay,
+    overwritten in place. Emulated on the CPU: each runner copies its outputs
+    into buffers of its own and returns those; what a chunk keeps (its trace,
+    its scores) must match a run whose outputs are fresh tensors, also after
+    the next chunk has run."""
+    from sparse_wam_rt.pilot.engine import StepRunner
+
+    policy = make_policy("tiny", num_steps=4, full_steps=(0, 2))
+    inputs, noise = inputs_and_noise(policy)
+    fresh = policy.sample(inputs, noise=noise, trace=True).chunk
+
+    plain_call = StepRunner.__call__
+    outputs = {}  # (runner, step type) -> the buffers a graph would own
+
+    def replay_like(self, step, step_inputs):
+        out = plain_call(self, step, step_inputs)
+        bufs = outputs.setdefault((id(self), type(step)), tuple(torch.full_like(t, float("nan")) for t in out))
+        for b, t in zip(bufs, out):
+            b.copy_(t)
+        return bufs
+
+    monkeypatch.setattr(StepRunner, "__call__", replay_like)
+    first = policy.sample(inputs, noise=noise, trace=True).chunk
+    other = (torch.randn_like(noise[0]), torch.randn_like(noise[1]))
+    policy.sample(inputs, noise=other, trace=True)  # overwrites every buffer again
+    assert [r.kind for r in first.records] == ["full", "sparse", "full", "sparse"]
+    assert torch.equal(first.scores, fresh.scores)
+    for got, want in zip(first.records, fresh.records):
+        for name in ("v_future", "v_action", "v_future_packed", "cached"):
+            a, b = getattr(got, name), getattr(want, name)
+            assert (a is None) == (b is None), name
+            assert a is None or torch.equal(a, b), (got.step, name)
+
+
 # -- schedule and profiling -------------------------------------------------------------
 
 @pytest.mark.parametrize("full_steps", [(0,), (0, 2)])

@@ -467,7 +467,7 @@ class PilotEngine:
         # The dense baseline's step (its context is fixed for the chunk); Pilot's
         # full steps build their own, profiled one.
         dense_step = DenseStep(self.adapter, ctx, self.dense_attention, self.sampler) if mode == "dense" else None
-        full_steps, step, cached, profiled = [], None, None, None
+        full_steps, step, cached, profiled, cached_record = [], None, None, None, None
         for k in range(self.sampler.num_steps):
             sigma, sigma_next = sigmas[k], sigmas[k + 1]
             full = mode != "sparse" or self.schedule.is_full(k)
@@ -501,8 +501,14 @@ class PilotEngine:
                     step = self.build_sparse_step(ctx, result.selection)
                     cached = v_f
             if trace:
-                result.records.append(StepRecord(k, "full" if full else "sparse", float(sigma), v_f.clone(),
-                                                 v_a.clone(), v_packed, None if full else cached))
+                # Copies: a replayed graph overwrites its outputs (v_f, v_a, v_packed,
+                # and the full step's v_f that is the cache) at its next replay.
+                record = StepRecord(k, "full" if full else "sparse", float(sigma), v_f.clone(), v_a.clone(),
+                                    None if v_packed is None else v_packed.clone(),
+                                    None if full else cached_record)
+                result.records.append(record)
+                if full:
+                    cached_record = record.v_future  # equal to the cache the next sparse steps read
             x_f = euler_update(x_f, v_f, sigma, sigma_next)
             x_a = euler_update(x_a, v_a, sigma, sigma_next)
         result.actions, result.future, result.full_steps = x_a, x_f, tuple(full_steps)
