@@ -11,24 +11,35 @@
 # on; ptxas' register, stack and spill figures of every kernel are printed, and
 # spills flagged. Nothing is linked or run: a device call (scripts/gpu_check.sh)
 # is still what tests a change, but a compile error or a new spill shows here first
-# at no device time. About 2-3 minutes per tree on 2 cores.
+# at no device time. About 1.5 minutes per tree on 2 cores.
 #
 # Environment: PYTHON (an interpreter with torch; default .venv/bin/python, then
 # python3), NVCC (default $CUDACXX, then /usr/local/cuda/bin/nvcc), SWR_ARCH (default 90).
 set -uo pipefail
+# Patch paths are given from the caller's directory: make them absolute before the cd.
+PATCH_SETS=()
+for item in "$@"; do
+  IFS=+ read -ra files <<<"$item"
+  abs=()
+  for p in "${files[@]}"; do
+    abs+=("$(realpath -e "$p" 2>/dev/null)") || { echo "cuda_compile_check: no such patch: $p" >&2; exit 2; }
+  done
+  PATCH_SETS+=("$(IFS=+; echo "${abs[*]}")")
+done
 cd "$(dirname "$0")/.."
-ROOT=$PWD
+source scripts/patched_tree.sh  # copy_tree, apply_patches
 PY="${PYTHON:-}"
 if [ -z "$PY" ]; then
   if [ -x .venv/bin/python ]; then PY=.venv/bin/python; else PY=python3; fi
 fi
 NVCC="${NVCC:-${CUDACXX:-/usr/local/cuda/bin/nvcc}}"
 ARCH="${SWR_ARCH:-90}"
-TORCH_DIR=$("$PY" -W ignore -c "import os, torch; print(os.path.dirname(torch.__file__))" 2>/dev/null) || {
+# torch's directory, its C++ ABI flag and Python's include directory, one per line.
+INFO=$("$PY" -W ignore -c "import os, sysconfig, torch
+print(os.path.dirname(torch.__file__), int(torch.compiled_with_cxx11_abi()), sysconfig.get_paths()['include'], sep='\n')" 2>/dev/null) || {
   echo "cuda_compile_check: '$PY' cannot import torch (set PYTHON, or run 'bash scripts/run.sh test' once)" >&2; exit 2; }
+{ read -r TORCH_DIR; read -r ABI; read -r PY_INCLUDE; } <<<"$INFO"
 [ -x "$NVCC" ] || { echo "cuda_compile_check: nvcc not found at '$NVCC' (set NVCC)" >&2; exit 2; }
-ABI=$("$PY" -c "import torch; print(int(torch.compiled_with_cxx11_abi()))" 2>/dev/null)
-PY_INCLUDE=$("$PY" -c "import sysconfig; print(sysconfig.get_paths()['include'])")
 # The torch CPU wheel lacks the generated c10/cuda/impl/cuda_cmake_macros.h; this
 # define makes c10 skip it (shared/notes: build-and-device.md).
 DEFS=(-DSPARSE_WAM_RT_WITH_CUDA -DUSE_CUDA -DC10_CUDA_NO_CMAKE_CONFIGURE_FILE -D_GLIBCXX_USE_CXX11_ABI="$ABI")
@@ -80,20 +91,14 @@ for (raw, regs, stack, st, ld), name in zip(rows, names):
 }
 
 status=0
-check_tree "$ROOT" this-tree || status=1
-n=0
-for item in "$@"; do
-  n=$((n + 1))
+check_tree "$PWD" this-tree || status=1
+for n in "${!PATCH_SETS[@]}"; do
+  item=${PATCH_SETS[$n]} label=$(basename "${PATCH_SETS[$n]##*+}" .patch)
   copy="$WORK/tree$n"
-  # A patch may touch tests and docs as well as csrc/: copy what the wheel is built from.
-  mkdir -p "$copy" && cp -r CMakeLists.txt pyproject.toml README.md csrc python tests scripts bench "$copy/"
-  IFS=+ read -ra files <<<"$item"
-  for p in "${files[@]}"; do
-    abs=$(realpath -e "$p" 2>/dev/null) || { echo "[$item] no such patch: $p"; status=1; continue 2; }
-    if ! (cd "$copy" && patch -p1 --quiet --forward --no-backup-if-mismatch < "$abs") >"$WORK/patch.log" 2>&1; then
-      echo "[$item] $p does not apply:"; cat "$WORK/patch.log"; status=1; continue 2
-    fi
-  done
-  check_tree "$copy" "$(basename "${item##*+}" .patch)" || status=1
+  copy_tree "$copy"
+  if ! apply_patches "$copy" "$item" >"$WORK/patch.log" 2>&1; then
+    echo "[$label] the patches do not apply: $item"; cat "$WORK/patch.log"; status=1; continue
+  fi
+  check_tree "$copy" "$label" || status=1
 done
 exit $status

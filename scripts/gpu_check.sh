@@ -102,16 +102,7 @@ nvcc --version | tail -2
 AB_PATCHES=(); AB_TIMING=(); AB_LABEL=(); AB_BUILT=()
 ABROOT=/tmp/swr_ab
 IN_DIR=(bash -c 'cd "$1" && shift && exec "$@"' _)  # run a command in another directory
-# Applies "a.patch[+b.patch...]" to the tree in $1, in that order.
-apply_patches() {
-  local tree=$1 p abs
-  local -a files
-  IFS=+ read -ra files <<<"$2"
-  for p in "${files[@]}"; do
-    abs=$(realpath "$p") || return 1
-    (cd "$tree" && { git apply "$abs" || patch -p1 --quiet --forward < "$abs"; }) || return 1
-  done
-}
+source scripts/patched_tree.sh  # copy_tree, apply_patches
 if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
   rm -rf "$ABROOT"
   for item in $SWR_AB_PATCH; do
@@ -123,8 +114,7 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
     done
     n=${#AB_PATCHES[@]}
     dir="$ABROOT/$n"
-    mkdir -p "$dir/src"
-    cp -r CMakeLists.txt pyproject.toml README.md csrc python tests scripts bench "$dir/src/"
+    copy_tree "$dir/src"
     label=$(basename "${file##*+}" .patch | sed -e 's/^untested_//' -e 's/_[0-9-]*$//')
     if apply_patches "$dir/src" "$file" >"$dir/apply.log" 2>&1; then
       echo "ab: $file (times: $what) applied to $dir/src; building it in the background"
