@@ -16,21 +16,18 @@
 # Environment: PYTHON (an interpreter with torch; default .venv/bin/python, then
 # python3), NVCC (default $CUDACXX, then /usr/local/cuda/bin/nvcc), SWR_ARCH (default 90).
 set -uo pipefail
-# Patch paths are given from the caller's directory: make them absolute before the cd.
-PATCH_SETS=()
+# Stays in the caller's directory, so that patch paths are read from there.
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+source "$ROOT/scripts/patched_tree.sh"  # copy_tree, apply_patches
 for item in "$@"; do
   IFS=+ read -ra files <<<"$item"
-  abs=()
   for p in "${files[@]}"; do
-    abs+=("$(realpath -e "$p" 2>/dev/null)") || { echo "cuda_compile_check: no such patch: $p" >&2; exit 2; }
+    [ -f "$p" ] || { echo "cuda_compile_check: no such patch: $p" >&2; exit 2; }
   done
-  PATCH_SETS+=("$(IFS=+; echo "${abs[*]}")")
 done
-cd "$(dirname "$0")/.."
-source scripts/patched_tree.sh  # copy_tree, apply_patches
 PY="${PYTHON:-}"
 if [ -z "$PY" ]; then
-  if [ -x .venv/bin/python ]; then PY=.venv/bin/python; else PY=python3; fi
+  if [ -x "$ROOT/.venv/bin/python" ]; then PY=$ROOT/.venv/bin/python; else PY=python3; fi
 fi
 NVCC="${NVCC:-${CUDACXX:-/usr/local/cuda/bin/nvcc}}"
 ARCH="${SWR_ARCH:-90}"
@@ -91,11 +88,12 @@ for (raw, regs, stack, st, ld), name in zip(rows, names):
 }
 
 status=0
-check_tree "$PWD" this-tree || status=1
-for n in "${!PATCH_SETS[@]}"; do
-  item=${PATCH_SETS[$n]} label=$(basename "${PATCH_SETS[$n]##*+}" .patch)
+check_tree "$ROOT" this-tree || status=1
+n=0
+for item in "$@"; do
+  n=$((n + 1)) label=$(basename "${item##*+}" .patch)
   copy="$WORK/tree$n"
-  copy_tree "$copy"
+  (cd "$ROOT" && copy_tree "$copy")
   if ! apply_patches "$copy" "$item" >"$WORK/patch.log" 2>&1; then
     echo "[$label] the patches do not apply: $item"; cat "$WORK/patch.log"; status=1; continue
   fi
