@@ -18,12 +18,9 @@
 set -uo pipefail
 # Stays in the caller's directory, so that patch paths are read from there.
 ROOT=$(cd "$(dirname "$0")/.." && pwd)
-source "$ROOT/scripts/patched_tree.sh"  # copy_tree, apply_patches
+source "$ROOT/scripts/patched_tree.sh"  # copy_tree, missing_patch, apply_patches
 for item in "$@"; do
-  IFS=+ read -ra files <<<"$item"
-  for p in "${files[@]}"; do
-    [ -f "$p" ] || { echo "cuda_compile_check: no such patch: $p" >&2; exit 2; }
-  done
+  p=$(missing_patch "$item") || { echo "cuda_compile_check: no such patch: $p" >&2; exit 2; }
 done
 PY="${PYTHON:-}"
 if [ -z "$PY" ]; then

@@ -7,6 +7,18 @@ copy_tree() {
   mkdir -p "$1" && cp -r CMakeLists.txt pyproject.toml README.md csrc python tests scripts bench "$1/"
 }
 
+# missing_patch "a.patch[+b.patch...]": prints the first of the patches that is
+# not a file (relative paths from the current directory) and fails; succeeds
+# quietly when every one exists.
+missing_patch() {
+  local p
+  local -a files
+  IFS=+ read -ra files <<<"$1"
+  for p in "${files[@]}"; do
+    [ -f "$p" ] || { echo "$p"; return 1; }
+  done
+}
+
 # apply_patches TREE "a.patch[+b.patch...]": applies the patches to TREE in that
 # order; relative patch paths are taken from the current directory.
 apply_patches() {
