@@ -163,6 +163,7 @@ def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
         return bufs
 
     monkeypatch.setattr(StepRunner, "__call__", replay_like)
+    monkeypatch.setattr(StepRunner, "reuses_outputs", property(lambda self: True))  # as graphs report
     first = policy.sample(inputs, noise=noise, trace=True).chunk
     other = (torch.randn_like(noise[0]), torch.randn_like(noise[1]))
     policy.sample(inputs, noise=other, trace=True)  # overwrites every buffer again
@@ -173,6 +174,39 @@ def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
             a, b = getattr(got, name), getattr(want, name)
             assert (a is None) == (b is None), name
             assert a is None or torch.equal(a, b), (got.step, name)
+
+
+def test_eager_chunks_keep_one_score_map_and_no_per_layer_maps(monkeypatch):
+    """Sparse-WAM's own memory on top of dense's: with outputs that are new
+    tensors (eager), the chunk's scores are the full step's own stack, not a
+    copy, and no per-layer (B, F, Ns) map outlives the full step (the engine
+    reuses one profiler across chunks)."""
+    import weakref
+
+    from sparse_wam_rt.pilot.profiling import ScoreProfiler
+
+    per_layer, stacks = [], []
+    real_scores, real_stack = ops.action_future_scores, ScoreProfiler.scores
+
+    def tracked_scores(*a, **k):
+        out = real_scores(*a, **k)
+        per_layer.append(weakref.ref(out))
+        return out
+
+    def tracked_stack(self):
+        out = real_stack(self)
+        stacks.append(out)
+        return out
+    monkeypatch.setattr(ops, "action_future_scores", tracked_scores)
+    monkeypatch.setattr(ScoreProfiler, "scores", tracked_stack)
+    policy = make_policy("tiny", num_steps=3)
+    inputs, noise = inputs_and_noise(policy)
+    for _ in range(2):  # the second chunk runs the first chunk's profiler again
+        chunk = policy.sample(inputs, noise=noise).chunk
+    L = policy.engine.spec.num_layers
+    assert len(per_layer) == 2 * L and len(stacks) == 2
+    assert chunk.scores is stacks[-1]
+    assert all(ref() is None for ref in per_layer)
 
 
 # -- schedule and profiling -------------------------------------------------------------

@@ -293,6 +293,12 @@ class StepRunner:
         """How many step shapes have been compiled/recorded so far."""
         return len(self._executors)
 
+    @property
+    def reuses_outputs(self) -> bool:
+        """Whether a step's outputs may be static buffers that its next call
+        overwrites (CUDA graphs); eager and compiled steps return new tensors."""
+        return "graphs" in self.backend
+
     def _executor(self, step: StepFunction, inputs: list[torch.Tensor], compiled: bool):
         run = compile_step(step.fn) if compiled else step.fn
         if "graphs" in self.backend:  # the warm-up calls inside compile a compiled fn
@@ -486,10 +492,12 @@ class PilotEngine:
                 if profiled is None:  # one per chunk: a refresh step reuses its context buffers
                     profiled = ProfiledStep(self.adapter, ctx, self.dense_attention, self.sampler,
                                             self.spec.num_layers, batch)
-                v_f, v_a, scores = self._runner("full")(profiled, profiled.inputs(x_f, x_a, sigma,
-                                                                                  self.alpha(x_f.device)))
-                # A replayed graph overwrites its outputs at the next replay: keep a copy.
-                result.scores = scores.clone()
+                runner = self._runner("full")
+                v_f, v_a, scores = runner(profiled, profiled.inputs(x_f, x_a, sigma, self.alpha(x_f.device)))
+                # A replayed graph overwrites its outputs at the next replay: keep a
+                # copy then (only then: a second (B, L, F, Ns) map is Sparse-WAM's
+                # own memory on top of dense's).
+                result.scores = scores.clone() if runner.reuses_outputs else scores
             else:
                 v_f, v_a, v_packed = self._runner("sparse")(step, step.inputs(x_f, x_a, sigma, cached))
             if full and mode != "dense":

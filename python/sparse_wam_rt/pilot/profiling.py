@@ -152,9 +152,17 @@ class ScoreProfiler:
                                         lse=lse.detach().clone(), scale=scale)
 
     def scores(self) -> torch.Tensor:
-        """float32 (B, L, F, Ns), layers in order."""
+        """float32 (B, L, F, Ns), layers in order; ends the forward's profile.
+
+        The per-layer maps are released once stacked, so the stack is the only
+        copy: a profiler still holding them would keep L maps alive until its
+        next forward (the engine reuses one profiler across chunks), and a
+        compiled step would return them as extra outputs.
+        """
         missing = [i for i in range(self.num_layers) if i not in self._scores]
         if missing:
             raise RuntimeError(f"no attention profile for layers {missing} of {self.num_layers}: the adapter's "
                                "forward must call attention(layer, ...) once for every layer")
-        return torch.stack([self._scores[i] for i in range(self.num_layers)], dim=1)
+        stacked = torch.stack([self._scores[i] for i in range(self.num_layers)], dim=1)
+        self._scores = {}
+        return stacked
