@@ -1,6 +1,7 @@
 """The Pilot engine: keep-all equivalence, packing, schedule, cache, profiling, validation."""
 
 import math
+import weakref
 
 import pytest
 import torch
@@ -181,10 +182,6 @@ def test_eager_chunks_keep_one_score_map_and_no_per_layer_maps(monkeypatch):
     tensors (eager), the chunk's scores are the full step's own stack, not a
     copy, and no per-layer (B, F, Ns) map outlives the full step (the engine
     reuses one profiler across chunks)."""
-    import weakref
-
-    from sparse_wam_rt.pilot.profiling import ScoreProfiler
-
     per_layer, stacks = [], []
     real_scores, real_stack = ops.action_future_scores, ScoreProfiler.scores
 
