@@ -1,11 +1,12 @@
 #!/usr/bin/env python
 """Where one denoiser step of a preset spends its GPU time, dense or sparse.
 
-    python scripts/profile_forward.py --preset cosmos3-edge [--step dense|sparse] [--top 25]
+    python scripts/profile_forward.py --preset cosmos3-edge [--step dense|full|sparse] [--top 25]
 
 Builds the preset in bf16 on CUDA and runs one engine step eagerly over every
-branch (2 rows with classifier-free guidance): the dense step, or the sparse
-step of the selection a profiled chunk makes (``--step sparse``). Prints the
+branch (2 rows with classifier-free guidance): the dense step, Pilot's full
+step (the dense forward with every layer scored, ``--step full``), or the
+sparse step of the selection a profiled chunk makes (``--step sparse``). Prints the
 step's median wall time, torch.profiler's table of CUDA kernels by total
 time, and the kernel time by kind (GEMMs, attention, sparse_wam_rt's own
 kernels, the rest) against the wall time: what is left is host time and
@@ -23,7 +24,7 @@ from torch.profiler import ProfilerActivity, profile
 
 from sparse_wam_rt.models import build_model, example_inputs, get_preset
 from sparse_wam_rt.pilot import SparseConfig, enable
-from sparse_wam_rt.pilot.engine import DenseStep
+from sparse_wam_rt.pilot.engine import DenseStep, ProfiledStep
 from sparse_wam_rt.timing import median_ms
 
 #: Kernel kinds by name, first match wins.
@@ -42,7 +43,7 @@ def kernel_kind(name: str) -> str:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="cosmos3-edge")
-    p.add_argument("--step", choices=("dense", "sparse"), default="dense")
+    p.add_argument("--step", choices=("dense", "full", "sparse"), default="dense")
     p.add_argument("--top", type=int, default=25)
     args = p.parse_args(argv)
     if not torch.cuda.is_available():
@@ -62,6 +63,12 @@ def main(argv=None) -> int:
             step = DenseStep(engine.adapter, ctx, engine.dense_attention, engine.sampler)
             call = lambda: step(x_f, x_a, sigma)  # noqa: E731
             what = f"dense step ({ctx.batch} rows)"
+        elif args.step == "full":
+            step = ProfiledStep(engine.adapter, ctx, engine.dense_attention, engine.sampler,
+                                engine.spec.num_layers, 1)
+            full_inputs = step.inputs(x_f, x_a, sigma, engine.alpha(device))
+            call = lambda: step.fn(*full_inputs)  # noqa: E731
+            what = f"full step, {engine.spec.num_layers} layers scored ({ctx.batch} rows)"
         else:
             selection = engine.run_chunk(inputs, (x_f, x_a), mode="sparse").selection
             step = engine.build_sparse_step(ctx, selection)

@@ -6,8 +6,12 @@ tiny preset matching eager. GPU: graph replay and compiled graphs matching
 eager sparse inference.
 """
 
+import gc
+import weakref
+
 import pytest
 import torch
+from torch.utils import _pytree as pytree
 
 from sparse_wam_rt.models.wam import WAMInputs
 from sparse_wam_rt.pilot import SparseConfig
@@ -39,6 +43,47 @@ def test_one_executor_per_step_shape_reused_across_chunks():
     assert runners["sparse"].recorded == 2
     policy.sample_dense(conditions, noise=noise)
     assert runners["dense"].recorded == 1
+
+
+@pytest.mark.parametrize("mode", ["sparse", "dense"])
+def test_executors_keep_no_chunk_tensors_alive(monkeypatch, mode):
+    # A runner keeps its first step's executor for the policy's life; that
+    # executor must not keep the first chunk's context or packed context.
+    policy = make_policy("tiny", backend="eager")
+    engine = policy.engine
+    chunk_tensors = []  # per chunk: weak references to its context and packed context tensors
+    prepare, build = engine.adapter.prepare, engine.build_sparse_step
+
+    def recording_prepare(*args, **kwargs):
+        ctx = prepare(*args, **kwargs)
+        leaves = [t.data for t in ctx.tokens.values()] + list(ctx.extras.values())
+        chunk_tensors.append([weakref.ref(t) for t in pytree.tree_leaves(leaves)
+                              if isinstance(t, torch.Tensor)])
+        return ctx
+
+    def recording_build(ctx, selection):
+        step = build(ctx, selection)
+        chunk_tensors[-1] += [weakref.ref(t) for t in (step.plan.future_index, *step.context_tensors())]
+        return step
+
+    monkeypatch.setattr(engine.adapter, "prepare", recording_prepare)
+    monkeypatch.setattr(engine, "build_sparse_step", recording_build)
+    sample = policy.sample if mode == "sparse" else policy.sample_dense
+    first_conditions, first_noise = inputs_and_noise(policy, batch=1, seed=1)
+    conditions, noise = inputs_and_noise(policy, batch=1, seed=2)
+    sample(first_conditions, noise=first_noise)
+    second = sample(conditions, noise=noise)
+    gc.collect()
+    first, later = chunk_tensors
+    assert len(first) >= (4 if mode == "sparse" else 2)
+    # Only tensors every chunk shares (the model's cached rotary table) outlive their chunk.
+    shared = {id(ref()) for ref in later if ref() is not None}
+    leaked = [tuple(ref().shape) for ref in first if ref() is not None and id(ref()) not in shared]
+    assert not leaked, f"tensors of the first chunk still alive, shapes {leaked}"
+    # The executor built in the first chunk ran the second chunk's own tensors.
+    fresh = make_policy("tiny", backend="eager")
+    want = fresh.sample(conditions, noise=noise) if mode == "sparse" else fresh.sample_dense(conditions, noise=noise)
+    assert torch.equal(second.actions, want.actions)
 
 
 def test_compiled_sparse_chunk_matches_eager_on_cpu():

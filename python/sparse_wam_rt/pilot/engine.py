@@ -22,6 +22,7 @@ size of its largest step, as the dense baseline does.
 
 from __future__ import annotations
 
+import copy
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
@@ -115,9 +116,13 @@ class StepFunction:
     ``fn(*inputs)``; every tensor ``fn`` reads is an argument, which is what
     CUDA-graph capture and ``torch.compile`` need. The non-tensor structure
     (adapter, attention plan, context layout, guidance) is fixed per policy,
-    so the first step object of a policy can run later chunks' inputs too
-    (see :class:`StepRunner`).
+    so one step's :meth:`executor_fn` can run later chunks' inputs too (see
+    :class:`StepRunner`).
     """
+
+    #: Attributes that hold this step's chunk tensors; :meth:`fn` reads none
+    #: of them (it reads its arguments), so :meth:`executor_fn` drops them.
+    chunk_tensors = ("context", "_context_tensors")
 
     def __init__(self, adapter: WAMAdapter, context: TokenContext, attention: LayoutAttention,
                  sampler: SamplerConfig):
@@ -129,19 +134,35 @@ class StepFunction:
         leaves, self._spec = pytree.tree_flatten(
             ({k: t.data for k, t in context.tokens.items()}, dict(context.extras)))
         self._tensor_slots = [i for i, leaf in enumerate(leaves) if isinstance(leaf, torch.Tensor)]
-        self._leaves = leaves
+        self._context_tensors = [leaves[i] for i in self._tensor_slots]
+        # The context's structure without its tensors: what fn rebuilds a context from.
+        self._leaves = [None if isinstance(leaf, torch.Tensor) else leaf for leaf in leaves]
+        self._token_kinds = {k: (type(tt), tt.span) for k, tt in context.tokens.items()}
+        self._batch = context.batch
 
     def context_tensors(self) -> list[torch.Tensor]:
         """The context's tensors, in the order :meth:`fn` takes them."""
-        return [self._leaves[i] for i in self._tensor_slots]
+        return list(self._context_tensors)
+
+    def executor_fn(self):
+        """:meth:`fn` of a copy of this step that holds none of its chunk's tensors.
+
+        A runner keeps its executor for the policy's life. Keeping this step's
+        own ``fn`` would keep its chunk's context (and packed context) alive
+        next to every later chunk's: at FastWAM, text K/V of 360 MiB.
+        """
+        shell = copy.copy(self)
+        for name in self.chunk_tensors:
+            setattr(shell, name, None)
+        return shell.fn
 
     def _context(self, tensors) -> TokenContext:
         leaves = list(self._leaves)
         for slot, t in zip(self._tensor_slots, tensors):
             leaves[slot] = t
         token_data, extras = pytree.tree_unflatten(leaves, self._spec)
-        tokens = {k: type(tt)(token_data[k], tt.span) for k, tt in self.context.tokens.items()}
-        return TokenContext(tokens=tokens, extras=extras, batch=self.context.batch)
+        tokens = {k: kind(token_data[k], span) for k, (kind, span) in self._token_kinds.items()}
+        return TokenContext(tokens=tokens, extras=extras, batch=self._batch)
 
     def _velocities(self, ctx, x_future, x_action, sigma, attention=None):
         """Guided float32 velocities of the forward over every branch."""
@@ -227,6 +248,7 @@ class SparseStep(StepFunction):
     #: Leading inputs that change from step to step (x_future, x_action, sigma,
     #: cached); the index and the packed context change once per chunk.
     per_step_inputs = 4
+    chunk_tensors = StepFunction.chunk_tensors + ("plan",)
 
     def __init__(self, adapter: WAMAdapter, plan: PackPlan, context: TokenContext,
                  attention: LayoutAttention, sampler: SamplerConfig):
@@ -254,12 +276,13 @@ class StepRunner:
     """Runs steps with an execution backend, recording each step shape once.
 
     The first step object of a given shape (step kind, batch rows and the
-    shapes/dtypes of its tensors) becomes that shape's *executor*: its ``fn``
-    is compiled (``compile``) and/or recorded as a CUDA graph (``graphs``)
-    once, and later steps of that shape, in this chunk or the next, only
-    supply their tensors. That is valid because a step's non-tensor structure
-    (adapter, attention plan, context layout, guidance) is fixed per policy
-    and shape.
+    shapes/dtypes of its tensors) becomes that shape's *executor*: its
+    :meth:`~StepFunction.executor_fn` (its ``fn`` without its chunk's
+    tensors) is compiled (``compile``) and/or recorded as a CUDA graph
+    (``graphs``) once, and later steps of that shape, in this chunk or the
+    next, only supply their tensors. That is valid because a step's
+    non-tensor structure (adapter, attention plan, context layout, guidance)
+    is fixed per policy and shape.
 
     Args:
         backend: a concrete backend from :func:`~sparse_wam_rt.pilot.graphs.resolve_backend`.
@@ -300,7 +323,7 @@ class StepRunner:
         return "graphs" in self.backend
 
     def _executor(self, step: StepFunction, inputs: list[torch.Tensor], compiled: bool):
-        run = compile_step(step.fn) if compiled else step.fn
+        run = compile_step(step.executor_fn()) if compiled else step.executor_fn()
         if "graphs" in self.backend:  # the warm-up calls inside compile a compiled fn
             capture = inputs[0].is_cuda
             pool = self._pool() if capture and self._pool is not None else None
