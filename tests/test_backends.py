@@ -214,6 +214,11 @@ def test_cuda_graph_backends_match_eager_chunks(backend):
     # Both graphs record into the engine's one memory pool.
     pools = {run.pool for r in (runners["sparse"], runners["full"]) for run in r._executors.values()}
     assert pools == {policy.engine.graph_pool()}
+    # The sparse graph reads the full graph's velocity (its cache) in place and
+    # shares its latent input buffer: no second copy of either.
+    (full,), (sparse,) = (list(r._executors.values()) for r in (runners["full"], runners["sparse"]))
+    assert sparse.static_inputs()[3] is full._outputs[0]
+    assert sparse.static_inputs()[0] is full.static_inputs()[0]
 
 
 def test_graph_runners_fill_shared_buffers_once_per_chunk():

@@ -80,6 +80,45 @@ def test_one_tensor_in_two_slots_gets_two_buffers():
     assert s0 is not s1
 
 
+def test_steps_of_one_bank_share_per_call_buffers():
+    # Inputs copied at every call share one buffer per position and shape
+    # across the bank's steps (they replay one after the other).
+    g = torch.Generator().manual_seed(11)
+    bank = StaticBuffers()
+    i0 = torch.randint(0, 9, (2, 5), generator=g)
+    first = StaticStep(affine, [torch.randn(2, 5, 3, generator=g), i0], capture=False, buffers=bank,
+                       per_call_inputs=1)
+    second = StaticStep(lambda a, b: a * b, [torch.randn(2, 5, 3, generator=g), torch.randn(2, 5, 3, generator=g)],
+                        capture=False, buffers=bank, per_call_inputs=1)
+    other_shape = StaticStep(lambda a: a + 1, [torch.randn(2, 6, 3, generator=g)], capture=False, buffers=bank)
+    assert first.static_inputs()[0] is second.static_inputs()[0]
+    assert other_shape.static_inputs()[0] is not first.static_inputs()[0]
+    for _ in range(2):  # interleaved calls each see their own inputs
+        x1, x2, w = (torch.randn(2, 5, 3, generator=g) for _ in range(3))
+        got1, got2 = first(x1, i0)[0], second(x2, w)
+        torch.testing.assert_close(got1, affine(x1, i0)[0])
+        torch.testing.assert_close(got2, x2 * w)
+
+
+def test_a_registered_output_is_read_in_place():
+    # A recorded step's output (rewritten in place by each replay) that a
+    # later step takes as input is that step's buffer: never cloned or copied.
+    g = torch.Generator().manual_seed(12)
+    bank = StaticBuffers()
+    output = torch.randn(2, 5, 3, generator=g)
+    bank.share_outputs([output])
+    step = StaticStep(lambda a, c: a + c, [torch.randn(2, 5, 3, generator=g), output], capture=False,
+                      buffers=bank, per_call_inputs=2)
+    assert step.static_inputs()[1] is output
+    x = torch.randn(2, 5, 3, generator=g)
+    torch.testing.assert_close(step(x, output), x + output)
+    output.mul_(-2.0)  # what the next replay of its own step does
+    torch.testing.assert_close(step(x, output), x + output)
+    assert bank.copies == 2  # x at each call, the output never
+    with pytest.raises(ValueError, match="reads a recorded step's output in place"):
+        step(x, torch.randn(2, 5, 3, generator=g))
+
+
 def test_static_step_capture_needs_cuda_tensors():
     with pytest.raises(ValueError, match="needs every example input on a CUDA device"):
         StaticStep(affine, [torch.randn(2, 3, 1), torch.zeros(2, 3, dtype=torch.long)], capture=True)

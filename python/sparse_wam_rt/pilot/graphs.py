@@ -18,7 +18,11 @@ share: a tensor that seeds the buffers of two steps (the chunk's context, fed
 to the full step and to the sparse step) gets one buffer, and a buffer that
 already holds a given tensor is not copied into again. That is how a chunk
 copies its per-chunk tensors once and its per-step tensors once per step,
-without the steps knowing which inputs are which.
+without the steps knowing which inputs are which. Inputs copied at every
+call (the latents) share one buffer per position and shape across the
+bank's steps, and a recorded step's output that a later step takes as input
+(the full step's velocity, the sparse step's cache) is read in place: no
+buffer of its own, no copy.
 """
 
 from __future__ import annotations
@@ -97,6 +101,9 @@ class StaticBuffers:
     def __init__(self):
         self._seeded: list[tuple[weakref.ref, torch.Tensor]] = []
         self._holds: dict[int, tuple[weakref.ref, int]] = {}  # id(buffer) -> (source, epoch)
+        self._per_call: dict[tuple, torch.Tensor] = {}  # (position, shape, dtype, device) -> buffer
+        self._outputs: list[weakref.ref] = []  # recorded steps' outputs, read in place
+        self._aliases: list[weakref.ref] = []  # outputs handed out as buffers
         self.epoch = 0
         self.copies = 0  # tensors copied into buffers so far
 
@@ -104,10 +111,31 @@ class StaticBuffers:
         """Forgets what the buffers hold: the next fill of every buffer copies."""
         self.epoch += 1
 
-    def adopt(self, t: torch.Tensor, *, private: bool = False) -> torch.Tensor:
-        """The static buffer for example input ``t``: shared if ``t`` seeded one
-        before, unless ``private`` (a buffer of its own, shared with nobody)."""
+    def share_outputs(self, outputs: Sequence[torch.Tensor]) -> None:
+        """Registers a recorded step's output tensors. They stay at their
+        addresses (each replay rewrites them), so a later step of the bank that
+        takes one as input reads it in place (:meth:`adopt` returns it)."""
+        self._outputs.extend(weakref.ref(t) for t in outputs)
+
+    def adopt(self, t: torch.Tensor, *, private: bool = False, per_call_position: int | None = None) -> torch.Tensor:
+        """The static buffer for example input ``t``.
+
+        A registered output (:meth:`share_outputs`) is its own buffer. Else
+        with ``per_call_position`` (an input copied at every call), the bank's
+        buffer for that position and ``t``'s shape/dtype/device: steps replay
+        one after the other, each after filling it, so they can share it.
+        Else the buffer ``t`` seeded before, if any. ``private``: a new buffer,
+        shared with nobody.
+        """
         if not private:
+            if any(ref() is t for ref in self._outputs):
+                self._aliases.append(weakref.ref(t))
+                return t
+            if per_call_position is not None:
+                key = (per_call_position, tuple(t.shape), t.dtype, t.device)
+                if key not in self._per_call:
+                    self._per_call[key] = t.detach().clone()
+                return self._per_call[key]
             for source, buf in self._seeded:
                 if source() is t:
                     return buf
@@ -121,9 +149,14 @@ class StaticBuffers:
         """Makes ``buf`` hold ``t``'s values (shapes checked by the caller).
 
         ``always``: copy even if ``buf`` holds ``t`` from this epoch already.
+        A buffer that is another step's output takes no other tensor: copying
+        into it would overwrite that step's result.
         """
         if buf.data_ptr() == t.data_ptr():
             return
+        if any(ref() is buf for ref in self._aliases):
+            raise ValueError("this input reads a recorded step's output in place (the tensor it was "
+                             "recorded with); pass that output, got a different tensor")
         held = self._holds.get(id(buf))
         if not always and held is not None and held[0]() is t and held[1] == self.epoch:
             return
@@ -178,14 +211,14 @@ class StaticStep:
         self._specs = [_Spec(tuple(t.shape), t.dtype, t.device) for t in inputs]
         self.buffers = StaticBuffers() if buffers is None else buffers
         self._static: list[torch.Tensor] = []
-        for t in inputs:
-            buf = self.buffers.adopt(t)
+        self._per_call = len(inputs) if per_call_inputs is None else int(per_call_inputs)
+        for i, t in enumerate(inputs):
+            buf = self.buffers.adopt(t, per_call_position=i if i < self._per_call else None)
             if any(buf is b for b in self._static):
                 # The same tensor in two input slots of one step: later calls may
                 # pass different tensors there, so each slot needs its own buffer.
                 buf = self.buffers.adopt(t, private=True)
             self._static.append(buf)
-        self._per_call = len(inputs) if per_call_inputs is None else int(per_call_inputs)
         self.captured = bool(capture)
         self.replays = 0
         self._graph = None
@@ -203,6 +236,8 @@ class StaticStep:
         self._graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self._graph, pool=pool), torch.no_grad():
             self._outputs = fn(*self._static)
+        self.buffers.share_outputs([t for t in torch.utils._pytree.tree_leaves(self._outputs)
+                                    if isinstance(t, torch.Tensor)])
 
     @property
     def pool(self):
