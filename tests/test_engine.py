@@ -134,9 +134,10 @@ def test_omitted_tokens_take_the_cached_velocity_and_actions_are_recomputed():
     for r in records[1:]:
         assert r.cached is not None and torch.equal(r.cached, cache)
         assert torch.equal(r.v_future[~mask], cache[~mask])                 # omitted: cached, exactly
-        assert torch.equal(r.v_future[mask].view(-1, cache.shape[-1]),
-                           r.v_future_packed.reshape(-1, cache.shape[-1]))  # kept: this step's
-        assert not torch.equal(r.v_future[mask], cache[mask])
+        assert not torch.equal(r.v_future[mask], cache[mask])               # kept: this step's
+        # The trace's packed velocity: the kept rows, in the plan's index order.
+        rows = kept_rows[:, :, None].expand(-1, -1, cache.shape[-1])
+        assert torch.equal(r.v_future_packed, r.v_future.gather(1, rows))
     actions = [r.v_action for r in records]
     assert all(not torch.equal(a, b) for a, b in zip(actions, actions[1:]))
 

@@ -56,7 +56,9 @@ class StepRecord:
         step: k. kind: ``"full"`` or ``"sparse"``. sigma: sigma_k.
         v_future: (B, F*Ns, C) float32 velocity the sampler used (merged on sparse steps).
         v_action: (B, H, A) float32.
-        v_future_packed: (B, F*K, C) on sparse steps, else ``None``.
+        v_future_packed: (B, F*K, C) on sparse steps, else ``None``: the
+            step's packed velocity, i.e. the rows of v_future at the kept
+            positions (``PackPlan.future_index`` order).
         cached: (B, F*Ns, C) the cache the merge read (sparse steps), else ``None``.
     """
 
@@ -242,7 +244,9 @@ class SparseStep(StepFunction):
 
     ``fn(*inputs(...))`` is the same computation with every tensor it reads
     passed explicitly (sample inputs, the future index, the packed context's
-    tensors). It returns ``(v_future, v_action, v_future_packed (B, F*K, C))``.
+    tensors), with the same outputs. The packed velocity is not an output: it
+    is the merged velocity's kept rows, and as an output a recorded graph
+    would keep a buffer for it (0.36 MiB at cosmos3-edge).
     """
 
     #: Leading inputs that change from step to step (x_future, x_action, sigma,
@@ -265,11 +269,10 @@ class SparseStep(StepFunction):
         x_packed = ops.pack_tokens(x_future, future_index, check_index=False)
         v_packed, v_action = self._velocities(ctx, x_packed, x_action, sigma)
         merged = ops.scatter_merge(v_packed, cached, future_index, check_index=False)
-        return merged, v_action, v_packed
+        return merged, v_action
 
     def __call__(self, x_future, x_action, sigma, cached):
-        merged, v_action, _ = self.fn(*self.inputs(x_future, x_action, sigma, cached))
-        return merged, v_action
+        return self.fn(*self.inputs(x_future, x_action, sigma, cached))
 
 
 class StepRunner:
@@ -500,7 +503,6 @@ class PilotEngine:
         for k in range(self.sampler.num_steps):
             sigma, sigma_next = sigmas[k], sigmas[k + 1]
             full = mode != "sparse" or self.schedule.is_full(k)
-            v_packed = None
             if full and mode == "dense":
                 v_f, v_a = self._runner("dense")(dense_step, dense_step.inputs(x_f, x_a, sigma))
                 full_steps.append(k)
@@ -522,7 +524,7 @@ class PilotEngine:
                 # own memory on top of dense's).
                 result.scores = scores.clone() if runner.reuses_outputs else scores
             else:
-                v_f, v_a, v_packed = self._runner("sparse")(step, step.inputs(x_f, x_a, sigma, cached))
+                v_f, v_a = self._runner("sparse")(step, step.inputs(x_f, x_a, sigma, cached))
             if full and mode != "dense":
                 full_steps.append(k)
                 if mode == "profile":
@@ -532,11 +534,11 @@ class PilotEngine:
                     step = self.build_sparse_step(ctx, result.selection)
                     cached = v_f
             if trace:
-                # Copies: a replayed graph overwrites its outputs (v_f, v_a, v_packed,
-                # and the full step's v_f that is the cache) at its next replay.
+                # Copies: a replayed graph overwrites its outputs (v_f, v_a, and the
+                # full step's v_f that is the cache) at its next replay.
+                v_packed = None if full else ops.pack_tokens(v_f, step.plan.future_index, check_index=False)
                 record = StepRecord(k, "full" if full else "sparse", float(sigma), v_f.clone(), v_a.clone(),
-                                    None if v_packed is None else v_packed.clone(),
-                                    None if full else cached_record)
+                                    v_packed, None if full else cached_record)
                 result.records.append(record)
                 if full:
                     cached_record = record.v_future  # equal to the cache the next sparse steps read
