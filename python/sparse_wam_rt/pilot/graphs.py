@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import torch
+from torch.utils import _pytree as pytree
 
 __all__ = ["BACKENDS", "resolve_backend", "StaticBuffers", "StaticStep", "compile_step"]
 
@@ -236,7 +237,7 @@ class StaticStep:
         self._graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(self._graph, pool=pool), torch.no_grad():
             self._outputs = fn(*self._static)
-        self.buffers.share_outputs([t for t in torch.utils._pytree.tree_leaves(self._outputs)
+        self.buffers.share_outputs([t for t in pytree.tree_leaves(self._outputs)
                                     if isinstance(t, torch.Tensor)])
 
     @property
