@@ -147,8 +147,8 @@ def test_auto_backend_asks_the_runners_for_fallback():
     assert not any(r.fallback for r in explicit.engine.runners.values())
 
 
-def _cuda_policy_and_inputs():
-    policy = make_policy("fastwam-joint", backend="eager")
+def _cuda_policy_and_inputs(**config):
+    policy = make_policy("fastwam-joint", backend="eager", **config)
     policy.model.cuda()
     conditions, noise = inputs_and_noise(policy, batch=2)
     conditions = WAMInputs(conditions.observation.cuda(),
@@ -219,6 +219,27 @@ def test_cuda_graph_backends_match_eager_chunks(backend):
     (full,), (sparse,) = (list(r._executors.values()) for r in (runners["full"], runners["sparse"]))
     assert sparse.static_inputs()[3] is full._outputs[0]
     assert sparse.static_inputs()[0] is full.static_inputs()[0]
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_cuda_graphs_with_a_refresh_step_match_eager_chunks():
+    """A refresh full step mid-chunk replays the full graph, whose velocity
+    output the sparse graph reads in place as its cache: the later sparse
+    steps must then merge with the refresh step's velocity, under its new
+    selection, as eager does."""
+    policy, conditions, noise = _cuda_policy_and_inputs(full_steps=(0, 2))
+    want = policy.sample(conditions, noise=noise, trace=True)
+    policy.engine.config = policy.engine.config.replace(backend="graphs")
+    for _ in range(2):
+        got = policy.sample(conditions, noise=noise, trace=True)
+        assert got.chunk.full_steps == want.chunk.full_steps == (0, 2)
+        assert torch.equal(got.selection, want.selection)
+        for g, w in zip(got.chunk.records, want.chunk.records):
+            assert rel_err(g.v_future, w.v_future) < 1e-4, g.step
+            if g.cached is not None:
+                assert rel_err(g.cached, w.cached) < 1e-4, g.step
+        assert rel_err(got.actions, want.actions) < 1e-4
+    assert policy.engine.runners["full"].recorded == 1 and policy.engine.runners["sparse"].recorded == 1
 
 
 def test_graph_runners_fill_shared_buffers_once_per_chunk():
