@@ -65,7 +65,7 @@ def main(argv=None) -> int:
             what = f"dense step ({ctx.batch} rows)"
         elif args.step == "full":
             step = ProfiledStep(engine.adapter, ctx, engine.dense_attention, engine.sampler,
-                                engine.spec.num_layers, 1)
+                                engine.spec.num_layers, x_f.shape[0])
             full_inputs = step.inputs(x_f, x_a, sigma, engine.alpha(device))
             call = lambda: step.fn(*full_inputs)  # noqa: E731
             what = f"full step, {engine.spec.num_layers} layers scored ({ctx.batch} rows)"

@@ -102,9 +102,8 @@ class StaticBuffers:
     def __init__(self):
         self._seeded: list[tuple[weakref.ref, torch.Tensor]] = []
         self._holds: dict[int, tuple[weakref.ref, int]] = {}  # id(buffer) -> (source, epoch)
-        self._per_call: dict[tuple, torch.Tensor] = {}  # (position, shape, dtype, device) -> buffer
+        self._per_call_buffers: dict[tuple, torch.Tensor] = {}  # (position, shape, dtype, device) -> buffer
         self._outputs: list[weakref.ref] = []  # recorded steps' outputs, read in place
-        self._aliases: list[weakref.ref] = []  # outputs handed out as buffers
         self.epoch = 0
         self.copies = 0  # tensors copied into buffers so far
 
@@ -130,13 +129,12 @@ class StaticBuffers:
         """
         if not private:
             if any(ref() is t for ref in self._outputs):
-                self._aliases.append(weakref.ref(t))
                 return t
             if per_call_position is not None:
                 key = (per_call_position, tuple(t.shape), t.dtype, t.device)
-                if key not in self._per_call:
-                    self._per_call[key] = t.detach().clone()
-                return self._per_call[key]
+                if key not in self._per_call_buffers:
+                    self._per_call_buffers[key] = t.detach().clone()
+                return self._per_call_buffers[key]
             for source, buf in self._seeded:
                 if source() is t:
                     return buf
@@ -150,14 +148,9 @@ class StaticBuffers:
         """Makes ``buf`` hold ``t``'s values (shapes checked by the caller).
 
         ``always``: copy even if ``buf`` holds ``t`` from this epoch already.
-        A buffer that is another step's output takes no other tensor: copying
-        into it would overwrite that step's result.
         """
         if buf.data_ptr() == t.data_ptr():
             return
-        if any(ref() is buf for ref in self._aliases):
-            raise ValueError("this input reads a recorded step's output in place (the tensor it was "
-                             "recorded with); pass that output, got a different tensor")
         held = self._holds.get(id(buf))
         if not always and held is not None and held[0]() is t and held[1] == self.epoch:
             return
@@ -220,6 +213,10 @@ class StaticStep:
                 # pass different tensors there, so each slot needs its own buffer.
                 buf = self.buffers.adopt(t, private=True)
             self._static.append(buf)
+        # Slots whose buffer is another step's output (adopt returned the input
+        # itself): they take no other tensor, since copying into one would
+        # overwrite that step's result.
+        self._in_place = [buf is t for buf, t in zip(self._static, inputs)]
         self.captured = bool(capture)
         self.replays = 0
         self._graph = None
@@ -255,6 +252,9 @@ class StaticStep:
                 raise ValueError(
                     f"input {i} must be {spec.shape} {spec.dtype} on {spec.device} as at capture, "
                     f"got {tuple(t.shape)} {t.dtype} on {t.device}")
+            if self._in_place[i] and t.data_ptr() != self._static[i].data_ptr():
+                raise ValueError(f"input {i} reads a recorded step's output in place (the tensor it was "
+                                 "recorded with); pass that output, got a different tensor")
         for i, (buf, t) in enumerate(zip(self._static, inputs)):
             self.buffers.fill(buf, t, always=i < self._per_call)
 
