@@ -11,9 +11,11 @@ grouped by their innermost allocation frame inside sparse_wam_rt
 (file:line function), and the sites where the two differ are printed,
 largest difference first, with the totals and the peaks. Then the same for
 what was live at each policy's peak, rebuilt from the allocator's trace of
-allocations and frees (peak_from_trace), with the allocation that set it:
-this is what decides the "sparse peak <= dense peak" comparison of
-bench/e2e.py.
+allocations and frees (peak_from_trace), with the allocation that set it,
+twice: over the whole run (the first chunk records the graphs: the capture's
+peak) and over the last chunk alone (the steady-state peak, which is what
+bench/e2e.py's timed "peak" reads and the "sparse peak <= dense peak"
+comparison is made on).
 Diagnostics only: recording stacks slows every allocation, so do not time
 anything here.
 """
@@ -104,15 +106,28 @@ def allocator_state() -> tuple[dict, list[dict]]:
 
 
 def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> dict:
-    """Runs ``chunks`` chunks on a fresh policy; the allocator's view afterwards."""
+    """Runs ``chunks`` chunks on a fresh policy; the allocator's view afterwards.
+
+    ``at_peak`` is rebuilt over the whole run (the first chunk records the
+    graphs, so that is the capture's peak); ``at_chunk_peak`` over the last
+    chunk alone, with the previous chunk's output dropped first, as
+    bench/e2e.py's timed chunks run: the steady-state peak that its "peak"
+    column reads.
+    """
     gc.collect()
     torch.cuda.empty_cache()
     torch.cuda.reset_peak_memory_stats()
     start_live, start_trace = allocator_state()
     policy = enable(model, config)
     noise = policy.engine.initial_noise(1, torch.Generator().manual_seed(2))
-    for _ in range(chunks):
-        out = policy.sample(inputs, noise=noise) if sparse else policy.sample_dense(inputs, noise=noise)
+    run = (lambda: policy.sample(inputs, noise=noise)) if sparse else \
+          (lambda: policy.sample_dense(inputs, noise=noise))
+    for _ in range(chunks - 1):
+        run()
+    gc.collect()
+    torch.cuda.synchronize()
+    chunk_live, chunk_trace = allocator_state()
+    out = run()
     del out
     gc.collect()
     torch.cuda.synchronize()
@@ -121,8 +136,10 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> d
     result = dict(sites=by_site(live), allocated=torch.cuda.memory_allocated(),
                   peak_allocated=torch.cuda.max_memory_allocated(),
                   peak_reserved=torch.cuda.max_memory_reserved(),
-                  at_peak=None if truncated else peak_from_trace(start_live, events[len(start_trace):]))
-    del policy
+                  at_peak=None if truncated else peak_from_trace(start_live, events[len(start_trace):]),
+                  at_chunk_peak=None if truncated or chunks < 2
+                  else peak_from_trace(chunk_live, events[len(chunk_trace):]))
+    del policy, run
     return result
 
 
@@ -173,10 +190,14 @@ def main(argv=None) -> int:
         if dense["at_peak"] is None or sparse["at_peak"] is None:
             print(f"  at the peaks: the allocator trace filled its {TRACE_ENTRIES} entries; not rebuilt")
             continue
-        dp, sp = dense["at_peak"], sparse["at_peak"]
-        print(f"  at the peaks (rebuilt from the trace: dense {mib(dp['peak'])}, sparse {mib(sp['peak'])};"
-              f" reached by dense {dp['setter']}, sparse {sp['setter']}):")
-        print_site_diff(dp["sites"], sp["sites"], args.top)
+        for key, what in (("at_peak", "at the peaks of the whole run (the capture's)"),
+                          ("at_chunk_peak", "at the peaks of the last chunk (the timed, steady-state peak)")):
+            dp, sp = dense[key], sparse[key]
+            if dp is None or sp is None:
+                continue
+            print(f"  {what}, rebuilt from the trace: dense {mib(dp['peak'])}, sparse {mib(sp['peak'])}"
+                  f" ({mib(sp['peak'] - dp['peak'])}); reached by dense {dp['setter']}, sparse {sp['setter']}:")
+            print_site_diff(dp["sites"], sp["sites"], args.top)
     torch.cuda.memory._record_memory_history(enabled=None)
     return 0
 
