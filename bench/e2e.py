@@ -21,8 +21,8 @@ must reproduce eager sparse inference). The FLOPs-ideal speedup is dense FLOPs /
 matched speedup / ideal.
 
 Pilot's own overhead per chunk (scoring of every layer, selection, packing:
-the index map, the packed context and one pack per sparse step, and the
-merge of every sparse step) is timed by running those pieces alone on the
+the index maps, then per sparse step the latents and the context's
+per-token tables, and the merge of every sparse step) is timed by running those pieces alone on the
 chunk's own tensors, and reported as % of the Sparse-WAM chunk.
 """
 
@@ -83,9 +83,10 @@ def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
                 ops.action_future_scores(cap["q_act"], cap["k_fut"], cap["lse"], alpha, scale=cap["scale"])
 
         def packing():
-            engine.build_sparse_step(ctx, selection)
+            plan = engine.build_sparse_step(ctx, selection).plan
             for _ in range(sparse_steps):
                 ops.pack_tokens(x_f, index, check_index=False)
+                plan.pack_context(ctx)
 
         def merging():
             for _ in range(sparse_steps):

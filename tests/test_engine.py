@@ -109,7 +109,10 @@ def test_pack_plan_indices_and_context(batch):
     assert torch.equal(plan.row_future_index[:B], plan.row_future_index[B:])
     # The batch-1 rotary table is packed once where every row keeps the same
     # positions (one sample), else once per forward row.
-    rope = step.context.tokens["rope"].data
+    rope = plan.pack_context(ctx).tokens["rope"].data
+    # The step packs that context itself, from the full context's tensors.
+    assert step.context is ctx
+    assert any(t is ctx.tokens["rope"].data for t in step.context_tensors())
     assert ctx.tokens["rope"].data.shape[0] == 1
     assert rope.shape == (1 if B == 1 else 2 * B, eng.packed_layout.total, *rope.shape[2:])
     full = ctx.tokens["rope"].data[0]

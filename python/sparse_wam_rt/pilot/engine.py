@@ -4,9 +4,10 @@ One action chunk, T flow-matching steps:
 
     full step  : dense forward of every branch; the conditional branch is
                  profiled in every layer -> scores (B, L, F, Ns)   [ProfiledStep]
-                 -> select_tokens -> PackPlan -> packed context (once)
+                 -> select_tokens -> PackPlan (index maps, once)
                  -> cache the future velocity
-    sparse step: pack the future latents, forward the packed sequence,
+    sparse step: pack the future latents and the context's per-token
+                 tables, forward the packed sequence,
                  merge: kept rows from this step, the others from the cache
     every step : Euler update of all future latents and of the actions
 
@@ -35,7 +36,7 @@ from ..adapters.base import TokenContext, WAMAdapter
 from .attention import LayoutAttention
 from .config import SparseConfig
 from .graphs import StaticBuffers, StaticStep, compile_step, resolve_backend
-from .packing import PackPlan, check_context
+from .packing import PackPlan, check_context, pack_context
 from .profiling import ScoreProfiler
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
 
@@ -243,29 +244,39 @@ class SparseStep(StepFunction):
     the merge with the cache.
 
     ``fn(*inputs(...))`` is the same computation with every tensor it reads
-    passed explicitly (sample inputs, the future index, the packed context's
-    tensors), with the same outputs. The packed velocity is not an output: it
-    is the merged velocity's kept rows, and as an output a recorded graph
-    would keep a buffer for it (0.36 MiB at cosmos3-edge).
+    passed explicitly (sample inputs, the future index, the context indices
+    of :meth:`PackPlan.context_indices`, the full context's tensors), with the
+    same outputs. It packs the context itself (:func:`pack_context`): a
+    recorded graph then reads the very context buffers of the full step's
+    graph, and its packed tables are scratch of the graph's pool (at
+    cosmos3-edge that is 0.93 MiB of rotary table not kept twice). The packed
+    velocity is not an output: it is the merged velocity's kept rows, and as
+    an output a recorded graph would keep a buffer for it (0.36 MiB at
+    cosmos3-edge).
     """
 
     #: Leading inputs that change from step to step (x_future, x_action, sigma,
-    #: cached); the index and the packed context change once per chunk.
+    #: cached); the indices and the context change once per chunk.
     per_step_inputs = 4
-    chunk_tensors = StepFunction.chunk_tensors + ("plan",)
+    chunk_tensors = StepFunction.chunk_tensors + ("plan", "_context_index")
 
     def __init__(self, adapter: WAMAdapter, plan: PackPlan, context: TokenContext,
                  attention: LayoutAttention, sampler: SamplerConfig):
         super().__init__(adapter, context, attention, sampler)
         self.plan = plan
+        self._future = plan.layout.future.name
+        self._context_index = plan.context_indices(context)
+        self._num_context_index = len(self._context_index)
 
     def inputs(self, x_future, x_action, sigma, cached) -> list[torch.Tensor]:
         """The flat tensor inputs of :meth:`fn`."""
-        return [x_future, x_action, sigma, cached, self.plan.future_index, *self.context_tensors()]
+        return [x_future, x_action, sigma, cached, self.plan.future_index, *self._context_index,
+                *self.context_tensors()]
 
-    def fn(self, x_future, x_action, sigma, cached, future_index, *context_tensors):
+    def fn(self, x_future, x_action, sigma, cached, future_index, *tensors):
         """The step (see class docstring); every tensor it reads is an argument."""
-        ctx = self._context(context_tensors)
+        n = self._num_context_index
+        ctx = pack_context(self._context(tensors[n:]), self._future, tensors[:n])
         x_packed = ops.pack_tokens(x_future, future_index, check_index=False)
         v_packed, v_action = self._velocities(ctx, x_packed, x_action, sigma)
         merged = ops.scatter_merge(v_packed, cached, future_index, check_index=False)
@@ -460,9 +471,9 @@ class PilotEngine:
                                  informative_layers=c.informative_layers, cv_penalty=float(c.cv_penalty))
 
     def build_sparse_step(self, ctx: TokenContext, selection: torch.Tensor) -> SparseStep:
-        """Index maps, packed context and the step function of one selection."""
+        """Index maps and the step function of one selection, on the chunk's context."""
         plan = PackPlan(self.layout, selection, self.sampler.branches)
-        return SparseStep(self.adapter, plan, plan.pack_context(ctx), self.packed_attention, self.sampler)
+        return SparseStep(self.adapter, plan, ctx, self.packed_attention, self.sampler)
 
     # -- the chunk loop --------------------------------------------------------
 

@@ -7,8 +7,10 @@ per chunk by default) from ``select_tokens``' output. It holds
   ``f * Ns + j`` for every kept position j of frame f (frame-major, ascending
   within a frame, so the packed future segment is itself frame-major);
 * per-span sequence indices for the context's per-token tensors (rotary
-  tables, position ids, per-token flags), gathered once into a packed
-  :class:`TokenContext` that every layer and every sparse step reuses.
+  tables, position ids, per-token flags): :func:`pack_context` gathers them
+  into the packed :class:`TokenContext` that every layer of a sparse step
+  reads. A sparse step gathers them itself, from the full context, so that a
+  recorded graph keeps no packed copy of the context next to the full one.
 
 Guidance branches share the conditional branch's selection: their rows use
 the same indices. Everything is index arithmetic on the device: no host
@@ -23,7 +25,7 @@ from .. import ops
 from ..adapters.base import TokenContext, TokenTensor
 from ..adapters.layout import TokenLayout
 
-__all__ = ["PackPlan", "check_context"]
+__all__ = ["PackPlan", "check_context", "pack_context"]
 
 
 def check_context(ctx: TokenContext, layout: TokenLayout, what: str = "context") -> None:
@@ -97,31 +99,61 @@ class PackPlan:
             self._span_index[span] = torch.cat(parts, dim=1)
         return self._span_index[span]
 
-    def pack_context(self, ctx: TokenContext) -> TokenContext:
-        """The packed context: per-token tensors over the future segment gathered once."""
+    def context_indices(self, ctx: TokenContext) -> list[torch.Tensor]:
+        """int64 sequence indices of the context's per-token tensors that cover
+        the future segment, in ``ctx.tokens`` order (what :func:`pack_context`
+        takes): (B*branches, packed span length) each, or (1, ...) for a table
+        shared by every row when there is one sample (every row then keeps
+        the same positions)."""
         rows = self.row_future_index.shape[0]
         if ctx.batch != rows:
             raise ValueError(f"context has {ctx.batch} rows, the plan expects B * branches = {rows}")
         fut = self.layout.future.name
-        tokens = {}
-        for name, tt in ctx.tokens.items():
-            if fut not in tt.span:
-                tokens[name] = tt
-                continue
-            index = self.span_index(tt.span)
-            if tt.data.shape[0] == 1 and self.batch == 1:
-                # A table shared by every row (rotary positions) and one sample: every
-                # row keeps the same positions, so one packed row serves them all (the
-                # guidance branches then share it, as they share the dense table).
-                data, index = tt.data, index[:1]
-            else:
-                data = tt.data.expand(rows, *tt.data.shape[1:])
-            flat = data.reshape(data.shape[0], data.shape[1], -1)
-            packed = ops.pack_tokens(flat, index, check_index=False)
-            tokens[name] = TokenTensor(packed.reshape(data.shape[0], packed.shape[1], *data.shape[2:]), tt.span)
-        return TokenContext(tokens=tokens, extras=ctx.extras, batch=ctx.batch)
+        indices = []
+        for tt in ctx.tokens.values():
+            if fut in tt.span:
+                index = self.span_index(tt.span)
+                indices.append(index[:1] if tt.data.shape[0] == 1 and self.batch == 1 else index)
+        return indices
+
+    def pack_context(self, ctx: TokenContext) -> TokenContext:
+        """The packed context of this selection (see :func:`pack_context`)."""
+        return pack_context(ctx, self.layout.future.name, self.context_indices(ctx))
 
     def kept_mask(self) -> torch.Tensor:
         """bool (B, F*Ns): the retained-position mask M."""
         mask = torch.zeros(self.batch, self.layout.future.length, dtype=torch.bool, device=self.future_index.device)
         return mask.scatter_(1, self.future_index, True)
+
+
+def pack_context(ctx: TokenContext, future: str, indices) -> TokenContext:
+    """The context of the packed sequence.
+
+    Args:
+        ctx: the full context.
+        future: the name of the future segment.
+        indices: :meth:`PackPlan.context_indices` of ``ctx``, one index per
+            per-token tensor whose span covers ``future``.
+
+    Returns:
+        ``ctx`` with each of those tensors gathered at its index (a table of
+        batch 1 is read by every row of an index with several rows); the
+        other tensors and the extras as they are. Only views and
+        ``pack_tokens``: a sparse step calls this inside its traced function,
+        so the packed tables are a graph's scratch, not buffers it keeps.
+    """
+    tokens, rest = {}, iter(indices)
+    for name, tt in ctx.tokens.items():
+        if future not in tt.span:
+            tokens[name] = tt
+            continue
+        index = next(rest, None)
+        if index is None:
+            raise ValueError(f"pack_context: no index for context tensor {name!r} (got {len(indices)} indices)")
+        data = tt.data if tt.data.shape[0] == index.shape[0] else tt.data.expand(index.shape[0], *tt.data.shape[1:])
+        flat = data.reshape(data.shape[0], data.shape[1], -1)
+        packed = ops.pack_tokens(flat, index, check_index=False)
+        tokens[name] = TokenTensor(packed.reshape(data.shape[0], packed.shape[1], *data.shape[2:]), tt.span)
+    if next(rest, None) is not None:
+        raise ValueError(f"pack_context: {len(indices)} indices for fewer context tensors over {future!r}")
+    return TokenContext(tokens=tokens, extras=ctx.extras, batch=ctx.batch)
