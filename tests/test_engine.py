@@ -156,6 +156,8 @@ def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
     policy = make_policy("tiny", num_steps=4, full_steps=(0, 2))
     inputs, noise = inputs_and_noise(policy)
     fresh = policy.sample(inputs, noise=noise, trace=True).chunk
+    with torch.inference_mode():
+        fresh_profile = policy.engine.run_chunk(inputs, noise, mode="profile")
 
     plain_call = StepRunner.__call__
     outputs = {}  # (runner, step type) -> the buffers a graph would own
@@ -171,9 +173,16 @@ def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
     monkeypatch.setattr(StepRunner, "reuses_outputs", property(lambda self: True))  # as graphs report
     first = policy.sample(inputs, noise=noise, trace=True).chunk
     other = (torch.randn_like(noise[0]), torch.randn_like(noise[1]))
+    with torch.inference_mode():
+        first_profile = policy.engine.run_chunk(inputs, noise, mode="profile")
     policy.sample(inputs, noise=other, trace=True)  # overwrites every buffer again
+    with torch.inference_mode():
+        policy.engine.run_chunk(inputs, other, mode="profile")
     assert [r.kind for r in first.records] == ["full", "sparse", "full", "sparse"]
     assert torch.equal(first.scores, fresh.scores)
+    assert len(first_profile.step_scores) == len(fresh_profile.step_scores) == 4
+    assert all(torch.equal(a, b) for a, b in zip(first_profile.step_scores, fresh_profile.step_scores))
+    assert torch.equal(first_profile.scores, fresh_profile.scores)
     for got, want in zip(first.records, fresh.records):
         for name in ("v_future", "v_action", "v_future_packed", "cached"):
             a, b = getattr(got, name), getattr(want, name)

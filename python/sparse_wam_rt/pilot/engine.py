@@ -511,6 +511,7 @@ class PilotEngine:
         # full steps build their own, profiled one.
         dense_step = DenseStep(self.adapter, ctx, self.dense_attention, self.sampler) if mode == "dense" else None
         full_steps, step, cached, profiled, cached_record = [], None, None, None, None
+        scores_are_a_buffer = False
         for k in range(self.sampler.num_steps):
             sigma, sigma_next = sigmas[k], sigmas[k + 1]
             full = mode != "sparse" or self.schedule.is_full(k)
@@ -529,17 +530,17 @@ class PilotEngine:
                     profiled = ProfiledStep(self.adapter, ctx, self.dense_attention, self.sampler,
                                             self.spec.num_layers, batch)
                 runner = self._runner("full")
-                v_f, v_a, scores = runner(profiled, profiled.inputs(x_f, x_a, sigma, self.alpha(x_f.device)))
-                # A replayed graph overwrites its outputs at the next replay: keep a
-                # copy then (only then: a second (B, L, F, Ns) map is Sparse-WAM's
-                # own memory on top of dense's).
-                result.scores = scores.clone() if runner.reuses_outputs else scores
+                v_f, v_a, result.scores = runner(profiled, profiled.inputs(x_f, x_a, sigma, self.alpha(x_f.device)))
+                # A replayed graph rewrites its outputs at every replay: the result
+                # gets its own copy of the scores, at the end of the chunk (a copy
+                # made here would sit next to the graph's through every step).
+                scores_are_a_buffer = runner.reuses_outputs
             else:
                 v_f, v_a = self._runner("sparse")(step, step.inputs(x_f, x_a, sigma, cached))
             if full and mode != "dense":
                 full_steps.append(k)
                 if mode == "profile":
-                    result.step_scores.append(result.scores)
+                    result.step_scores.append(result.scores.clone() if scores_are_a_buffer else result.scores)
                 if mode == "sparse":
                     result.selection = self.select(result.scores)
                     step = self.build_sparse_step(ctx, result.selection)
@@ -555,5 +556,7 @@ class PilotEngine:
                     cached_record = record.v_future  # equal to the cache the next sparse steps read
             x_f = euler_update(x_f, v_f, sigma, sigma_next)
             x_a = euler_update(x_a, v_a, sigma, sigma_next)
+        if scores_are_a_buffer:
+            result.scores = result.scores.clone()
         result.actions, result.future, result.full_steps = x_a, x_f, tuple(full_steps)
         return result
