@@ -29,6 +29,10 @@ at::Tensor pack_tokens_cpu(const at::Tensor& x, const at::Tensor& index);
 // packed (B,M,D), cached (B,N,D), index (B,M) -> (B,N,D).
 at::Tensor scatter_merge_cpu(const at::Tensor& packed, const at::Tensor& cached,
                              const at::Tensor& index);
+// The same merge written into cached itself: cached[b, index[b,m]] = packed[b,m];
+// index rows distinct.
+void scatter_merge_inplace_cpu(const at::Tensor& packed, const at::Tensor& cached,
+                               const at::Tensor& index);
 
 #ifdef SPARSE_WAM_RT_WITH_CUDA
 // ---- CUDA (csrc/cuda): same contracts, launched on the current stream. ------
@@ -41,6 +45,8 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
 at::Tensor pack_tokens_cuda(const at::Tensor& x, const at::Tensor& index);
 at::Tensor scatter_merge_cuda(const at::Tensor& packed, const at::Tensor& cached,
                               const at::Tensor& index);
+void scatter_merge_inplace_cuda(const at::Tensor& packed, const at::Tensor& cached,
+                                const at::Tensor& index);
 #endif
 
 }  // namespace sparse_wam_rt

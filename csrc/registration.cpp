@@ -23,6 +23,8 @@ TORCH_LIBRARY(sparse_wam_rt, m) {
         "float cv_penalty) -> Tensor");
   m.def("pack_tokens(Tensor x, Tensor index) -> Tensor");
   m.def("scatter_merge(Tensor packed, Tensor cached, Tensor index) -> Tensor");
+  // In place: cached becomes what scatter_merge returns; only the M kept rows move.
+  m.def("scatter_merge_(Tensor packed, Tensor(a!) cached, Tensor index) -> ()");
 }
 
 TORCH_LIBRARY_IMPL(sparse_wam_rt, CPU, m) {
@@ -31,6 +33,7 @@ TORCH_LIBRARY_IMPL(sparse_wam_rt, CPU, m) {
   m.impl("select_tokens", &sparse_wam_rt::select_tokens_cpu);
   m.impl("pack_tokens", &sparse_wam_rt::pack_tokens_cpu);
   m.impl("scatter_merge", &sparse_wam_rt::scatter_merge_cpu);
+  m.impl("scatter_merge_", &sparse_wam_rt::scatter_merge_inplace_cpu);
 }
 
 #ifdef SPARSE_WAM_RT_WITH_CUDA
@@ -40,5 +43,6 @@ TORCH_LIBRARY_IMPL(sparse_wam_rt, CUDA, m) {
   m.impl("select_tokens", &sparse_wam_rt::select_tokens_cuda);
   m.impl("pack_tokens", &sparse_wam_rt::pack_tokens_cuda);
   m.impl("scatter_merge", &sparse_wam_rt::scatter_merge_cuda);
+  m.impl("scatter_merge_", &sparse_wam_rt::scatter_merge_inplace_cuda);
 }
 #endif

@@ -172,7 +172,7 @@ import re, sys
 text = open(sys.argv[1]).read()
 for block in re.split(r"\n\s*Function : ", text)[1:]:
     name = block.split("\n", 1)[0].strip()
-    if not any(k in name for k in ("scores_mma_kernelI13__nv_bfloat16Li4ELi2ELb1", "merge_kernelI5uint4l", "pack_kernelI5uint4l")):
+    if not any(k in name for k in ("scores_mma_kernelI13__nv_bfloat16Li4ELi2ELb1", "merge_kernelI5uint4Li12El", "row_copy_kernelI5uint4Li12El")):
         continue
     pats = dict(HMMA=r"HMMA", LDG128=r"LDG\.E[.A-Z0-9_]*\.128", STG128=r"STG\.E[.A-Z0-9_]*\.128",
                 LDL_STL=r"\b(?:LDL|STL)\b", EX2=r"MUFU\.EX2")

@@ -49,10 +49,12 @@ for D, dtype in ((24, torch.bfloat16), (7, torch.float16), (16, torch.float32)):
         idx = torch.stack([torch.randperm(50, device=dev)[:20] for _ in range(2)]).to(idt)
         p = swr.pack_tokens(x, idx)
         swr.scatter_merge(p, x, idx)
+        swr.scatter_merge_(p, x.clone(), idx)
         bad = idx.clone()
         bad[0, 0], bad[1, 3] = 57, -2                 # out of range: must be skipped
         p = torch.ops.sparse_wam_rt.pack_tokens(x, bad)
         torch.ops.sparse_wam_rt.scatter_merge(p, x, bad)
+        torch.ops.sparse_wam_rt.scatter_merge_(p, x.clone(), bad)
 # The wide copy paths: K = 12 units per lane (D 3072 bf16), multi-segment rows
 # (D 4104 bf16, 2052 fp32), and the few-rows regime (K = 4), with bad indices too.
 for B, N, M, D, dtype in ((2, 300, 180, 3072, torch.bfloat16), (1, 64, 33, 4104, torch.bfloat16),
@@ -61,10 +63,12 @@ for B, N, M, D, dtype in ((2, 300, 180, 3072, torch.bfloat16), (1, 64, 33, 4104,
     idx = torch.stack([torch.randperm(N, device=dev)[:M] for _ in range(B)])
     p = swr.pack_tokens(x, idx)
     swr.scatter_merge(p, x, idx)
+    swr.scatter_merge_(p, x.clone(), idx)
     bad = idx.clone()
     bad[0, 0], bad[0, -1] = N + 5, -1
     p = torch.ops.sparse_wam_rt.pack_tokens(x, bad)
     torch.ops.sparse_wam_rt.scatter_merge(p, x, bad)
+    torch.ops.sparse_wam_rt.scatter_merge_(p, x.clone(), bad)
 # select_tokens at the paper's Edge shape, with 16 frames in bf16,
 swr.select_tokens(torch.rand(2, 28, 8, 340, device=dev), core=80, anchors=104, informative_layers=6)
 swr.select_tokens(torch.rand(1, 6, 16, 97, device=dev).bfloat16(), core=20, anchors=30, informative_layers=4)
@@ -75,5 +79,9 @@ swr.select_tokens(torch.rand(1, 2, 1, 30000, device=dev), core=900, anchors=700)
 x = torch.randn(3, 40, 66, device=dev).to(torch.bfloat16)[..., 1:65].transpose(0, 1).contiguous().transpose(0, 1)
 idx = torch.randint(0, 40, (3, 11), device=dev)
 swr.pack_tokens(x, idx)
+# The in-place merge into a cache whose rows are not contiguous (written through a copy).
+cache = torch.randn(3, 40, 8, device=dev).transpose(1, 2).contiguous().transpose(1, 2)
+idx = torch.stack([torch.randperm(40, device=dev)[:11] for _ in range(3)])
+swr.scatter_merge_(torch.randn(3, 11, 8, device=dev), cache, idx)
 torch.cuda.synchronize()
 print("sanitize: ok")

@@ -384,6 +384,22 @@ def rows_perm(g, B, N, M):
     return torch.stack([torch.randperm(N, generator=g)[:M] for _ in range(B)])
 
 
+def both_merges(fresh, cached, idx, *, raw=False):
+    """The merge of ``fresh`` into ``cached`` at ``idx`` both ways: as a new
+    tensor (``cached`` must stay as it was) and written in place into a copy
+    of ``cached``. ``raw``: through torch.ops, without the Python checks."""
+    merge, merge_ = ((torch.ops.sparse_wam_rt.scatter_merge, torch.ops.sparse_wam_rt.scatter_merge_) if raw
+                     else (swr.scatter_merge, swr.scatter_merge_))
+    before = cached.clone()
+    poison_allocator(cached.numel() * cached.element_size())
+    merged = merge(fresh, cached, idx)
+    assert torch.equal(cached, before), "scatter_merge must not modify cached"
+    assert merged.is_contiguous()
+    in_place = cached.clone()
+    merge_(fresh, in_place, idx)
+    return merged, in_place
+
+
 @pytest.mark.parametrize("dtype", FLOATS)
 @pytest.mark.parametrize("D", [3072, 8, 7, 1, 130])
 @pytest.mark.parametrize("index_dtype", [torch.int64, torch.int32])
@@ -395,13 +411,8 @@ def test_pack_merge_vs_reference(g, dtype, D, index_dtype):
     packed = swr.pack_tokens(x.to(CUDA), idx.to(CUDA))
     assert torch.equal(packed.cpu(), ref.pack_tokens(x, idx.long()))
     fresh = torch.randn(B, M, D, generator=g).to(dtype)
-    cached = x.to(CUDA)
-    before = cached.clone()
-    poison_allocator(B * N * D * x.element_size())
-    merged = swr.scatter_merge(fresh.to(CUDA), cached, idx.to(CUDA))
-    assert torch.equal(cached, before)
-    assert merged.is_contiguous()
-    assert torch.equal(merged.cpu(), ref.scatter_merge(fresh, x, idx.long()))
+    for merged in both_merges(fresh.to(CUDA), x.to(CUDA), idx.to(CUDA)):
+        assert torch.equal(merged.cpu(), ref.scatter_merge(fresh, x, idx.long()))
 
 
 def test_pack_merge_strided_and_misaligned(g):
@@ -417,8 +428,17 @@ def test_pack_merge_strided_and_misaligned(g):
         assert torch.equal(got, ref.pack_tokens(view, idx.to(CUDA)))
         fresh = torch.randn(B, M, D, generator=g).to(torch.bfloat16).to(CUDA)
         fresh_view = torch.cat([fresh, fresh[..., :1]], -1)[..., :D]  # strided packed too
+        want = ref.scatter_merge(fresh_view, view, idx.to(CUDA))
         merged = swr.scatter_merge(fresh_view, view, idx.to(CUDA))
-        assert torch.equal(merged, ref.scatter_merge(fresh_view, view, idx.to(CUDA)))
+        assert torch.equal(merged, want)
+        # In place into the strided view itself: its rows change, nothing around them.
+        base = view.base.clone()
+        target = base.as_strided(view.shape, view.stride(), view.storage_offset())
+        swr.scatter_merge_(fresh_view, target, idx.to(CUDA))
+        assert torch.equal(target, want)
+        untouched = torch.ones_like(base, dtype=torch.bool)
+        untouched.as_strided(view.shape, view.stride(), view.storage_offset()).fill_(False)
+        assert torch.equal(base[untouched], view.base[untouched])
 
 
 # (dtype, D) -> the copy path packing.cu's copy_plan picks when the call has at
@@ -467,11 +487,8 @@ def test_pack_merge_every_copy_path(g, dtype, D, rows):
         poison_allocator(B * M * D * x.element_size())
         packed = swr.pack_tokens(x, idx)
         assert torch.equal(packed, ref.pack_tokens(x, idx.long()))
-        before = x.clone()
-        poison_allocator(B * N * D * x.element_size())
-        merged = swr.scatter_merge(fresh, x, idx)
-        assert torch.equal(x, before)
-        assert torch.equal(merged, ref.scatter_merge(fresh, x, idx.long()))
+        for merged in both_merges(fresh, x, idx):
+            assert torch.equal(merged, ref.scatter_merge(fresh, x, idx.long()))
 
 
 @pytest.mark.parametrize("B,N,M", [(1, 1, 1), (3, 1, 1), (2, 5, 5), (2, 9, 0), (1, 2000, 2000), (2, 2, 1)])
@@ -485,10 +502,10 @@ def test_pack_merge_edge_sizes(g, B, N, M, dtype, D):
     assert packed.shape == (B, M, D)
     assert torch.equal(packed, ref.pack_tokens(x, idx))
     fresh = torch.randn(B, M, D, generator=g).to(dtype).to(CUDA)
-    poison_allocator(B * N * D * x.element_size())
-    merged = swr.scatter_merge(fresh, x, idx)
-    assert torch.equal(merged, ref.scatter_merge(fresh, x, idx))
-    assert torch.equal(swr.scatter_merge(packed, x, idx), x)  # round trip
+    for merged in both_merges(fresh, x, idx):
+        assert torch.equal(merged, ref.scatter_merge(fresh, x, idx))
+    for merged in both_merges(packed, x, idx):
+        assert torch.equal(merged, x)  # round trip
 
 
 @pytest.mark.parametrize("rows", ["many", "few"])
@@ -503,8 +520,13 @@ def test_pack_merge_strided_wide_rows(g, rows):
     poison_allocator(B * M * D * 2)
     assert torch.equal(swr.pack_tokens(view, idx), ref.pack_tokens(view, idx))
     fresh = torch.randn(B, M, D + 8, generator=g).to(torch.bfloat16).to(CUDA)[..., :D]
+    want = ref.scatter_merge(fresh, view, idx)
     poison_allocator(B * N * D * 2)
-    assert torch.equal(swr.scatter_merge(fresh, view, idx), ref.scatter_merge(fresh, view, idx))
+    assert torch.equal(swr.scatter_merge(fresh, view, idx), want)
+    base = padded.clone()
+    target = base[..., 8:].transpose(0, 1)
+    swr.scatter_merge_(fresh, target, idx)
+    assert torch.equal(target, want) and torch.equal(base[..., :8], padded[..., :8])
 
 
 @pytest.mark.parametrize("D", [3072, 4104, 7])
@@ -521,10 +543,10 @@ def test_out_of_range_indices_on_wide_rows(g, D):
         assert torch.equal(packed[ok], x[bs[ok], idx[ok]])
         assert (packed[~ok] == 0).all()
         fresh = torch.randn(B, M, D, generator=g).to(torch.bfloat16).to(CUDA)
-        merged = torch.ops.sparse_wam_rt.scatter_merge(fresh, x, idx)
         expect = x.clone()
         expect[bs[ok], idx[ok]] = fresh[ok]
-        assert torch.equal(merged, expect)
+        for merged in both_merges(fresh, x, idx, raw=True):
+            assert torch.equal(merged, expect)
 
 
 def test_out_of_range_indices_are_skipped_not_touched(g):
@@ -537,14 +559,14 @@ def test_out_of_range_indices_are_skipped_not_touched(g):
     assert torch.equal(packed[ok], x[torch.arange(2, device=CUDA)[:, None].expand_as(idx)[ok], idx[ok]])
     assert (packed[~ok] == 0).all()
     fresh = torch.randn(2, 4, 16, generator=g).to(CUDA)
-    merged = torch.ops.sparse_wam_rt.scatter_merge(fresh, x, idx)
     expect = x.clone()
     for b in range(2):
         for m in range(4):
             n = int(idx[b, m])
             if 0 <= n < 10:
                 expect[b, n] = fresh[b, m]
-    assert torch.equal(merged, expect)
+    for merged in both_merges(fresh, x, idx, raw=True):
+        assert torch.equal(merged, expect)
 
 
 def test_merge_repeated_index_is_deterministic(g):
@@ -555,6 +577,13 @@ def test_merge_repeated_index_is_deterministic(g):
     for _ in range(3):
         merged = torch.ops.sparse_wam_rt.scatter_merge(fresh, x, idx)
         assert torch.equal(merged[0, 5], fresh[0, 1]) and torch.equal(merged[0, 1], fresh[0, 2])
+    # In place, one of the repeated rows lands (which one is unspecified), whole.
+    in_place = x.clone()
+    torch.ops.sparse_wam_rt.scatter_merge_(fresh, in_place, idx)
+    assert any(torch.equal(in_place[0, 5], fresh[0, m]) for m in (0, 1))
+    assert torch.equal(in_place[0, 1], fresh[0, 2])
+    keep = [n for n in range(8) if n not in (1, 5)]
+    assert torch.equal(in_place[0, keep], x[0, keep])
 
 
 # --------------------------------------------------------------------------
@@ -580,7 +609,8 @@ def test_cuda_graph_capture_and_replay(g):
         flat = (sel + torch.arange(F, device=CUDA)[None, :, None] * Ns).reshape(B, M)
         packed = swr.pack_tokens(t["lat"], flat, check_index=False)
         merged = swr.scatter_merge(t["vel"], t["lat"], flat, check_index=False)
-        return scores, sel, packed, merged
+        in_place = swr.scatter_merge_(t["vel"], t["lat"].clone(), flat, check_index=False)
+        return scores, sel, packed, merged, in_place
 
     static = make_inputs()
     s = torch.cuda.Stream()
@@ -601,5 +631,5 @@ def test_cuda_graph_capture_and_replay(g):
         graph.replay()
         torch.cuda.synchronize()
         eager = step(fresh)
-        for name, a, e in zip(("scores", "select", "pack", "merge"), outs, eager):
+        for name, a, e in zip(("scores", "select", "pack", "merge", "merge in place"), outs, eager):
             assert torch.equal(a, e), f"{name} differs after replay {trial}"

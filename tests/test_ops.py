@@ -330,7 +330,39 @@ def test_pack_and_merge_match_reference(device, gen, dtype, index_dtype, D):
     before = cached.clone()
     merged = swr.scatter_merge(fresh.to(device), cached, index.to(device))
     assert torch.equal(cached, before), "scatter_merge must not modify cached"
-    assert torch.equal(merged.cpu(), ref.scatter_merge(fresh, x, index.long()))
+    want = ref.scatter_merge(fresh, x, index.long())
+    assert torch.equal(merged.cpu(), want)
+    # In place: the same rows, written into cached itself.
+    assert swr.scatter_merge_(fresh.to(device), cached, index.to(device)) is cached
+    assert torch.equal(cached.cpu(), want)
+
+
+def test_merge_in_place_into_strided_cache_touches_only_its_rows(device, gen):
+    # A cache whose rows are not contiguous (D strided): written through, and
+    # nothing of the surrounding storage changes.
+    B, N, M, D = 2, 31, 12, 5
+    storage = torch.randn(B, D + 2, N, generator=gen).to(device)
+    cached = storage[:, 1:D + 1].transpose(1, 2)
+    assert cached.stride(2) != 1
+    index = distinct_rows(gen, B, N, M).to(device)
+    fresh = torch.randn(B, M, D, generator=gen).to(device)
+    want = ref.scatter_merge(fresh, cached, index)
+    outside = storage.clone()
+    swr.scatter_merge_(fresh, cached, index)
+    assert torch.equal(cached, want)
+    assert torch.equal(storage[:, 0], outside[:, 0]) and torch.equal(storage[:, D + 1], outside[:, D + 1])
+
+
+def test_merge_in_place_reads_an_overlapping_packed_before_writing(device, gen):
+    # packed a view of the cache's own rows (contiguous, so no copy would be
+    # made for layout's sake), and rows written are rows of packed too: every
+    # row must be read before any is written.
+    for index in (torch.arange(3, 10), torch.arange(6, -1, -1)):
+        cached = torch.randn(1, 20, 6, generator=gen).to(device)
+        index = index[None].to(device)
+        want = ref.scatter_merge(cached[:, :7].clone(), cached, index)
+        swr.scatter_merge_(cached[:, :7], cached, index)
+        assert torch.equal(cached, want)
 
 
 def test_pack_repeated_rows_and_strided_x(device, gen):
@@ -345,6 +377,8 @@ def test_pack_then_merge_round_trip_restores_cached(device, gen):
     x = torch.randn(2, 30, 8, generator=gen).to(device)
     index = distinct_rows(gen, 2, 30, 11).to(device)
     assert torch.equal(swr.scatter_merge(swr.pack_tokens(x, index), x, index), x)
+    target = x.clone()
+    assert torch.equal(swr.scatter_merge_(swr.pack_tokens(x, index), target, index), x)
 
 
 def test_empty_index(device, gen):
@@ -352,6 +386,8 @@ def test_empty_index(device, gen):
     empty = torch.empty(2, 0, dtype=torch.int64, device=device)
     assert swr.pack_tokens(x, empty).shape == (2, 0, 4)
     assert torch.equal(swr.scatter_merge(x[:, :0], x, empty), x)
+    target = x.clone()
+    assert torch.equal(swr.scatter_merge_(x[:, :0], target, empty), x)
 
 
 # --------------------------------------------------------------------------
@@ -430,6 +466,14 @@ def test_select_and_quality_bad_scores():
      IndexError, r"\[0, 5\)"),
     (lambda: swr.scatter_merge(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.tensor([[1, 1], [0, 2]])),
      ValueError, "distinct"),
+    (lambda: swr.scatter_merge_(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.tensor([[1, 1], [0, 2]])),
+     ValueError, "distinct"),
+    (lambda: swr.scatter_merge_(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.tensor([[0, 5]] * 2)),
+     IndexError, r"\[0, 5\)"),
+    (lambda: swr.scatter_merge_(torch.randn(2, 2, 4), torch.randn(2, 5, 3), torch.zeros(2, 2, dtype=torch.long)),
+     ValueError, r"packed must have shape \(B=2, M, D=3\), got \(2, 2, 4\)"),
+    (lambda: swr.scatter_merge_(torch.randn(2, 2, 3), torch.randn(1, 5, 3).expand(2, 5, 3), torch.tensor([[0, 1]] * 2)),
+     RuntimeError, "more than one element of the written-to tensor"),
 ])
 def test_packing_bad_input(call, exc, match):
     with pytest.raises(exc, match=match):
@@ -440,6 +484,8 @@ def test_compiled_ops_check_their_arguments_too():
     # A direct torch.ops call bypasses ops.py; the C++ checks must still refuse.
     with pytest.raises(RuntimeError, match=r"outside \[0, 5\)"):
         torch.ops.sparse_wam_rt.pack_tokens(torch.randn(2, 5, 3), torch.tensor([[0, 7]] * 2))
+    with pytest.raises(RuntimeError, match="row 1 repeats 2"):  # rows are copied in parallel: no repeats
+        torch.ops.sparse_wam_rt.scatter_merge_(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.tensor([[0, 1], [2, 2]]))
     with pytest.raises(RuntimeError, match="core \\+ anchors = 11 exceeds Ns = 10"):
         torch.ops.sparse_wam_rt.select_tokens(torch.rand(1, 2, 3, 10), 5, 6, 6, 1.0)
     with pytest.raises(RuntimeError, match="H=8 must be divisible by F=3"):
@@ -473,6 +519,7 @@ def _op_samples(device, gen):
         (torch.ops.sparse_wam_rt.select_tokens, (scores, 3, 2, 2, 1.0)),
         (torch.ops.sparse_wam_rt.pack_tokens, (x, index)),
         (torch.ops.sparse_wam_rt.scatter_merge, (torch.randn(2, 4, 5, generator=gen).to(device), x, index)),
+        (torch.ops.sparse_wam_rt.scatter_merge_, (torch.randn(2, 4, 5, generator=gen).to(device), x.clone(), index)),
     ]
 
 
@@ -494,7 +541,8 @@ def test_torch_compile_fullgraph_traces_through_all_ops(device, gen):
         index = (sel + offsets).flatten(1)
         packed = swr.pack_tokens(x, index, check_index=False)
         merged = swr.scatter_merge(packed * 2, x, index, check_index=False)
-        return quality, index, merged
+        in_place = swr.scatter_merge_(packed * 3, x.clone(), index, check_index=False)
+        return quality, index, merged, in_place
 
     args = (inp["q_act"], inp["k_fut"], inp["lse"], inp["alpha"], x)
     eager = pilot_bookkeeping(*args)
@@ -502,3 +550,12 @@ def test_torch_compile_fullgraph_traces_through_all_ops(device, gen):
     compiled = torch.compile(pilot_bookkeeping, fullgraph=True, backend="aot_eager")(*args)
     for e, c in zip(eager, compiled):
         assert torch.equal(e, c)
+    # The in-place merge into a graph input (what a sparse step does to its cache).
+    def merge_into(cache, packed, index):
+        return swr.scatter_merge_(packed * 2, cache, index, check_index=False)
+
+    index, packed = eager[1], swr.pack_tokens(x, eager[1])
+    want, cache = merge_into(x.clone(), packed, index), x.clone()
+    torch._dynamo.reset()
+    got = torch.compile(merge_into, fullgraph=True, backend="aot_eager")(cache, packed, index)
+    assert torch.equal(cache, want) and torch.equal(got, want)

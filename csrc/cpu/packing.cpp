@@ -1,11 +1,14 @@
-// CPU kernels of pack_tokens and scatter_merge: row gathers and scatters of
-// (B, N, D) tensors, any float dtype, int32 or int64 indices. Indices are
-// range-checked before any row is touched.
+// CPU kernels of pack_tokens and scatter_merge (functional and in place): row
+// gathers and scatters of (B, N, D) tensors, any float dtype, int32 or int64
+// indices. Indices are range-checked (and, for the in-place scatter, checked
+// distinct) before any row is touched.
 #include <ATen/core/Tensor.h>
 #include <ATen/Dispatch.h>
 #include <ATen/ops/empty.h>
+#include <ATen/MemoryOverlap.h>
 #include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <cstring>
 #include <vector>
 
@@ -86,6 +89,43 @@ at::Tensor scatter_merge_cpu(const at::Tensor& packed, const at::Tensor& cached,
     }
   });
   return out;
+}
+
+void scatter_merge_inplace_cpu(const at::Tensor& packed, const at::Tensor& cached,
+                               const at::Tensor& index) {
+  check_merge_args(packed, cached, index);
+  at::assert_no_internal_overlap(cached);
+  // Inputs that share cached's memory are read from copies: the rows written
+  // must not be rows still to be read.
+  const bool packed_aliases = packed.storage().is_alias_of(cached.storage());
+  const bool index_aliases = index.storage().is_alias_of(cached.storage());
+  const at::Tensor src = packed_aliases ? packed.clone(at::MemoryFormat::Contiguous) : packed.contiguous();
+  const at::Tensor idx = index_aliases ? index.clone(at::MemoryFormat::Contiguous) : index.contiguous();
+  const int64_t B = cached.size(0), N = cached.size(1), M = index.size(1);
+  // Rows are written through a contiguous buffer: cached itself when it is
+  // contiguous, else a copy that is written back.
+  at::Tensor dst = cached.is_contiguous() ? cached : cached.contiguous();
+  const int64_t row_bytes = cached.size(2) * cached.element_size();
+  AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_merge_inplace_cpu", [&] {
+    check_rows_in_range<index_t>(idx, N);
+    const index_t* ip = idx.data_ptr<index_t>();
+    // Distinct per row: rows are copied in parallel, so a repeated target would race.
+    std::vector<char> hit(N);
+    for (int64_t b = 0; b < B; ++b) {
+      std::fill(hit.begin(), hit.end(), 0);
+      for (int64_t m = 0; m < M; ++m) {
+        char& h = hit[ip[b * M + m]];
+        TORCH_CHECK(!h, "index must hold distinct values in each row; row ", b, " repeats ",
+                    static_cast<int64_t>(ip[b * M + m]));
+        h = 1;
+      }
+    }
+    copy_rows<index_t>(
+        static_cast<const char*>(src.data_ptr()), M, static_cast<char*>(dst.data_ptr()), N, B, M,
+        row_bytes, [](int64_t, int64_t m) { return m; },
+        [&](int64_t b, int64_t m) { return static_cast<int64_t>(ip[b * M + m]); });
+  });
+  if (!dst.is_same(cached)) cached.copy_(dst);
 }
 
 }  // namespace sparse_wam_rt

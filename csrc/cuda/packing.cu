@@ -1,5 +1,6 @@
-// Launchers of pack_tokens and scatter_merge's CUDA kernels (packing.cuh).
+// Launchers of pack_tokens' and scatter_merge's (functional and in-place) CUDA kernels (packing.cuh).
 #include <ATen/core/Tensor.h>
+#include <ATen/MemoryOverlap.h>
 #include <ATen/ops/empty.h>
 
 #include <algorithm>
@@ -86,44 +87,74 @@ void dispatch_index(const at::Tensor& index, F&& fn) {
     fn(static_cast<const int32_t*>(index.data_ptr()));
 }
 
+// Launches row_copy_kernel over the M kept rows of every sample: x (B, N, D)
+// is the full tensor (read by pack, written by the in-place merge), rows
+// (B, M, D) the packed one. Both have contiguous rows (stride(2) == 1).
+template <bool kScatter>
+void launch_row_copy(const char* op, const at::Tensor& x, const at::Tensor& index, const at::Tensor& rows) {
+  const int64_t B = x.size(0), N = x.size(1), D = x.size(2), M = index.size(1);
+  TORCH_CHECK(N <= std::numeric_limits<int>::max() && M <= std::numeric_limits<int>::max(), op,
+              " (CUDA): too many rows");
+  const at::Tensor idx = index.contiguous();
+  const int64_t elem = x.element_size();
+  const int unit = copy_unit(D * elem, {&x, &rows});
+  const int64_t row_units = D * elem / unit;
+  TORCH_CHECK(row_units <= std::numeric_limits<int>::max(), op, " (CUDA): rows too long");
+  const CopyPlan plan = copy_plan(row_units, unit, B * M, cuda::sm_count(x.get_device()));
+  const int64_t items = M * plan.segs;  // per sample
+  TORCH_CHECK(items <= std::numeric_limits<int>::max() - 32 * kWarps, op, " (CUDA): too many rows");
+  const int64_t by = std::min<int64_t>(B, 65535), bz = (B + by - 1) / by;
+  TORCH_CHECK(bz <= 65535, op, " (CUDA): batch too large");
+  const dim3 grid(cuda::ceil_div(items, kWarps), static_cast<unsigned>(by), static_cast<unsigned>(bz));
+  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(x.get_device()).stream();
+  dispatch_copy(unit, plan.K, [&](auto u, auto k) {
+    using U = decltype(u);
+    constexpr int K = decltype(k)::value;
+    using XPtr = std::conditional_t<kScatter, U*, const U*>;
+    using RowPtr = std::conditional_t<kScatter, const U*, U*>;
+    const int64_t per = sizeof(U) / elem;  // elements per unit
+    dispatch_index(idx, [&](auto* ip) {
+      cuda::row_copy_kernel<U, K, std::remove_const_t<std::remove_pointer_t<decltype(ip)>>, kScatter>
+          <<<grid, kThreads, 0, stream>>>(
+              static_cast<XPtr>(x.data_ptr()), x.stride(0) / per, x.stride(1) / per, ip,
+              static_cast<RowPtr>(rows.data_ptr()), rows.stride(0) / per, rows.stride(1) / per,
+              static_cast<int>(B), static_cast<int>(N), static_cast<int>(M),
+              static_cast<int>(row_units), plan.segs);
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+}
+
 }  // namespace
 
 at::Tensor pack_tokens_cuda(const at::Tensor& x, const at::Tensor& index) {
   check_pack_args(x, index);
   cuda::check_cuda_tensor("x", x);
   const c10::cuda::CUDAGuard guard(x.device());
-  const int64_t B = x.size(0), N = x.size(1), D = x.size(2), M = index.size(1);
-  TORCH_CHECK(N <= std::numeric_limits<int>::max() && M <= std::numeric_limits<int>::max(),
-              "pack_tokens (CUDA): too many rows");
-  at::Tensor out = at::empty({B, M, D}, x.options());
+  at::Tensor out = at::empty({x.size(0), index.size(1), x.size(2)}, x.options());
   if (out.numel() == 0) return out;
-  const at::Tensor xs = x.stride(2) == 1 ? x : x.contiguous();
-  const at::Tensor idx = index.contiguous();
-  const int64_t elem = x.element_size();
-  const int unit = copy_unit(D * elem, {&xs});
-  const int64_t row_units = D * elem / unit;
-  TORCH_CHECK(row_units <= std::numeric_limits<int>::max(), "pack_tokens (CUDA): rows too long");
-  const CopyPlan plan = copy_plan(row_units, unit, B * M, cuda::sm_count(x.get_device()));
-  const int64_t items = M * plan.segs;  // per sample
-  TORCH_CHECK(items <= std::numeric_limits<int>::max() - 32 * kWarps,
-              "pack_tokens (CUDA): too many rows");
-  const int64_t by = std::min<int64_t>(B, 65535), bz = (B + by - 1) / by;
-  TORCH_CHECK(bz <= 65535, "pack_tokens (CUDA): batch too large");
-  const dim3 grid(cuda::ceil_div(items, kWarps), static_cast<unsigned>(by), static_cast<unsigned>(bz));
-  const cudaStream_t stream = c10::cuda::getCurrentCUDAStream(x.get_device()).stream();
-  dispatch_copy(unit, plan.K, [&](auto u, auto k) {
-    using U = decltype(u);
-    constexpr int K = decltype(k)::value;
-    const int64_t per = sizeof(U) / elem;  // elements per unit
-    dispatch_index(idx, [&](auto* ip) {
-      cuda::pack_kernel<U, K><<<grid, kThreads, 0, stream>>>(
-          static_cast<const U*>(xs.data_ptr()), xs.stride(0) / per, xs.stride(1) / per, ip,
-          static_cast<U*>(out.data_ptr()), static_cast<int>(B), static_cast<int>(N),
-          static_cast<int>(M), static_cast<int>(row_units), plan.segs);
-      C10_CUDA_KERNEL_LAUNCH_CHECK();
-    });
-  });
+  launch_row_copy<false>("pack_tokens", x.stride(2) == 1 ? x : x.contiguous(), index, out);
   return out;
+}
+
+void scatter_merge_inplace_cuda(const at::Tensor& packed, const at::Tensor& cached,
+                                const at::Tensor& index) {
+  check_merge_args(packed, cached, index);
+  cuda::check_cuda_tensor("cached", cached);
+  at::assert_no_internal_overlap(cached);
+  // Inputs that share cached's memory are read from copies: the rows written
+  // must not be rows still to be read.
+  const bool packed_aliases = packed.storage().is_alias_of(cached.storage());
+  const bool index_aliases = index.storage().is_alias_of(cached.storage());
+  const c10::cuda::CUDAGuard guard(cached.device());
+  if (packed.numel() == 0) return;
+  // Rows must be contiguous to be copied as units: write through a copy of
+  // cached otherwise, then write it back.
+  const at::Tensor dst = cached.stride(2) == 1 ? cached : cached.contiguous();
+  const at::Tensor rows = packed_aliases ? packed.clone(at::MemoryFormat::Contiguous)
+                         : packed.stride(2) == 1 ? packed : packed.contiguous();
+  launch_row_copy<true>("scatter_merge_", dst, index_aliases ? index.clone() : index, rows);
+  if (!dst.is_same(cached)) cached.copy_(dst);
 }
 
 at::Tensor scatter_merge_cuda(const at::Tensor& packed, const at::Tensor& cached,

@@ -6,6 +6,9 @@
 //   merge: packed (B, M, row), cached (B, N, row) strided, index (B, M)
 //          -> out (B, N, row) contiguous; out[b,n] = packed[b,m] if index[b,m] == n
 //          (the largest such m if an index repeats), else cached[b,n].
+//   merge in place: packed (B, M, row) strided, cached (B, N, row) strided,
+//          index (B, M) distinct per row: cached[b, index[b,m]] = packed[b,m]
+//          (an index outside [0, N) writes nothing; a repeated one, any of its m).
 //
 // Rows are `row_units` units of type U: uint4 (16 bytes) on the fast path, a
 // narrower unit (8, 4 or 2 bytes) when the row length, a stride or a base
@@ -38,8 +41,10 @@
 // STG.E.128. Stores: plain write-back (the output is what the next kernel
 // reads, so it may stay in L2; st.global.cs would only move the write-back).
 //
-// pack: one warp per (kept row, segment) item; the index load is the only
-// dependent access before the data loads. No loops, no 64-bit division.
+// pack and merge in place: one warp per (kept row, segment) item; the index
+// load is the only dependent access before the data loads. No loops, no
+// 64-bit division. The in-place merge moves 2M rows where the merge into a new
+// tensor moves 2N.
 //
 // merge: one pass, each output row is read once, from packed or from cached,
 // and written once (2N rows of traffic; copy-then-scatter would move 2N + 2M
@@ -198,10 +203,18 @@ __device__ __forceinline__ void warp_zero_segment(U* __restrict__ dst, int n, in
 // threads; warp w of column x copies item w of sample b = z * By + y: kept row
 // m = w / segs, segment s = w % segs, a segment being 32*K units (a row's last
 // one possibly shorter). The launcher checks M * segs < 2^31.
-template <typename U, int K, typename I>
-__global__ void __launch_bounds__(kPackThreads, pack_min_blocks<K>()) pack_kernel(
-    const U* __restrict__ x, long long x_sb, long long x_sn, const I* __restrict__ index,
-    U* __restrict__ out, int B, int N, int M, int row_units, int segs) {
+//
+// kScatter = false (pack):  rows[b, m] = x[b, index[b, m]], rows contiguous;
+//                           an index outside [0, N) writes a zero row.
+// kScatter = true (merge in place): x[b, index[b, m]] = rows[b, m], rows
+//                           strided; an index outside [0, N) writes nothing.
+// Either way a warp moves one kept row's segment: the only difference is
+// which side of the copy the index picks.
+template <typename U, int K, typename I, bool kScatter>
+__global__ void __launch_bounds__(kPackThreads, pack_min_blocks<K>()) row_copy_kernel(
+    std::conditional_t<kScatter, U*, const U*> __restrict__ x, long long x_sb, long long x_sn,
+    const I* __restrict__ index, std::conditional_t<kScatter, const U*, U*> __restrict__ rows,
+    long long r_sb, long long r_sm, int B, int N, int M, int row_units, int segs) {
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
   const int it = blockIdx.x * kPackWarps + warp;
   if (it >= M * segs) return;
@@ -214,14 +227,16 @@ __global__ void __launch_bounds__(kPackThreads, pack_min_blocks<K>()) pack_kerne
   if (b >= B) return;
   const int u0 = s * 32 * K;
   const int n = min(32 * K, row_units - u0);
-  const long long r = (long long)b * M + m;
-  const long long src_row = static_cast<long long>(__ldg(index + r));
-  U* dst = out + r * row_units + u0;
-  if (src_row < 0 || src_row >= N)
-    warp_zero_segment<U, K>(dst, n, lane);
-  else
-    warp_copy_segment<U, K>(dst, x + b * x_sb + src_row * x_sn + u0, n, lane,
-                            l2_evict_first_policy());
+  const long long x_row = static_cast<long long>(__ldg(index + (long long)b * M + m));
+  const bool in_range = x_row >= 0 && x_row < N;
+  const long long x_off = b * x_sb + x_row * x_sn + u0, r_off = b * r_sb + m * r_sm + u0;
+  if constexpr (kScatter) {
+    if (in_range) warp_copy_segment<U, K>(x + x_off, rows + r_off, n, lane, l2_evict_first_policy());
+  } else if (in_range) {
+    warp_copy_segment<U, K>(rows + r_off, x + x_off, n, lane, l2_evict_first_policy());
+  } else {
+    warp_zero_segment<U, K>(rows + r_off, n, lane);
+  }
 }
 
 // Grid: (ceil(N / RB), B), kPackThreads threads. Dynamic shared memory: RB ints.

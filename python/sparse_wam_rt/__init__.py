@@ -7,7 +7,8 @@ the remaining steps on a compact fixed-length sequence.
 
 Public surface:
     ops (also at top level): action_future_scores, layer_quality,
-        select_tokens, query_weights, pack_tokens, scatter_merge
+        select_tokens, query_weights, pack_tokens, scatter_merge,
+        scatter_merge_ (the merge in place)
     reference: the pure-PyTorch spec of every op
     enable(model, config) -> SparseWAMPolicy: the one-line switch
     SparseConfig: budgets, informative layers, CV penalty, schedule, backend
@@ -28,6 +29,7 @@ from .ops import (
     pack_tokens,
     query_weights,
     scatter_merge,
+    scatter_merge_,
     select_tokens,
 )
 
@@ -42,6 +44,7 @@ __all__ = [
     "query_weights",
     "pack_tokens",
     "scatter_merge",
+    "scatter_merge_",
     "cuda_kernels_built",
     "enable",
     "SparseConfig",

@@ -30,6 +30,7 @@ __all__ = [
     "query_weights",
     "pack_tokens",
     "scatter_merge",
+    "scatter_merge_",
 ]
 
 _FLOATS = (torch.float32, torch.float16, torch.bfloat16)
@@ -183,7 +184,7 @@ def _kernel_devices(op: str) -> frozenset:
 # loaded, so it is read once here (and stays a constant for torch.compile).
 _KERNEL_DEVICES = {op: _kernel_devices(op) for op in
                    ("action_future_scores", "layer_quality", "select_tokens", "pack_tokens",
-                    "scatter_merge")}
+                    "scatter_merge", "scatter_merge_")}
 
 
 def cuda_kernels_built() -> bool:
@@ -311,6 +312,36 @@ def scatter_merge(packed, cached, index, *, check_index: bool = True) -> torch.T
     return _OPS.scatter_merge(packed, cached, index)
 
 
+def scatter_merge_(packed, cached, index, *, check_index: bool = True) -> torch.Tensor:
+    """:func:`scatter_merge` written into ``cached`` itself: its rows ``index``
+    become ``packed``, the others stay as they are.
+
+    Pilot's sparse steps merge this way: no step reads the cache's kept rows
+    (each rewrites them), so the merged velocity can be the cache itself.
+    Only the M kept rows move (read from packed, written into cached), where
+    the functional merge writes all N rows of a new tensor.
+
+    Args:
+        packed: (B, M, D) float32/float16/bfloat16; must not overlap cached.
+        cached: (B, N, D), same dtype; modified in place (any strides).
+        index: (B, M) int64 or int32, distinct values in [0, N) per row. The
+            CPU kernel always checks both; on the GPU, ``check_index`` does
+            (see ``pack_tokens``), and without it an out-of-range row is
+            skipped and, of repeated values, one row lands (which one is
+            unspecified).
+        check_index: verify range and distinctness in eager mode.
+
+    Returns:
+        ``cached``.
+    """
+    _check_merge_args(packed, cached, index)
+    if check_index:
+        _check_index_values(index, cached.shape[1], distinct=True)
+    _require_backend("scatter_merge_", cached)
+    _OPS.scatter_merge_(packed, cached, index)
+    return cached
+
+
 # --------------------------------------------------------------------------
 # fake kernels: output metadata for torch.compile / meta tensors
 # --------------------------------------------------------------------------
@@ -345,3 +376,8 @@ def _(x, index):
 def _(packed, cached, index):
     _check_merge_args(packed, cached, index)
     return torch.empty_like(cached, memory_format=torch.contiguous_format)
+
+
+@torch.library.register_fake("sparse_wam_rt::scatter_merge_")
+def _(packed, cached, index):
+    _check_merge_args(packed, cached, index)

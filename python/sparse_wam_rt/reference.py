@@ -36,6 +36,7 @@ __all__ = [
     "select_tokens",
     "pack_tokens",
     "scatter_merge",
+    "scatter_merge_",
     "topk_indices",
 ]
 
@@ -228,6 +229,10 @@ def scatter_merge(packed: torch.Tensor, cached: torch.Tensor, index: torch.Tenso
     Returns a new tensor; ``cached`` is not modified. Indices in a row must be
     distinct.
     """
-    out = cached.clone()
-    out.scatter_(1, index[..., None].expand(-1, -1, cached.shape[-1]), packed.to(cached.dtype))
-    return out
+    return scatter_merge_(packed, cached.clone(), index)
+
+
+def scatter_merge_(packed: torch.Tensor, cached: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """:func:`scatter_merge` in place: rows ``index`` of ``cached`` become
+    ``packed``; returns ``cached``. Indices in a row must be distinct."""
+    return cached.scatter_(1, index[..., None].expand(-1, -1, cached.shape[-1]), packed.to(cached.dtype))
