@@ -88,9 +88,11 @@ def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
                 ops.pack_tokens(x_f, index, check_index=False)
                 plan.pack_context(ctx)
 
+        cache = x_f.clone()  # the full step's velocity stands in; merged into in place, as the engine does
+
         def merging():
             for _ in range(sparse_steps):
-                ops.scatter_merge(v_packed, x_f, index, check_index=False)
+                ops.scatter_merge_(v_packed, cache, index, check_index=False)
 
         parts = {"scoring": scoring, "selection": lambda: engine.select(chunk.scores),
                  "packing": packing, "merging": merging}

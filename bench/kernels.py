@@ -19,10 +19,10 @@ time.perf_counter medians.
 
 Shapes: the paper's three configurations (Cosmos3-Edge-like, Cosmos3-Nano-like,
 FastWAM-like) per layer (scores) and per chunk (selection), a large synthetic
-scoring shape (F*Ns = 32768 keys), pack/merge at B 2, N 3000, D 3072 bf16 with
-M = 60% of N, and per chunk the Pilot work (scoring of every layer, one
-selection, and per sparse step one pack and one merge of the future tokens at
-D = hidden, an upper bound) against one dense forward of a same-shape bf16
+scoring shape (F*Ns = 32768 keys), pack/merge (and the merge in place) at B 2,
+N 3000, D 3072 bf16 with M = 60% of N, and per chunk the Pilot work (scoring
+of every layer, one selection, and per sparse step one pack and one in-place
+merge of the future tokens at D = hidden, an upper bound) against one dense forward of a same-shape bf16
 block stack (hidden = Nh*d, FFN 4x, SDPA, L layers; tokens = (F+1)*Ns + H),
 with its launch floor: a CUDA graph of as many one-element kernels as that
 work launches (counted with torch.profiler).
@@ -421,6 +421,13 @@ def main(argv=None):
         r2 = record("scatter_merge", f"{label} B{B} N{N} M{M} D{D} bf16", 2 * B * N * D * esz + idx.numel() * 8,
                     merge_fn, (lambda: ref.scatter_merge(packed, x, idx)) if with_ref else None)
         add_clean(r2, merge_fn)
+        # The merge in place (what the engine's sparse steps run): only the kept
+        # rows move, so its bytes are pack's. Repeated calls write the same rows.
+        target, ref_target = x.clone(), x.clone()
+        merge_in_place_fn = lambda: swr.scatter_merge_(packed, target, idx, check_index=False)  # noqa: E731
+        r3 = record("scatter_merge_", f"{label} B{B} N{N} M{M} D{D} bf16", 2 * B * M * D * esz + idx.numel() * 8,
+                    merge_in_place_fn, (lambda: ref.scatter_merge_(packed, ref_target, idx)) if with_ref else None)
+        add_clean(r3, merge_in_place_fn)
         for rows_, what in ((M, "pack"), (N, "merge")):
             src = torch.randn(B, rows_, D, device=device, dtype=torch.bfloat16)
             dst = torch.empty_like(src)
@@ -451,13 +458,15 @@ def main(argv=None):
         vel = torch.randn(B, M, hidden, device=device, dtype=torch.bfloat16)
         offs = (torch.arange(F, device=device) * Ns)[None, :, None]
 
-        def work(layers=layers, x=x, vel=vel, offs=offs, c=c):
+        cache = x.clone()  # the full step's velocity, merged into in place as the engine does
+
+        def work(layers=layers, x=x, vel=vel, offs=offs, c=c, cache=cache):
             S = torch.stack([swr.action_future_scores(*t) for t in layers], 1)
             sel = swr.select_tokens(S, core=c["Kc"], anchors=c["Ks"])
             flat = (sel + offs).reshape(B, M)
             for _ in range(T - 1):
                 swr.pack_tokens(x, flat, check_index=False)
-                swr.scatter_merge(vel, x, flat, check_index=False)
+                swr.scatter_merge_(vel, cache, flat, check_index=False)
 
         eager_us = timer.time_us(work)
         graph_us = timer.graph_us(work)
@@ -586,7 +595,7 @@ def main(argv=None):
                    notes=["kernel_us: eager call, device time (L2 flushed per call); graph_us: CUDA graph "
                           "replay; loop_us: back-to-back eager calls incl. host overhead",
                           "Pilot per chunk = L x scoring (distinct per-layer tensors) + stack + 1 selection + "
-                          "(T-1) x (pack + merge) of the future tokens at D = hidden (an upper bound), timed as "
+                          "(T-1) x (pack + in-place merge) of the future tokens at D = hidden (an upper bound), timed as "
                           "one unit: min(eager, CUDA graph replay), L2 flushed before each run",
                           "launch floor: CUDA graph replay of as many one-element add_ kernels as one Pilot "
                           "chunk launches (counted with torch.profiler), L2 flushed before each replay",

@@ -219,6 +219,8 @@ def test_cuda_graph_backends_match_eager_chunks(backend):
     (full,), (sparse,) = (list(r._executors.values()) for r in (runners["full"], runners["sparse"]))
     assert sparse.static_inputs()[3] is full._outputs[0]
     assert sparse.static_inputs()[0] is full.static_inputs()[0]
+    # It merges into that cache in place: its velocity output is the same buffer.
+    assert sparse._outputs[0] is full._outputs[0]
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")

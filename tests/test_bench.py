@@ -85,7 +85,7 @@ def test_profile_forward_sorts_kernels_by_kind():
 def test_count_ops_sees_pilots_ops_only_in_the_sparse_chunk(capsys):
     co = _load(ROOT / "scripts" / "count_ops.py", "count_ops")
     counts = co.count_chunk_ops("tiny", layers=2)
-    own = {"action_future_scores", "select_tokens", "pack_tokens", "scatter_merge"}
+    own = {"action_future_scores", "select_tokens", "pack_tokens", "scatter_merge_"}
     assert not own & set(counts["dense"])
     assert own <= set(counts["sparse"])
     # A chunk of 4 steps over 2 layers: one linear per projection at least, every step.

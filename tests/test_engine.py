@@ -145,6 +145,22 @@ def test_omitted_tokens_take_the_cached_velocity_and_actions_are_recomputed():
     assert all(not torch.equal(a, b) for a, b in zip(actions, actions[1:]))
 
 
+def test_sparse_step_merges_into_the_cache_in_place():
+    # Its velocity is the cache itself: kept rows this step's, omitted rows the cache's.
+    policy = make_policy("tiny", num_steps=4)
+    inputs, noise = inputs_and_noise(policy)
+    eng = policy.engine
+    with torch.inference_mode():
+        chunk = eng.run_chunk(inputs, noise)
+        step = eng.build_sparse_step(eng.adapter.prepare(inputs, unconditional=True), chunk.selection)
+        cached = torch.randn_like(noise[0])
+        before = cached.clone()
+        v_future, _ = step(noise[0], noise[1], eng.sigmas("cpu")[1], cached)
+    assert v_future is cached
+    mask = step.plan.kept_mask()
+    assert torch.equal(cached[~mask], before[~mask]) and not torch.equal(cached[mask], before[mask])
+
+
 def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
     """A replayed CUDA graph returns the same output tensors at every replay,
     overwritten in place. Emulated on the CPU: each runner copies its outputs

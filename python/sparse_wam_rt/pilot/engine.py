@@ -8,7 +8,8 @@ One action chunk, T flow-matching steps:
                  -> cache the future velocity
     sparse step: pack the future latents and the context's per-token
                  tables, forward the packed sequence,
-                 merge: kept rows from this step, the others from the cache
+                 merge into the cache in place: kept rows from this step,
+                 the others stay the full step's
     every step : Euler update of all future latents and of the actions
 
 Selections and caches live for one chunk. Every step is a function of
@@ -241,7 +242,12 @@ class SparseStep(StepFunction):
     float32, x_action (B, H, A) float32, sigma a 0-dim float32 tensor and
     cached (B, F*Ns, C) float32 returns ``(v_future (B, F*Ns, C), v_action
     (B, H, A))`` float32: the packed forward of every branch, guidance, and
-    the merge with the cache.
+    the merge with the cache. The merge is written into ``cached`` in place
+    (``ops.scatter_merge_``) and v_future *is* ``cached``: its omitted rows
+    keep the full step's velocity, and its kept rows, which no step reads
+    from the cache, become this step's. So a recorded sparse graph keeps no
+    velocity buffer of its own (0.66 MiB at cosmos3-edge), and the merge
+    moves the kept rows only.
 
     ``fn(*inputs(...))`` is the same computation with every tensor it reads
     passed explicitly (sample inputs, the future index, the context indices
@@ -279,8 +285,7 @@ class SparseStep(StepFunction):
         ctx = pack_context(self._context(tensors[n:]), self._future, tensors[:n])
         x_packed = ops.pack_tokens(x_future, future_index, check_index=False)
         v_packed, v_action = self._velocities(ctx, x_packed, x_action, sigma)
-        merged = ops.scatter_merge(v_packed, cached, future_index, check_index=False)
-        return merged, v_action
+        return ops.scatter_merge_(v_packed, cached, future_index, check_index=False), v_action
 
     def __call__(self, x_future, x_action, sigma, cached):
         return self.fn(*self.inputs(x_future, x_action, sigma, cached))
