@@ -420,9 +420,10 @@ def test_pack_merge_strided_and_misaligned(g):
     idx = rows_perm(g, B, N, M)
     padded = torch.randn(N, B, D + 8, generator=g).to(torch.bfloat16).to(CUDA)
     odd = torch.randn(N, B, D + 1, generator=g).to(torch.bfloat16).to(CUDA)
-    views = (padded[..., :D].transpose(0, 1),  # strided batch and rows, 16-byte multiples
-             odd[..., 1:].transpose(0, 1))     # rows and base 2 bytes off 16-byte alignment
-    for view in views:
+    views = ((padded, lambda t: t[..., :D].transpose(0, 1)),  # strided batch and rows, 16-byte multiples
+             (odd, lambda t: t[..., 1:].transpose(0, 1)))     # rows and base 2 bytes off 16-byte alignment
+    for storage, make_view in views:
+        view = make_view(storage)
         assert not view.is_contiguous()
         got = swr.pack_tokens(view, idx.to(CUDA))
         assert torch.equal(got, ref.pack_tokens(view, idx.to(CUDA)))
@@ -432,13 +433,13 @@ def test_pack_merge_strided_and_misaligned(g):
         merged = swr.scatter_merge(fresh_view, view, idx.to(CUDA))
         assert torch.equal(merged, want)
         # In place into the strided view itself: its rows change, nothing around them.
-        base = view.base.clone()
-        target = base.as_strided(view.shape, view.stride(), view.storage_offset())
+        base = storage.clone()
+        target = make_view(base)
         swr.scatter_merge_(fresh_view, target, idx.to(CUDA))
         assert torch.equal(target, want)
-        untouched = torch.ones_like(base, dtype=torch.bool)
-        untouched.as_strided(view.shape, view.stride(), view.storage_offset()).fill_(False)
-        assert torch.equal(base[untouched], view.base[untouched])
+        untouched = torch.ones_like(storage, dtype=torch.bool)
+        make_view(untouched).fill_(False)
+        assert torch.equal(base[untouched], storage[untouched])
 
 
 # (dtype, D) -> the copy path packing.cu's copy_plan picks when the call has at
