@@ -157,7 +157,7 @@ def _cuda_policy_and_inputs(**config):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
-@pytest.mark.parametrize("kind", ["full", "sparse", "dense"])
+@pytest.mark.parametrize("kind", ["full", "full-selecting", "sparse", "dense"])
 @pytest.mark.parametrize("backend", ["graphs", "compile+graphs"])
 def test_cuda_graph_step_replay_matches_eager_step(backend, kind):
     """One step of each kind on fixed inputs: the recorded step (replayed with
@@ -175,6 +175,9 @@ def test_cuda_graph_step_replay_matches_eager_step(backend, kind):
         elif kind == "full":
             step = ProfiledStep(engine.adapter, ctx, engine.dense_attention, engine.sampler,
                                 engine.spec.num_layers, noise[0].shape[0])
+        elif kind == "full-selecting":  # what a sparse chunk records: the selection made in the graph
+            step = ProfiledStep(engine.adapter, ctx, engine.dense_attention, engine.sampler,
+                                engine.spec.num_layers, noise[0].shape[0], select=engine.select, keep_scores=False)
         else:
             step = DenseStep(engine.adapter, ctx, engine.dense_attention, engine.sampler)
         runner = StepRunner(backend, pool=engine.graph_pool)
@@ -183,13 +186,13 @@ def test_cuda_graph_step_replay_matches_eager_step(backend, kind):
             x_f = torch.randn(noise[0].shape, device="cuda", generator=g)
             x_a = torch.randn(noise[1].shape, device="cuda", generator=g)
             extra = {"sparse": [torch.randn(noise[0].shape, device="cuda", generator=g)],
-                     "full": [engine.alpha("cuda")], "dense": []}[kind]
+                     "full": [engine.alpha("cuda")], "full-selecting": [engine.alpha("cuda")], "dense": []}[kind]
             inputs = step.inputs(x_f, x_a, engine.sigmas("cuda")[k], *extra)
             want = step.fn(*inputs)
             got = runner(step, inputs)
             assert len(got) == len(want)
             for w, o in zip(want, got):
-                assert rel_err(o, w) < 1e-5
+                assert torch.equal(o, w) if w.dtype == torch.int64 else rel_err(o, w) < 1e-5
     assert runner.recorded == 1
 
 

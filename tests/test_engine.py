@@ -180,7 +180,8 @@ def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
 
     def replay_like(self, step, step_inputs):
         out = plain_call(self, step, step_inputs)
-        bufs = outputs.setdefault((id(self), type(step)), tuple(torch.full_like(t, float("nan")) for t in out))
+        bufs = outputs.setdefault((id(self), type(step), step.structure()), tuple(
+            torch.full_like(t, float("nan") if t.is_floating_point() else -1) for t in out))
         for b, t in zip(bufs, out):
             b.copy_(t)
         return bufs
@@ -196,6 +197,7 @@ def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
         policy.engine.run_chunk(inputs, other, mode="profile")
     assert [r.kind for r in first.records] == ["full", "sparse", "full", "sparse"]
     assert torch.equal(first.scores, fresh.scores)
+    assert torch.equal(first.selection, fresh.selection)
     assert len(first_profile.step_scores) == len(fresh_profile.step_scores) == 4
     assert all(torch.equal(a, b) for a, b in zip(first_profile.step_scores, fresh_profile.step_scores))
     assert torch.equal(first_profile.scores, fresh_profile.scores)
@@ -204,6 +206,55 @@ def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
             a, b = getattr(got, name), getattr(want, name)
             assert (a is None) == (b is None), name
             assert a is None or torch.equal(a, b), (got.step, name)
+
+
+@pytest.mark.parametrize("keep_scores", [None, True, False])
+def test_keep_scores_decides_whether_a_sparse_chunk_returns_its_scores(monkeypatch, keep_scores):
+    """Whether the scores are kept changes nothing else: the full step selects
+    inside itself when they are not (as a recorded graph would), and the
+    selection, the trace and the actions are those of a run that keeps them.
+    Emulated graph outputs (one buffer per step kind, rewritten per call) must
+    leave each chunk its own selection."""
+    from sparse_wam_rt.pilot.engine import PilotEngine, StepRunner
+
+    want_policy = make_policy("tiny", num_steps=4, full_steps=(0, 2))
+    inputs, noise = inputs_and_noise(want_policy)
+    other = (torch.randn_like(noise[0]), torch.randn_like(noise[1]))
+    want = want_policy.sample(inputs, noise=noise, trace=True)
+    assert want.chunk.scores is not None  # eager, default: kept
+
+    plain_call = StepRunner.__call__
+    outputs = {}
+
+    def replay_like(self, step, step_inputs):
+        out = plain_call(self, step, step_inputs)
+        bufs = outputs.setdefault((id(self), type(step), step.structure()), tuple(
+            torch.full_like(t, float("nan") if t.is_floating_point() else -1) for t in out))
+        for b, t in zip(bufs, out):
+            b.copy_(t)
+        return bufs
+
+    monkeypatch.setattr(StepRunner, "__call__", replay_like)
+    monkeypatch.setattr(StepRunner, "reuses_outputs", property(lambda self: True))
+    monkeypatch.setattr(PilotEngine, "backend", property(lambda self: "graphs"))  # as on a GPU
+    policy = make_policy("tiny", num_steps=4, full_steps=(0, 2), keep_scores=keep_scores)
+    with torch.inference_mode():
+        runner = lambda: policy.engine.run_chunk(inputs, noise, trace=True)  # noqa: E731
+        got = runner()
+        policy.engine.run_chunk(inputs, other)  # rewrites every emulated buffer
+    assert policy.engine.keeps_scores() is bool(keep_scores)
+    assert torch.equal(got.selection, want.selection)
+    assert (got.scores is None) == (not keep_scores)
+    if keep_scores:
+        assert torch.equal(got.scores, want.chunk.scores)
+    for g, w in zip(got.records, want.chunk.records):
+        assert torch.equal(g.v_future, w.v_future) and torch.equal(g.v_action, w.v_action)
+    assert torch.equal(got.actions, want.actions)
+
+
+def test_keep_scores_must_be_a_bool_or_none():
+    with pytest.raises(TypeError, match="keep_scores must be None, True or False, got 1"):
+        SparseConfig(core=2, anchors=1, keep_scores=1)
 
 
 def test_eager_chunks_keep_one_score_map_and_no_per_layer_maps(monkeypatch):
@@ -390,7 +441,7 @@ def test_overlap_measures():
 
 # -- no host synchronisation in the sparse step ------------------------------------------
 
-@pytest.mark.parametrize("kind", ["sparse", "full", "dense"])
+@pytest.mark.parametrize("kind", ["sparse", "full", "full-selecting", "dense"])
 def test_every_step_is_a_graph_capturable_function_of_tensors(kind):
     """fullgraph tracing fails on .item(), host syncs, data-dependent branches
     and Python it cannot follow; each step kind must trace whole (the dynamo
@@ -408,8 +459,10 @@ def test_every_step_is_a_graph_capturable_function_of_tensors(kind):
         if kind == "sparse":
             step = eng.build_sparse_step(ctx, chunk.selection)
             args = step.inputs(noise[0], noise[1], sigma, torch.zeros_like(noise[0]))
-        elif kind == "full":
-            step = ProfiledStep(eng.adapter, ctx, eng.dense_attention, eng.sampler, eng.spec.num_layers, 1)
+        elif kind.startswith("full"):
+            selecting = dict(select=eng.select, keep_scores=False) if kind == "full-selecting" else {}
+            step = ProfiledStep(eng.adapter, ctx, eng.dense_attention, eng.sampler, eng.spec.num_layers, 1,
+                                **selecting)
             args = step.inputs(noise[0], noise[1], sigma, eng.alpha("cpu"))
         else:
             step = DenseStep(eng.adapter, ctx, eng.dense_attention, eng.sampler)

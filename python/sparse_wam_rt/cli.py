@@ -230,7 +230,9 @@ def run_demo(args) -> dict:
             json.dump({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in results.items()},
                       f, indent=2)
     if args.heatmap:
-        maps = core_score_maps(first_sparse.chunk.scores, k_layers)[0]
+        # The profile run's first step is the first sparse chunk's full step (same
+        # inputs and noise); its scores are there whatever SparseConfig.keep_scores says.
+        maps = core_score_maps(diagnostic.step_scores[0], k_layers)[0]
         write_png(args.heatmap, render_selection_heatmap(maps, first_sparse.selection[0], policy.layout.frame_grid))
     return results
 

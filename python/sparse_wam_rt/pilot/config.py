@@ -53,6 +53,14 @@ class SparseConfig:
             any step that fails to compile, and a warning; eager on the CPU,
             where compiling costs more than short runs gain). Compiling takes
             a minute or more per step shape at the first chunk.
+        keep_scores: whether a sparse chunk returns its scores (B, L, F, Ns)
+            (``ChunkResult.scores``; the selection is always returned).
+            ``None`` (default): where that costs no memory, i.e. when no CUDA
+            graphs record the steps; with graphs, the selection is made
+            inside the full step's graph and the scores are scratch of its
+            pool. ``True``: always (with graphs one (B, L, F, Ns) float32
+            buffer is kept, and each chunk's scores copied out of it);
+            ``False``: never.
     """
 
     core: int
@@ -62,6 +70,7 @@ class SparseConfig:
     query_weights: object = "central"
     full_steps: tuple[int, ...] = (0,)
     backend: str = "auto"
+    keep_scores: bool | None = None
 
     def __post_init__(self):
         _positive_int("core", self.core, 0)
@@ -90,6 +99,8 @@ class SparseConfig:
         object.__setattr__(self, "full_steps", tuple(sorted(set(steps))))
         if self.backend not in BACKENDS:
             raise ValueError(f"SparseConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.keep_scores is not None and not isinstance(self.keep_scores, bool):
+            raise TypeError(f"SparseConfig.keep_scores must be None, True or False, got {self.keep_scores!r}")
 
     @property
     def kept_per_frame(self) -> int:

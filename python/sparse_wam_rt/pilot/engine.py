@@ -3,8 +3,9 @@
 One action chunk, T flow-matching steps:
 
     full step  : dense forward of every branch; the conditional branch is
-                 profiled in every layer -> scores (B, L, F, Ns)   [ProfiledStep]
-                 -> select_tokens -> PackPlan (index maps, once)
+                 profiled in every layer -> scores (B, L, F, Ns)
+                 -> select_tokens, in the step              [ProfiledStep]
+                 -> PackPlan (index maps, once)
                  -> cache the future velocity
     sparse step: pack the future latents and the context's per-token
                  tables, forward the packed sequence,
@@ -27,7 +28,7 @@ from __future__ import annotations
 import copy
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch.utils import _pytree as pytree
@@ -81,7 +82,9 @@ class ChunkResult:
         actions: (B, H, A) float32 denoised action chunk.
         future: (B, F*Ns, C) float32 predicted future latents (tokens).
         selection: (B, F, Kc+Ks) int64 of the last full step (sparse mode).
-        scores: (B, L, F, Ns) float32 of the last profiled step.
+        scores: (B, L, F, Ns) float32 of the last profiled step; in sparse
+            mode only if ``SparseConfig.keep_scores`` says so (by default,
+            not when CUDA graphs record the steps), else ``None``.
         step_scores: per step, the scores of that step (profile mode).
         full_steps: steps that ran dense.
         records: per-step :class:`StepRecord` (``trace=True``).
@@ -148,6 +151,11 @@ class StepFunction:
         """The context's tensors, in the order :meth:`fn` takes them."""
         return list(self._context_tensors)
 
+    def structure(self) -> tuple:
+        """Settings, beyond the inputs' shapes, that change what :meth:`fn`
+        returns: steps that differ here need executors of their own."""
+        return ()
+
     def executor_fn(self):
         """:meth:`fn` of a copy of this step that holds none of its chunk's tensors.
 
@@ -202,26 +210,45 @@ class DenseStep(StepFunction):
 
 class ProfiledStep(StepFunction):
     """A Pilot full step: the dense forward of every branch, with the
-    conditional branch scored in every layer (ALGORITHM.md section 1).
+    conditional branch scored in every layer (ALGORITHM.md section 1), and
+    optionally the selection made from those scores.
 
     ``fn(x_future, x_action, sigma, alpha, *context)`` with alpha the (F, G)
     float32 query weights returns ``(v_future (B, F*Ns, C), v_action (B, H,
-    A), scores (B, L, F, Ns))`` float32. The scores are an output like the
-    velocities (a CUDA graph or a compiled step returns them too). The
-    profiler and its attention are built here, once: ``fn`` only resets the
-    profiler, so a traced ``fn`` builds no plan and no object.
+    A))`` float32, then the int64 selection (B, F, Kc+Ks) if ``select`` is
+    given, then the float32 scores (B, L, F, Ns) if ``keep_scores``. These
+    are outputs like the velocities (a CUDA graph or a compiled step returns
+    them too); scores that are not kept are scratch of the step (in a graph,
+    of its memory pool), not a buffer kept beside the cache. The profiler and
+    its attention are built here, once: ``fn`` only resets the profiler, so
+    a traced ``fn`` builds no plan and no object.
+
+    Args:
+        select: scores -> selection (``PilotEngine.select``), traceable, or
+            ``None`` (profile mode: every step scored, none selects).
+        keep_scores: return the scores (at least one of select and
+            keep_scores must be on).
     """
 
     #: Leading inputs that change from step to step; alpha and the context change per chunk at most.
     per_step_inputs = 3
 
     def __init__(self, adapter: WAMAdapter, context: TokenContext, attention: LayoutAttention,
-                 sampler: SamplerConfig, num_layers: int, cond_rows: int):
+                 sampler: SamplerConfig, num_layers: int, cond_rows: int, *,
+                 select: Callable[[torch.Tensor], torch.Tensor] | None = None, keep_scores: bool = True):
         super().__init__(adapter, context, attention, sampler)
+        if select is None and not keep_scores:
+            raise ValueError("ProfiledStep: with neither select nor keep_scores the scores go nowhere")
         self.num_layers = num_layers
         self.cond_rows = cond_rows
+        self.select = select
+        self.keep_scores = bool(keep_scores)
         self.profiler = ScoreProfiler(None, num_layers, cond_rows)
         self.profiled_attention = attention.with_profiler(self.profiler)
+
+    def structure(self) -> tuple:
+        """What the outputs are (besides the inputs' shapes): selection, scores."""
+        return (self.select is not None, self.keep_scores)
 
     def inputs(self, x_future, x_action, sigma, alpha) -> list[torch.Tensor]:
         """The flat tensor inputs of :meth:`fn`."""
@@ -232,7 +259,11 @@ class ProfiledStep(StepFunction):
         self.profiler.reset(alpha)
         v_future, v_action = self._velocities(self._context(context_tensors), x_future, x_action, sigma,
                                               self.profiled_attention)
-        return v_future, v_action, self.profiler.scores()
+        scores = self.profiler.scores()
+        outputs = (v_future, v_action)
+        if self.select is not None:
+            outputs += (self.select(scores),)
+        return outputs + (scores,) if self.keep_scores else outputs
 
 
 class SparseStep(StepFunction):
@@ -327,7 +358,7 @@ class StepRunner:
 
     @staticmethod
     def _signature(step: StepFunction, inputs: list[torch.Tensor]) -> tuple:
-        return (type(step), step.context.batch,
+        return (type(step), step.context.batch, step.structure(),
                 tuple((tuple(t.shape), t.dtype, t.device) for t in inputs))
 
     @property
@@ -469,6 +500,12 @@ class PilotEngine:
         device = self.adapter.device
         return x_f.to(device, torch.float32), x_a.to(device, torch.float32)
 
+    def keeps_scores(self) -> bool:
+        """Whether sparse chunks return their scores (``SparseConfig.keep_scores``;
+        by default where that costs no memory: with no CUDA graphs)."""
+        keep = self.config.keep_scores
+        return "graphs" not in self.backend if keep is None else keep
+
     def select(self, scores: torch.Tensor) -> torch.Tensor:
         """Kept positions (B, F, Kc+Ks) from scores (B, L, F, Ns)."""
         c = self.config
@@ -517,6 +554,7 @@ class PilotEngine:
         dense_step = DenseStep(self.adapter, ctx, self.dense_attention, self.sampler) if mode == "dense" else None
         full_steps, step, cached, profiled, cached_record = [], None, None, None, None
         scores_are_a_buffer = False
+        keep_scores = mode == "profile" or self.keeps_scores()
         for k in range(self.sampler.num_steps):
             sigma, sigma_next = sigmas[k], sigmas[k + 1]
             full = mode != "sparse" or self.schedule.is_full(k)
@@ -530,16 +568,23 @@ class PilotEngine:
                                      self.sampler)(x_f, x_a, sigma)
                 result.captures.append(profiler.captured)
                 result.scores = profiler.scores()
+                if mode == "sparse":
+                    result.selection = self.select(result.scores)
             elif full:
                 if profiled is None:  # one per chunk: a refresh step reuses its context buffers
                     profiled = ProfiledStep(self.adapter, ctx, self.dense_attention, self.sampler,
-                                            self.spec.num_layers, batch)
+                                            self.spec.num_layers, batch,
+                                            select=self.select if mode == "sparse" else None,
+                                            keep_scores=keep_scores)
                 runner = self._runner("full")
-                v_f, v_a, result.scores = runner(profiled, profiled.inputs(x_f, x_a, sigma, self.alpha(x_f.device)))
-                # A replayed graph rewrites its outputs at every replay: the result
-                # gets its own copy of the scores, at the end of the chunk (a copy
-                # made here would sit next to the graph's through every step).
-                scores_are_a_buffer = runner.reuses_outputs
+                v_f, v_a, *rest = runner(profiled, profiled.inputs(x_f, x_a, sigma, self.alpha(x_f.device)))
+                # A replayed graph rewrites its outputs at every replay. The selection
+                # (small) is copied now; the scores once, at the end of the chunk (a
+                # copy made here would sit next to the graph's through every step).
+                if mode == "sparse":
+                    result.selection = rest.pop(0).clone() if runner.reuses_outputs else rest.pop(0)
+                result.scores = rest.pop(0) if keep_scores else None
+                scores_are_a_buffer = keep_scores and runner.reuses_outputs
             else:
                 v_f, v_a = self._runner("sparse")(step, step.inputs(x_f, x_a, sigma, cached))
             if full and mode != "dense":
@@ -547,7 +592,6 @@ class PilotEngine:
                 if mode == "profile":
                     result.step_scores.append(result.scores.clone() if scores_are_a_buffer else result.scores)
                 if mode == "sparse":
-                    result.selection = self.select(result.scores)
                     step = self.build_sparse_step(ctx, result.selection)
                     cached = v_f
             if trace:
