@@ -200,8 +200,10 @@ def _memory_window(device):
     ``peak_gib``: the most memory held by live tensors (torch's
     ``max_memory_allocated``); replayed CUDA graphs allocate nothing, so their
     intermediates don't show there. ``peak_reserved_gib``: the most memory the
-    caching allocator held, graph pools included: the process's footprint,
-    and the figure the sparse <= dense memory target is read on.
+    caching allocator held, graph pools included: the process's footprint, in
+    whole allocator segments (2 MiB for small blocks). The sparse <= dense
+    memory target is read on both (bench/RESULTS.md): the first shows what
+    the engine's tensors need, the second what the process holds.
     ``live_between_chunks_gib``: what stays allocated between chunks (weights,
     static buffers, graph outputs). Cached blocks
     left by the warm-up are released first, so the window sees only what the
