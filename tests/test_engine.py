@@ -161,22 +161,15 @@ def test_sparse_step_merges_into_the_cache_in_place():
     assert torch.equal(cached[~mask], before[~mask]) and not torch.equal(cached[mask], before[mask])
 
 
-def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
-    """A replayed CUDA graph returns the same output tensors at every replay,
-    overwritten in place. Emulated on the CPU: each runner copies its outputs
-    into buffers of its own and returns those; what a chunk keeps (its trace,
-    its scores) must match a run whose outputs are fresh tensors, also after
-    the next chunk has run."""
+def emulate_graph_outputs(monkeypatch):
+    """Every StepRunner then returns outputs the way a replayed CUDA graph
+    does, on the CPU: one set of buffers per runner and step structure,
+    rewritten in place at every call (NaN or -1 before the first), and
+    ``reuses_outputs`` reports True."""
     from sparse_wam_rt.pilot.engine import StepRunner
 
-    policy = make_policy("tiny", num_steps=4, full_steps=(0, 2))
-    inputs, noise = inputs_and_noise(policy)
-    fresh = policy.sample(inputs, noise=noise, trace=True).chunk
-    with torch.inference_mode():
-        fresh_profile = policy.engine.run_chunk(inputs, noise, mode="profile")
-
     plain_call = StepRunner.__call__
-    outputs = {}  # (runner, step type) -> the buffers a graph would own
+    outputs = {}  # (runner, step type, structure) -> the buffers a graph would own
 
     def replay_like(self, step, step_inputs):
         out = plain_call(self, step, step_inputs)
@@ -187,7 +180,22 @@ def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
         return bufs
 
     monkeypatch.setattr(StepRunner, "__call__", replay_like)
-    monkeypatch.setattr(StepRunner, "reuses_outputs", property(lambda self: True))  # as graphs report
+    monkeypatch.setattr(StepRunner, "reuses_outputs", property(lambda self: True))
+
+
+def test_trace_and_scores_outlive_replays_that_reuse_their_outputs(monkeypatch):
+    """A replayed CUDA graph returns the same output tensors at every replay,
+    overwritten in place. Emulated on the CPU: each runner copies its outputs
+    into buffers of its own and returns those; what a chunk keeps (its trace,
+    its scores) must match a run whose outputs are fresh tensors, also after
+    the next chunk has run."""
+    policy = make_policy("tiny", num_steps=4, full_steps=(0, 2))
+    inputs, noise = inputs_and_noise(policy)
+    fresh = policy.sample(inputs, noise=noise, trace=True).chunk
+    with torch.inference_mode():
+        fresh_profile = policy.engine.run_chunk(inputs, noise, mode="profile")
+
+    emulate_graph_outputs(monkeypatch)
     first = policy.sample(inputs, noise=noise, trace=True).chunk
     other = (torch.randn_like(noise[0]), torch.randn_like(noise[1]))
     with torch.inference_mode():
@@ -215,7 +223,7 @@ def test_keep_scores_decides_whether_a_sparse_chunk_returns_its_scores(monkeypat
     selection, the trace and the actions are those of a run that keeps them.
     Emulated graph outputs (one buffer per step kind, rewritten per call) must
     leave each chunk its own selection."""
-    from sparse_wam_rt.pilot.engine import PilotEngine, StepRunner
+    from sparse_wam_rt.pilot.engine import PilotEngine
 
     want_policy = make_policy("tiny", num_steps=4, full_steps=(0, 2))
     inputs, noise = inputs_and_noise(want_policy)
@@ -223,19 +231,7 @@ def test_keep_scores_decides_whether_a_sparse_chunk_returns_its_scores(monkeypat
     want = want_policy.sample(inputs, noise=noise, trace=True)
     assert want.chunk.scores is not None  # eager, default: kept
 
-    plain_call = StepRunner.__call__
-    outputs = {}
-
-    def replay_like(self, step, step_inputs):
-        out = plain_call(self, step, step_inputs)
-        bufs = outputs.setdefault((id(self), type(step), step.structure()), tuple(
-            torch.full_like(t, float("nan") if t.is_floating_point() else -1) for t in out))
-        for b, t in zip(bufs, out):
-            b.copy_(t)
-        return bufs
-
-    monkeypatch.setattr(StepRunner, "__call__", replay_like)
-    monkeypatch.setattr(StepRunner, "reuses_outputs", property(lambda self: True))
+    emulate_graph_outputs(monkeypatch)
     monkeypatch.setattr(PilotEngine, "backend", property(lambda self: "graphs"))  # as on a GPU
     policy = make_policy("tiny", num_steps=4, full_steps=(0, 2), keep_scores=keep_scores)
     with torch.inference_mode():
