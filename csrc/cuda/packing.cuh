@@ -8,7 +8,8 @@
 //          (the largest such m if an index repeats), else cached[b,n].
 //   merge in place: packed (B, M, row) strided, cached (B, N, row) strided,
 //          index (B, M) distinct per row: cached[b, index[b,m]] = packed[b,m]
-//          (an index outside [0, N) writes nothing; a repeated one, any of its m).
+//          (an index outside [0, N) writes nothing; a repeated one leaves its row
+//          unspecified: the warps' writes race).
 //
 // Rows are `row_units` units of type U: uint4 (16 bytes) on the fast path, a
 // narrower unit (8, 4 or 2 bytes) when the row length, a stride or a base

@@ -327,8 +327,8 @@ def scatter_merge_(packed, cached, index, *, check_index: bool = True) -> torch.
         index: (B, M) int64 or int32, distinct values in [0, N) per row. The
             CPU kernel always checks both; on the GPU, ``check_index`` does
             (see ``pack_tokens``), and without it an out-of-range row is
-            skipped and, of repeated values, one row lands (which one is
-            unspecified).
+            skipped and a row that a repeated value targets ends up with
+            unspecified contents (the writes race).
         check_index: verify range and distinctness in eager mode.
 
     Returns:
