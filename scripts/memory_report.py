@@ -126,15 +126,18 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> d
         run()
     gc.collect()
     torch.cuda.synchronize()
+    whole_peak = torch.cuda.max_memory_allocated()
     chunk_live, chunk_trace = allocator_state()
+    torch.cuda.reset_peak_memory_stats()
     out = run()
     del out
     gc.collect()
     torch.cuda.synchronize()
+    chunk_peak = torch.cuda.max_memory_allocated()
     live, events = allocator_state()
     truncated = len(events) >= TRACE_ENTRIES
     result = dict(sites=by_site(live), allocated=torch.cuda.memory_allocated(),
-                  peak_allocated=torch.cuda.max_memory_allocated(),
+                  peak_allocated=max(whole_peak, chunk_peak), chunk_peak_allocated=chunk_peak,
                   peak_reserved=torch.cuda.max_memory_reserved(),
                   at_peak=None if truncated else peak_from_trace(start_live, events[len(start_trace):]),
                   at_chunk_peak=None if truncated or chunks < 2
@@ -197,6 +200,13 @@ def main(argv=None) -> int:
                 continue
             print(f"  {what}, rebuilt from the trace: dense {mib(dp['peak'])}, sparse {mib(sp['peak'])}"
                   f" ({mib(sp['peak'] - dp['peak'])}); reached by dense {dp['setter']}, sparse {sp['setter']}:")
+            if key == "at_chunk_peak":
+                # The allocator's own statistic counts whole blocks (a request served by a
+                # free block too small to split counts all of it); the rebuild counts
+                # requested bytes. A gap between the two differences is that rounding.
+                dc, sc = dense["chunk_peak_allocated"], sparse["chunk_peak_allocated"]
+                print(f"  (max_memory_allocated over that chunk, as bench/e2e.py reads it: dense {mib(dc)},"
+                      f" sparse {mib(sc)} ({mib(sc - dc)}))")
             print_site_diff(dp["sites"], sp["sites"], args.top)
     torch.cuda.memory._record_memory_history(enabled=None)
     return 0
