@@ -124,6 +124,26 @@ def test_pack_plan_indices_and_context(batch):
     assert plan.kept_mask().sum(1).eq(F * K).all()
 
 
+def test_pack_context_refuses_indices_that_do_not_match_the_context():
+    from sparse_wam_rt.pilot.packing import pack_context
+
+    policy = make_policy("tiny")
+    inputs, noise = inputs_and_noise(policy, batch=1)
+    eng = policy.engine
+    with torch.inference_mode():
+        chunk = eng.run_chunk(inputs, noise)
+        ctx = eng.adapter.prepare(inputs, unconditional=True)
+        plan = eng.build_sparse_step(ctx, chunk.selection).plan
+        indices = plan.context_indices(ctx)
+        assert len(indices) == 1  # the rotary table
+        with pytest.raises(ValueError, match="no index for context tensor 'rope'"):
+            pack_context(ctx, eng.layout.future.name, [])
+        with pytest.raises(ValueError, match="2 indices for fewer context tensors"):
+            pack_context(ctx, eng.layout.future.name, indices * 2)
+        with pytest.raises(ValueError, match="the plan expects B \\* branches = 2"):
+            plan.context_indices(eng.adapter.prepare(inputs, unconditional=False))
+
+
 def test_omitted_tokens_take_the_cached_velocity_and_actions_are_recomputed():
     policy = make_policy("tiny", num_steps=4)
     inputs, noise = inputs_and_noise(policy)
