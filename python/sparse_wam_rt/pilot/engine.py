@@ -589,8 +589,10 @@ class PilotEngine:
                 v_f, v_a = self._runner("sparse")(step, step.inputs(x_f, x_a, sigma, cached))
             if full and mode != "dense":
                 full_steps.append(k)
-                if mode == "profile":
-                    result.step_scores.append(result.scores.clone() if scores_are_a_buffer else result.scores)
+                if mode == "profile":  # each step keeps its own scores: that copy is the result's too
+                    if scores_are_a_buffer:
+                        result.scores, scores_are_a_buffer = result.scores.clone(), False
+                    result.step_scores.append(result.scores)
                 if mode == "sparse":
                     step = self.build_sparse_step(ctx, result.selection)
                     cached = v_f
