@@ -45,12 +45,26 @@ def test_one_executor_per_step_shape_reused_across_chunks():
     assert runners["dense"].recorded == 1
 
 
+def take_the_graphs_path_on_the_cpu(monkeypatch):
+    """The engine then takes its graphs-backend path on the CPU: its runners
+    are "graphs" runners, whose StaticSteps run without capture (the same
+    static buffers and checks, the function run on them), and an adapter
+    with ``capturable_prepare`` gets its context from the context runner."""
+    from sparse_wam_rt.pilot.engine import PilotEngine
+
+    monkeypatch.setattr(PilotEngine, "backend", property(lambda self: "graphs"))
+
+
+@pytest.mark.parametrize("path", ["eager", "graphs-on-cpu"])
 @pytest.mark.parametrize("mode", ["sparse", "dense"])
-def test_executors_keep_no_chunk_tensors_alive(monkeypatch, mode):
+def test_executors_keep_no_chunk_tensors_alive(monkeypatch, mode, path):
     # A runner keeps its first step's executor for the policy's life; that
-    # executor must not keep the first chunk's context or packed context.
+    # executor must not keep the first chunk's context or packed context
+    # (nor, on the graphs path, the context step its conditions or context).
     policy = make_policy("tiny", backend="eager")
     engine = policy.engine
+    if path == "graphs-on-cpu":
+        take_the_graphs_path_on_the_cpu(monkeypatch)
     chunk_tensors = []  # per chunk: weak references to its context and packed context tensors
     prepare, build = engine.adapter.prepare, engine.build_sparse_step
 
@@ -75,6 +89,8 @@ def test_executors_keep_no_chunk_tensors_alive(monkeypatch, mode):
     second = sample(conditions, noise=noise)
     gc.collect()
     first, later = chunk_tensors
+    if path == "graphs-on-cpu":
+        assert engine.runners["context"].recorded == 1
     assert len(first) >= (4 if mode == "sparse" else 2)
     # Only tensors every chunk shares (the model's cached rotary table) outlive their chunk.
     shared = {id(ref()) for ref in later if ref() is not None}
@@ -84,6 +100,66 @@ def test_executors_keep_no_chunk_tensors_alive(monkeypatch, mode):
     fresh = make_policy("tiny", backend="eager")
     want = fresh.sample(conditions, noise=noise) if mode == "sparse" else fresh.sample_dense(conditions, noise=noise)
     assert torch.equal(second.actions, want.actions)
+
+
+@pytest.mark.parametrize("mode", ["sparse", "dense"])
+def test_the_graphs_path_replays_prepare_and_matches_eager_chunks(monkeypatch, mode):
+    """On the graphs path the chunk's context comes from the context runner:
+    one executor per condition shape, reused across chunks, prepare() run on
+    its static copies of the conditions; chunks match eager ones, including
+    after the conditions change and for another batch size."""
+    from sparse_wam_rt.pilot.engine import ContextStep
+
+    policy = make_policy("tiny", backend="eager")
+    sample = policy.sample if mode == "sparse" else policy.sample_dense
+    cases = [inputs_and_noise(policy, batch=b, seed=s) for b, s in ((2, 0), (2, 1), (1, 2), (2, 0))]
+    want = [sample(c, noise=n) for c, n in cases]
+    take_the_graphs_path_on_the_cpu(monkeypatch)
+    engine = policy.engine
+    prepared = []
+    prepare = engine.adapter.prepare
+    # What prepare() was given, at the time (on the graphs path, static buffers rewritten per chunk).
+    monkeypatch.setattr(engine.adapter, "prepare",
+                        lambda c, **kw: prepared.append((c.observation, c.observation.clone())) or prepare(c, **kw))
+    got = [sample(c, noise=n) for c, n in cases]
+    for g, w in zip(got, want):
+        assert torch.equal(g.actions, w.actions) and torch.equal(g.future_latents, w.future_latents)
+        if mode == "sparse":
+            assert torch.equal(g.selection, w.selection)
+    assert isinstance(engine._context_step, ContextStep) and engine.runners["context"].recorded == 2
+    assert len(prepared) == len(cases)
+    # prepare() read the runner's static copies of the conditions, not the caller's tensors.
+    for (given, values), (c, _) in zip(prepared, cases):
+        assert given is not c.observation and torch.equal(values, c.observation)
+    # An adapter that does not declare prepare capturable is prepared eagerly.
+    monkeypatch.setattr(type(engine.adapter), "capturable_prepare", False)
+    prepared.clear()
+    again = sample(*cases[0][:1], noise=cases[0][1])
+    assert prepared[0][0] is cases[0][0].observation and torch.equal(again.actions, want[0].actions)
+    assert engine.runners["context"].recorded == 2
+
+
+def test_context_step_errors_name_the_problem():
+    from sparse_wam_rt.pilot.engine import ContextStep
+
+    policy = make_policy("tiny", backend="eager")
+    step = ContextStep(policy.adapter, unconditional=True)
+    with pytest.raises(ValueError, match=r"conditions \(dict\) hold no tensor"):
+        step.inputs({"text": None})
+    with pytest.raises(TypeError, match=r"conditions\.observation\[0\]: a object is neither a tensor"):
+        step.inputs(WAMInputs([object()]))
+    conditions, _ = inputs_and_noise(policy, batch=1)
+    step.fn(*step.inputs(conditions))
+    # prepare() returning another structure for conditions of the same shapes is an error.
+    real = policy.adapter.prepare
+
+    def odd_prepare(c, **kw):
+        ctx = real(c, **kw)
+        return type(ctx)(tokens=ctx.tokens, extras={**ctx.extras, "more": None}, batch=ctx.batch)
+
+    step.adapter = type("OddAdapter", (), {"prepare": staticmethod(odd_prepare), "device": policy.adapter.device})()
+    with pytest.raises(ValueError, match=r"OddAdapter.prepare\(\) returned a context of another structure"):
+        step.fn(*step.inputs(conditions))
 
 
 def test_compiled_sparse_chunk_matches_eager_on_cpu():
@@ -203,10 +279,12 @@ def test_cuda_graph_backends_match_eager_chunks(backend):
     graph recorded by the first) match eager Sparse-WAM."""
     torch._dynamo.reset()
     policy, conditions, noise = _cuda_policy_and_inputs()
-    want = policy.sample(conditions, noise=noise)
+    other = WAMInputs(torch.randn_like(conditions.observation), torch.randn_like(conditions.text))
+    wants = [policy.sample(c, noise=noise) for c in (conditions, other)]
     policy.engine.config = policy.engine.config.replace(backend=backend)
-    for _ in range(2):
-        got = policy.sample(conditions, noise=noise)
+    # The second chunk replays every graph, the context's with new conditions.
+    for c, want in zip((conditions, other, conditions), wants + wants[:1]):
+        got = policy.sample(c, noise=noise)
         # The full step runs the same kernels (graphs) or a compiled float32
         # copy of them on the same model and inputs: the same selection.
         assert torch.equal(got.selection, want.selection)
@@ -214,12 +292,20 @@ def test_cuda_graph_backends_match_eager_chunks(backend):
         assert rel_err(got.future_latents, want.future_latents) < 1e-4
     runners = policy.engine.runners
     assert runners["sparse"].recorded == 1 and runners["full"].recorded == 1
-    # Both graphs record into the engine's one memory pool.
-    pools = {run.pool for r in (runners["sparse"], runners["full"]) for run in r._executors.values()}
+    assert runners["context"].recorded == 1
+    # Every graph records into the engine's one memory pool.
+    pools = {run.pool for r in (runners["sparse"], runners["full"], runners["context"])
+             for run in r._executors.values()}
     assert pools == {policy.engine.graph_pool()}
+    # The steps' graphs read the context graph's outputs in place: no static copy of the context.
+    (context,) = runners["context"]._executors.values()
+    context_outputs = {id(t) for t in context._outputs}
+    (full,), (sparse,) = (list(r._executors.values()) for r in (runners["full"], runners["sparse"]))
+    full_ctx = full.static_inputs()[4:]  # after x_future, x_action, sigma, alpha
+    sparse_ctx = sparse.static_inputs()[-len(full_ctx):]  # after the per-step inputs and indices
+    assert {id(t) for t in full_ctx} == {id(t) for t in sparse_ctx} == context_outputs
     # The sparse graph reads the full graph's velocity (its cache) in place and
     # shares its latent input buffer: no second copy of either.
-    (full,), (sparse,) = (list(r._executors.values()) for r in (runners["full"], runners["sparse"]))
     assert sparse.static_inputs()[3] is full._outputs[0]
     assert sparse.static_inputs()[0] is full.static_inputs()[0]
     # It merges into that cache in place: its velocity output is the same buffer.

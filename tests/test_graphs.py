@@ -4,7 +4,10 @@ the CPU; capture and replay run where a GPU is present."""
 import pytest
 import torch
 
-from sparse_wam_rt.pilot.graphs import StaticBuffers, StaticStep, resolve_backend
+import collections
+import dataclasses
+
+from sparse_wam_rt.pilot.graphs import StaticBuffers, StaticStep, TensorTree, resolve_backend
 
 
 def affine(x, index):
@@ -117,6 +120,40 @@ def test_a_registered_output_is_read_in_place():
     assert bank.copies == 2  # x at each call, the output never
     with pytest.raises(ValueError, match="reads a recorded step's output in place"):
         step(x, torch.randn(2, 5, 3, generator=g))
+
+
+@dataclasses.dataclass
+class _Conditions:
+    obs: torch.Tensor
+    text: torch.Tensor | None = None
+    names: tuple = ("a", "b")
+
+
+_Pair = collections.namedtuple("_Pair", "k v")
+
+
+def test_tensor_tree_round_trip_and_structure():
+    a, b, c, d = (torch.randn(n, 3) for n in (2, 3, 4, 5))
+    value = {"cond": _Conditions(a, None), "kv": [_Pair(b, c), (d, 1.5, "x")], "dtype": torch.bfloat16}
+    tree = TensorTree(value)
+    assert tree.count == 4 and all(t is w for t, w in zip(tree.tensors, (a, b, c, d)))
+    fresh = [torch.randn_like(t) for t in tree.tensors]
+    back = tree.shell().rebuild(fresh)  # a shell keeps no tensor and still rebuilds
+    assert tree.shell().tensors == []
+    assert isinstance(back["cond"], _Conditions) and back["cond"].text is None and back["cond"].names == ("a", "b")
+    assert back["cond"].obs is fresh[0]
+    assert isinstance(back["kv"][0], _Pair) and back["kv"][0].v is fresh[2]
+    assert type(back["kv"][1]) is tuple and back["kv"][1][0] is fresh[3] and back["kv"][1][1:] == (1.5, "x")
+    assert back["dtype"] is torch.bfloat16
+    # Equal structures differ only in tensors; a None where a tensor was, or a
+    # different constant, is another structure.
+    assert TensorTree(back).structure == tree.structure
+    assert TensorTree({**value, "cond": _Conditions(a, b)}).structure != tree.structure
+    assert TensorTree({**value, "dtype": torch.float16}).structure != tree.structure
+    with pytest.raises(ValueError, match="4 tensors expected, got 3"):
+        tree.rebuild(fresh[:3])
+    with pytest.raises(TypeError, match=r"conditions\.obs: a object is neither a tensor"):
+        TensorTree(_Conditions(object()), what="conditions")
 
 
 def test_static_step_capture_needs_cuda_tensors():

@@ -129,6 +129,16 @@ class WAMAdapter(abc.ABC):
 
     model: torch.nn.Module
 
+    #: Whether :meth:`prepare` may be recorded as a CUDA graph: a fixed-shape
+    #: function of the condition tensors (moved to the model's device first)
+    #: with no host synchronisation and no host-to-device copy after its first
+    #: call. Then a graphs backend records it once and replays it per chunk:
+    #: the chunk's context lives once, as that graph's outputs, which the
+    #: steps' graphs read in place. Otherwise each chunk builds its context
+    #: eagerly and copies it into the steps' static buffers, and both copies
+    #: are alive through the chunk (at fastwam-joint, 360 MiB of text K/V).
+    capturable_prepare: bool = False
+
     @abc.abstractmethod
     def layout(self) -> TokenLayout:
         """The full (dense) token layout of one forward."""

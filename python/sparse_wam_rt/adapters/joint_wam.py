@@ -22,6 +22,10 @@ _ROLES = {"text": "context", "obs": "context", "future": "future", "action": "ac
 class JointWAMAdapter(WAMAdapter):
     """Adapter for :class:`JointWAM` (conditions: :class:`WAMInputs`)."""
 
+    #: JointWAM.prepare is projections and concatenations on the device; its
+    #: rotary table is built once per device and dtype, at the first (eager) call.
+    capturable_prepare = True
+
     def __init__(self, model: JointWAM):
         if not isinstance(model, JointWAM):
             raise TypeError(f"JointWAMAdapter needs a JointWAM, got {type(model).__name__}")

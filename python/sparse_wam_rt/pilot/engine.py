@@ -2,6 +2,9 @@
 
 One action chunk, T flow-matching steps:
 
+    prepare    : the chunk's context (adapter.prepare; with CUDA graphs and a
+                 capturable prepare, a recorded graph whose outputs the
+                 steps read in place)                        [ContextStep]
     full step  : dense forward of every branch; the conditional branch is
                  profiled in every layer -> scores (B, L, F, Ns)
                  -> select_tokens, in the step              [ProfiledStep]
@@ -37,12 +40,13 @@ from .. import ops
 from ..adapters.base import TokenContext, WAMAdapter
 from .attention import LayoutAttention
 from .config import SparseConfig
-from .graphs import StaticBuffers, StaticStep, compile_step, resolve_backend
+from .graphs import StaticBuffers, StaticStep, TensorTree, compile_step, resolve_backend
 from .packing import PackPlan, check_context, pack_context
 from .profiling import ScoreProfiler
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
 
-__all__ = ["PilotEngine", "StepFunction", "DenseStep", "ProfiledStep", "SparseStep", "StepRunner", "ChunkResult",
+__all__ = ["PilotEngine", "StepFunction", "DenseStep", "ProfiledStep", "SparseStep", "ContextStep", "StepRunner",
+           "ChunkResult",
            "StepRecord", "MODES"]
 
 #: ``sparse``: Pilot. ``dense``: every step dense, nothing profiled (the
@@ -153,8 +157,9 @@ class StepFunction:
 
     def structure(self) -> tuple:
         """Settings, beyond the inputs' shapes, that change what :meth:`fn`
-        returns: steps that differ here need executors of their own."""
-        return ()
+        computes or returns (here: the forward's rows B'): steps that differ
+        here need executors of their own."""
+        return (self._batch,)
 
     def executor_fn(self):
         """:meth:`fn` of a copy of this step that holds none of its chunk's tensors.
@@ -247,8 +252,8 @@ class ProfiledStep(StepFunction):
         self.profiled_attention = attention.with_profiler(self.profiler)
 
     def structure(self) -> tuple:
-        """What the outputs are (besides the inputs' shapes): selection, scores."""
-        return (self.select is not None, self.keep_scores)
+        """The forward's rows and what the outputs are: selection, scores."""
+        return super().structure() + (self.select is not None, self.keep_scores)
 
     def inputs(self, x_future, x_action, sigma, alpha) -> list[torch.Tensor]:
         """The flat tensor inputs of :meth:`fn`."""
@@ -322,6 +327,73 @@ class SparseStep(StepFunction):
         return self.fn(*self.inputs(x_future, x_action, sigma, cached))
 
 
+class ContextStep:
+    """A chunk's preparation, ``adapter.prepare(conditions)``, as a function of tensors.
+
+    ``fn(*condition_tensors)`` returns the context's tensors as a tuple
+    (:class:`~.graphs.TensorTree` order), and :meth:`context` rebuilds the
+    :class:`TokenContext` from them. For an adapter whose ``prepare`` is
+    capturable (:attr:`WAMAdapter.capturable_prepare`) the engine runs it
+    through a graphs runner: recorded once per condition shape, replayed per
+    chunk. Its outputs are then the context every step's graph reads in place
+    (:meth:`~.graphs.StaticBuffers.share_outputs`), so no chunk builds an
+    eager context beside the static one; at fastwam-joint that is 360 MiB of
+    text K/V not held twice, through the whole chunk.
+
+    One object per engine, holding no chunk tensors: :meth:`inputs` notes the
+    structure of the chunk's conditions (part of :meth:`structure`, so a new
+    structure gets an executor of its own), and ``fn`` the structure of the
+    context it returns, per condition structure and shapes.
+    """
+
+    #: No input changes within a chunk: each is copied in once a chunk, into a
+    #: buffer of its own (not one shared with the steps' per-step inputs, which
+    #: a pass-through output of prepare() would then alias).
+    per_step_inputs = 0
+
+    def __init__(self, adapter: WAMAdapter, unconditional: bool):
+        self.adapter = adapter
+        self.unconditional = bool(unconditional)
+        self._conditions: TensorTree | None = None
+        self._key = None
+        self._contexts: dict = {}  # (conditions' structure, shapes, dtypes) -> the context's TensorTree
+
+    def structure(self) -> tuple:
+        """The unconditional flag and the conditions' structure (set by :meth:`inputs`)."""
+        return (self.unconditional, None if self._conditions is None else self._conditions.structure)
+
+    def inputs(self, conditions: Any) -> list[torch.Tensor]:
+        """The conditions' tensors, on the model's device (moved there if they are not)."""
+        tree = TensorTree(conditions, what="conditions")
+        if not tree.tensors:
+            raise ValueError(f"conditions ({type(conditions).__name__}) hold no tensor: "
+                             "there is nothing to record prepare() on")
+        device = self.adapter.device
+        tensors = [t if t.device == device else t.to(device) for t in tree.tensors]
+        self._conditions = tree.shell()
+        self._key = (tree.structure, tuple((tuple(t.shape), t.dtype) for t in tensors))
+        return tensors
+
+    def fn(self, *condition_tensors):
+        """``adapter.prepare`` of the conditions rebuilt from their tensors; the context's tensors."""
+        ctx = self.adapter.prepare(self._conditions.rebuild(condition_tensors), unconditional=self.unconditional)
+        tree = TensorTree(ctx, what=f"{type(self.adapter).__name__}.prepare()")
+        known = self._contexts.setdefault(self._key, tree.shell())
+        if known.structure != tree.structure:
+            raise ValueError(f"{type(self.adapter).__name__}.prepare() returned a context of another structure "
+                             "than before for conditions of the same structure and shapes: a recorded "
+                             "prepare() needs one structure per condition shape")
+        return tuple(tree.tensors)
+
+    def executor_fn(self):
+        """:meth:`fn` (this object holds no chunk tensors)."""
+        return self.fn
+
+    def context(self, tensors) -> TokenContext:
+        """The :class:`TokenContext` of ``fn``'s outputs for the last :meth:`inputs`."""
+        return self._contexts[self._key].rebuild(tensors)
+
+
 class StepRunner:
     """Runs steps with an execution backend, recording each step shape once.
 
@@ -358,7 +430,7 @@ class StepRunner:
 
     @staticmethod
     def _signature(step: StepFunction, inputs: list[torch.Tensor]) -> tuple:
-        return (type(step), step.context.batch, step.structure(),
+        return (type(step), step.structure(),
                 tuple((tuple(t.shape), t.dtype, t.device) for t in inputs))
 
     @property
@@ -444,14 +516,15 @@ class PilotEngine:
         self.runners: dict[str, StepRunner] = {}
         self._graph_pool = None
         self.static_buffers = StaticBuffers()
+        self._context_step: ContextStep | None = None
 
     @property
     def backend(self) -> str:
         """The concrete execution backend for the model's current device."""
         return resolve_backend(self.config.backend, self.adapter.device)
 
-    def _runner(self, kind: str) -> StepRunner:
-        backend = self.backend
+    def _runner(self, kind: str, backend: str | None = None) -> StepRunner:
+        backend = self.backend if backend is None else backend
         if kind not in self.runners or self.runners[kind].backend != backend:
             self.runners[kind] = StepRunner(backend, pool=self.graph_pool, buffers=self.static_buffers,
                                             fallback=self.config.backend == "auto")
@@ -506,6 +579,22 @@ class PilotEngine:
         keep = self.config.keep_scores
         return "graphs" not in self.backend if keep is None else keep
 
+    def prepare(self, conditions: Any, branches: int) -> TokenContext:
+        """The chunk's context over the full layout, batch B * branches.
+
+        ``adapter.prepare``, eagerly; with a graphs backend and an adapter
+        whose prepare is capturable, replayed from a CUDA graph instead
+        (:class:`ContextStep`: the context is then the graph's outputs, read
+        in place by the steps' graphs). Not compiled: it runs once a chunk.
+        """
+        unconditional = branches == 2
+        if not (self.adapter.capturable_prepare and "graphs" in self.backend):
+            return self.adapter.prepare(conditions, unconditional=unconditional)
+        if self._context_step is None or self._context_step.unconditional != unconditional:
+            self._context_step = ContextStep(self.adapter, unconditional)
+        step = self._context_step
+        return step.context(self._runner("context", "graphs")(step, step.inputs(conditions)))
+
     def select(self, scores: torch.Tensor) -> torch.Tensor:
         """Kept positions (B, F, Kc+Ks) from scores (B, L, F, Ns)."""
         c = self.config
@@ -541,13 +630,13 @@ class PilotEngine:
         batch = self.adapter.batch_size(conditions)
         x_f, x_a = self._check_noise(noise if noise is not None else self.initial_noise(batch, generator), batch)
         branches = self.sampler.branches
-        ctx = self.adapter.prepare(conditions, unconditional=branches == 2)
+        self.static_buffers.new_epoch()  # a new chunk: its context is copied in once
+        ctx = self.prepare(conditions, branches)
         check_context(ctx, self.layout, f"{type(self.adapter).__name__}.prepare()")
         if ctx.batch != batch * branches:
             raise ValueError(f"{type(self.adapter).__name__}.prepare() returned batch {ctx.batch}, expected "
                              f"B * branches = {batch} * {branches}")
         sigmas = self.sigmas(x_f.device)
-        self.static_buffers.new_epoch()  # a new chunk: its context is copied in once
         result = ChunkResult(actions=x_a, future=x_f)
         # The dense baseline's step (its context is fixed for the chunk); Pilot's
         # full steps build their own, profiled one.

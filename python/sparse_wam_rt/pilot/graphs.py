@@ -27,15 +27,16 @@ buffer of its own, no copy.
 
 from __future__ import annotations
 
+import dataclasses
 import weakref
 
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from torch.utils import _pytree as pytree
 
-__all__ = ["BACKENDS", "resolve_backend", "StaticBuffers", "StaticStep", "compile_step"]
+__all__ = ["BACKENDS", "resolve_backend", "StaticBuffers", "StaticStep", "TensorTree", "compile_step"]
 
 #: Execution backends a user can ask for. ``"auto"`` picks the fastest that
 #: works on the device: compile+graphs on a GPU (the engine falls back to
@@ -82,6 +83,78 @@ def _flat_tensors(name: str, values: Sequence) -> list[torch.Tensor]:
         if not isinstance(v, torch.Tensor):
             raise TypeError(f"{name}[{i}] must be a tensor, got {type(v).__name__}")
     return list(values)
+
+
+class TensorTree:
+    """A nested value split into its tensors and the rest (its *structure*).
+
+    Understands tensors, lists, tuples (named ones too), mappings (rebuilt as
+    dicts) and dataclass instances (rebuilt from their ``__init__`` fields);
+    any other leaf must be a constant (``None``, bool, int, float, str,
+    dtype, device), kept in the structure. That is what a function of tensors
+    needs of a condition object or a :class:`~sparse_wam_rt.adapters.TokenContext`:
+    its tensors as a flat list, and a way back.
+
+    Attributes:
+        tensors: the tensors, depth first, in field/key/item order.
+        structure: a hashable description of everything else; two values
+            with equal structures differ only in their tensors.
+        count: how many tensors :meth:`rebuild` takes.
+    """
+
+    _CONSTANTS = (type(None), bool, int, float, str, torch.dtype, torch.device)
+
+    def __init__(self, value: Any, *, what: str = "value"):
+        self.tensors: list[torch.Tensor] = []
+        self.structure = self._strip(value, what)
+        self.count = len(self.tensors)
+
+    def shell(self) -> "TensorTree":
+        """A copy without the tensors (it can still :meth:`rebuild`): what a
+        long-lived object keeps, so as not to keep one call's tensors alive."""
+        shell = object.__new__(TensorTree)
+        shell.tensors, shell.structure, shell.count = [], self.structure, self.count
+        return shell
+
+    def _strip(self, v, where):
+        if isinstance(v, torch.Tensor):
+            self.tensors.append(v)
+            return ("tensor",)
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            fields = tuple(f.name for f in dataclasses.fields(v) if f.init)
+            return ("dataclass", type(v), tuple((n, self._strip(getattr(v, n), f"{where}.{n}")) for n in fields))
+        if isinstance(v, tuple) and hasattr(v, "_fields"):
+            return ("namedtuple", type(v), tuple(self._strip(x, f"{where}.{n}") for n, x in zip(v._fields, v)))
+        if isinstance(v, (list, tuple)):
+            return (type(v).__name__, tuple(self._strip(x, f"{where}[{i}]") for i, x in enumerate(v)))
+        if isinstance(v, Mapping):
+            return ("dict", tuple((k, self._strip(x, f"{where}[{k!r}]")) for k, x in v.items()))
+        if isinstance(v, self._CONSTANTS):
+            return ("constant", v)
+        raise TypeError(f"{where}: a {type(v).__name__} is neither a tensor nor a container of tensors "
+                        "(list, tuple, mapping, dataclass) nor a constant")
+
+    def rebuild(self, tensors: Sequence[torch.Tensor]) -> Any:
+        """The value with ``tensors`` (one per :attr:`tensors` entry, in order) in place of its own."""
+        if len(tensors) != self.count:
+            raise ValueError(f"TensorTree.rebuild: {self.count} tensors expected, got {len(tensors)}")
+        return self._build(self.structure, iter(tensors))
+
+    @classmethod
+    def _build(cls, node, tensors):
+        kind = node[0]
+        if kind == "tensor":
+            return next(tensors)
+        if kind == "constant":
+            return node[1]
+        if kind == "dataclass":
+            return node[1](**{n: cls._build(x, tensors) for n, x in node[2]})
+        if kind == "namedtuple":
+            return node[1](*(cls._build(x, tensors) for x in node[2]))
+        if kind == "dict":
+            return {k: cls._build(x, tensors) for k, x in node[1]}
+        items = [cls._build(x, tensors) for x in node[1]]
+        return items if kind == "list" else tuple(items)
 
 
 class StaticBuffers:
