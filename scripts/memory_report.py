@@ -105,6 +105,20 @@ def allocator_state() -> tuple[dict, list[dict]]:
     return blocks, (list(traces[dev]) if dev < len(traces) else [])
 
 
+def reserved_by_pool() -> list[tuple[str, int, int, int]]:
+    """The allocator's segments now, grouped: (what, segments, reserved bytes,
+    allocated bytes), largest first. A CUDA graph's private pool is its own
+    group; other segments group by the stream they were allocated for (the
+    main stream, or the side stream StaticStep's warm-ups run on)."""
+    groups: dict = {}
+    for seg in torch.cuda.memory._snapshot()["segments"]:
+        pool = tuple(seg.get("segment_pool_id") or (0, 0))
+        key = f"graph pool {pool}" if pool != (0, 0) else f"stream {seg.get('stream', 0):#x}"
+        n, total, used = groups.get(key, (0, 0, 0))
+        groups[key] = (n + 1, total + seg["total_size"], used + seg.get("allocated_size", 0))
+    return sorted(((k, *v) for k, v in groups.items()), key=lambda g: -g[2])
+
+
 def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> dict:
     """Runs ``chunks`` chunks on a fresh policy; the allocator's view afterwards.
 
@@ -135,10 +149,11 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> d
     torch.cuda.synchronize()
     chunk_peak = torch.cuda.max_memory_allocated()
     live, events = allocator_state()
+    pools = reserved_by_pool()
     truncated = len(events) >= TRACE_ENTRIES
     result = dict(sites=by_site(live), allocated=torch.cuda.memory_allocated(),
                   peak_allocated=max(whole_peak, chunk_peak), chunk_peak_allocated=chunk_peak,
-                  peak_reserved=torch.cuda.max_memory_reserved(),
+                  peak_reserved=torch.cuda.max_memory_reserved(), pools=pools,
                   at_peak=None if truncated else peak_from_trace(start_live, events[len(start_trace):]),
                   at_chunk_peak=None if truncated or chunks < 2
                   else peak_from_trace(chunk_live, events[len(chunk_trace):]))
@@ -190,6 +205,9 @@ def main(argv=None) -> int:
               f" / {mib(sparse['peak_allocated'])}; peak reserved {mib(dense['peak_reserved'])}"
               f" / {mib(sparse['peak_reserved'])}")
         print_site_diff(dense["sites"], sparse["sites"], args.top)
+        for name, result in (("dense", dense), ("sparse", sparse)):
+            print(f"  {name}: reserved now, by pool (segments, reserved, allocated): " + "; ".join(
+                f"{what} {n}, {mib(total).strip()}, {mib(used).strip()}" for what, n, total, used in result["pools"]))
         if dense["at_peak"] is None or sparse["at_peak"] is None:
             print(f"  at the peaks: the allocator trace filled its {TRACE_ENTRIES} entries; not rebuilt")
             continue
