@@ -293,11 +293,10 @@ def test_cuda_graph_backends_match_eager_chunks(backend):
     runners = policy.engine.runners
     assert runners["sparse"].recorded == 1 and runners["full"].recorded == 1
     assert runners["context"].recorded == 1
-    # The steps' graphs record into the engine's one memory pool, the
-    # context's (outputs that live as long as the policy) into one of its own.
-    pools = {run.pool for r in (runners["sparse"], runners["full"]) for run in r._executors.values()}
+    # Every graph records into the engine's one memory pool.
+    pools = {run.pool for r in (runners["sparse"], runners["full"], runners["context"])
+             for run in r._executors.values()}
     assert pools == {policy.engine.graph_pool()}
-    assert all(run.pool not in pools for run in runners["context"]._executors.values())
     # The steps' graphs read the context graph's outputs in place: no static copy of the context.
     (context,) = runners["context"]._executors.values()
     context_outputs = {id(t) for t in context._outputs}

@@ -224,3 +224,22 @@ def test_chunk_flops_dense_and_sparse():
     assert 0.4 < paper["total"] / dense["total"] < 0.75
     refresh = chunk_flops(cfg, kept_per_frame=184, full_steps=(0, 2))
     assert paper["total"] < refresh["total"] < dense["total"]
+
+
+def test_compact_moves_weights_into_one_aligned_allocation_per_dtype():
+    from sparse_wam_rt.models.presets import _compact
+
+    model = build_model("tiny", seed=3, dtype=torch.bfloat16)
+    model.register_buffer("steps", torch.arange(5))  # a second dtype
+    before = {n: t.clone() for n, t in [*model.named_parameters(), *model.named_buffers()]}
+    _compact(model, align=256)
+    tensors = dict([*model.named_parameters(), *model.named_buffers()])
+    assert tensors.keys() == before.keys()
+    for n, t in tensors.items():
+        assert t.dtype == before[n].dtype and t.shape == before[n].shape and torch.equal(t, before[n]), n
+        assert (t.data_ptr() - t.untyped_storage().data_ptr()) % 256 == 0, n  # CUDA bases are 512-aligned
+    storages = {t.dtype: set() for t in tensors.values()}
+    for t in tensors.values():
+        storages[t.dtype].add(t.untyped_storage().data_ptr())
+    assert {d: len(s) for d, s in storages.items()} == {torch.bfloat16: 1, torch.int64: 1}
+    assert isinstance(model.blocks[0].experts()[0].qkv.weight, torch.nn.Parameter)

@@ -83,7 +83,9 @@ def build_model(preset: str | WAMConfig, *, seed: int = 0, device=None, dtype=No
 
     The weights are drawn directly on ``device`` (a full-size preset never
     has to fit in host memory) in float32, then cast to ``dtype``. The same
-    seed gives the same weights on the same device type.
+    seed gives the same weights on the same device type. On a GPU they are
+    then moved into one allocation per dtype (:func:`_compact`), as a
+    checkpoint loaded in ``dtype`` would lie.
     """
     config = get_preset(preset) if isinstance(preset, str) else preset
     device = torch.device(device) if device is not None else torch.device("cpu")
@@ -92,7 +94,41 @@ def build_model(preset: str | WAMConfig, *, seed: int = 0, device=None, dtype=No
         torch.manual_seed(seed)
         with device:
             model = JointWAM(config)
-    return model.to(dtype=dtype).eval()
+    model = model.to(dtype=dtype).eval()
+    if device.type == "cuda":
+        _compact(model)
+    return model
+
+
+def _compact(model: torch.nn.Module, align: int = 256) -> None:
+    """Moves every parameter and buffer into one new allocation per dtype.
+
+    Casting weights drawn in float32 frees each float32 block between the
+    cast ones; the caching allocator keeps those holes reserved in
+    partly-used segments (1.6 GiB at fastwam-joint, H200 run r), where later
+    small tensors land for free: a benchmark would then read a footprint no
+    checkpoint-loaded model has. Each tensor starts on an ``align``-byte
+    boundary; values, shapes and dtypes are unchanged.
+    """
+    tensors = {}
+    for t in [*model.parameters(), *model.buffers()]:
+        tensors.setdefault(id(t), t)
+    groups: dict = {}
+    for t in tensors.values():
+        groups.setdefault(t.dtype, []).append(t)
+    for dtype, group in groups.items():
+        step = max(1, align // torch.empty((), dtype=dtype).element_size())
+        offsets, total = [], 0
+        for t in group:
+            offsets.append(total)
+            total += -(-t.numel() // step) * step
+        flat = torch.empty(total, dtype=dtype, device=group[0].device)
+        for t, o in zip(group, offsets):
+            view = flat[o:o + t.numel()].view(t.shape)
+            view.copy_(t)
+            t.data = view
+    if any(t.is_cuda for t in tensors.values()):
+        torch.cuda.empty_cache()  # the old blocks' segments, now free, back to the device
 
 
 def _shrink(n: int, factor: int) -> int:

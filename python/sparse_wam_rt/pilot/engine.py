@@ -523,11 +523,10 @@ class PilotEngine:
         """The concrete execution backend for the model's current device."""
         return resolve_backend(self.config.backend, self.adapter.device)
 
-    def _runner(self, kind: str, backend: str | None = None, *, shared_pool: bool = True) -> StepRunner:
+    def _runner(self, kind: str, backend: str | None = None) -> StepRunner:
         backend = self.backend if backend is None else backend
         if kind not in self.runners or self.runners[kind].backend != backend:
-            self.runners[kind] = StepRunner(backend, pool=self.graph_pool if shared_pool else None,
-                                            buffers=self.static_buffers,
+            self.runners[kind] = StepRunner(backend, pool=self.graph_pool, buffers=self.static_buffers,
                                             fallback=self.config.backend == "auto")
         return self.runners[kind]
 
@@ -594,12 +593,9 @@ class PilotEngine:
         if self._context_step is None or self._context_step.unconditional != unconditional:
             self._context_step = ContextStep(self.adapter, unconditional)
         step = self._context_step
-        # A pool of its own: the context graph's outputs live as long as the
-        # policy, and among the steps' scratch blocks in their shared pool they
-        # would keep the steps from reusing the space around them (with one
-        # pool, fastwam-joint's reserved peak rose by 0.24 GiB, H200 run q).
-        runner = self._runner("context", "graphs", shared_pool=False)
-        return step.context(runner(step, step.inputs(conditions)))
+        # In the steps' shared pool: a pool of its own reserved 42 MiB more at
+        # fastwam-joint (H200, run r against run q).
+        return step.context(self._runner("context", "graphs")(step, step.inputs(conditions)))
 
     def select(self, scores: torch.Tensor) -> torch.Tensor:
         """Kept positions (B, F, Kc+Ks) from scores (B, L, F, Ns)."""
