@@ -134,7 +134,8 @@ _Pair = collections.namedtuple("_Pair", "k v")
 
 def test_tensor_tree_round_trip_and_structure():
     a, b, c, d = (torch.randn(n, 3) for n in (2, 3, 4, 5))
-    value = {"cond": _Conditions(a, None), "kv": [_Pair(b, c), (d, 1.5, "x")], "dtype": torch.bfloat16}
+    value = {"cond": _Conditions(a, None), "kv": [_Pair(b, c), (d, 1.5, "x")], "dtype": torch.bfloat16,
+             "shape": torch.Size([2, 3])}
     tree = TensorTree(value)
     assert tree.count == 4 and all(t is w for t, w in zip(tree.tensors, (a, b, c, d)))
     fresh = [torch.randn_like(t) for t in tree.tensors]
@@ -144,7 +145,8 @@ def test_tensor_tree_round_trip_and_structure():
     assert back["cond"].obs is fresh[0]
     assert isinstance(back["kv"][0], _Pair) and back["kv"][0].v is fresh[2]
     assert type(back["kv"][1]) is tuple and back["kv"][1][0] is fresh[3] and back["kv"][1][1:] == (1.5, "x")
-    assert back["dtype"] is torch.bfloat16
+    assert back["dtype"] is torch.bfloat16 and type(back["shape"]) is torch.Size and back["shape"] == (2, 3)
+    assert type(back["kv"]) is list
     # Equal structures differ only in tensors; a None where a tensor was, or a
     # different constant, is another structure.
     assert TensorTree(back).structure == tree.structure

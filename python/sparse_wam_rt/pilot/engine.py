@@ -46,8 +46,7 @@ from .profiling import ScoreProfiler
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
 
 __all__ = ["PilotEngine", "StepFunction", "DenseStep", "ProfiledStep", "SparseStep", "ContextStep", "StepRunner",
-           "ChunkResult",
-           "StepRecord", "MODES"]
+           "ChunkResult", "StepRecord", "MODES"]
 
 #: ``sparse``: Pilot. ``dense``: every step dense, nothing profiled (the
 #: baseline). ``profile``: every step dense *and* profiled (diagnostics:

@@ -125,8 +125,8 @@ class TensorTree:
             return ("dataclass", type(v), tuple((n, self._strip(getattr(v, n), f"{where}.{n}")) for n in fields))
         if isinstance(v, tuple) and hasattr(v, "_fields"):
             return ("namedtuple", type(v), tuple(self._strip(x, f"{where}.{n}") for n, x in zip(v._fields, v)))
-        if isinstance(v, (list, tuple)):
-            return (type(v).__name__, tuple(self._strip(x, f"{where}[{i}]") for i, x in enumerate(v)))
+        if isinstance(v, (list, tuple)):  # rebuilt as its own type (a torch.Size stays one)
+            return ("sequence", type(v), tuple(self._strip(x, f"{where}[{i}]") for i, x in enumerate(v)))
         if isinstance(v, Mapping):
             return ("dict", tuple((k, self._strip(x, f"{where}[{k!r}]")) for k, x in v.items()))
         if isinstance(v, self._CONSTANTS):
@@ -153,8 +153,7 @@ class TensorTree:
             return node[1](*(cls._build(x, tensors) for x in node[2]))
         if kind == "dict":
             return {k: cls._build(x, tensors) for k, x in node[1]}
-        items = [cls._build(x, tensors) for x in node[1]]
-        return items if kind == "list" else tuple(items)
+        return node[1](cls._build(x, tensors) for x in node[2])  # a list, tuple or subclass
 
 
 class StaticBuffers:
