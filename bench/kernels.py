@@ -44,6 +44,7 @@ import torch.nn.functional as tnf
 
 import sparse_wam_rt as swr
 from sparse_wam_rt import reference as ref
+from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
 PRESETS = {
     "edge": dict(Nh=16, Nkv=8, d=128, F=8, Ns=340, L=28, B=2, H=32, Kc=80, Ks=104, T=4),
@@ -221,6 +222,38 @@ def scoring_inputs(c, device, dtype=torch.bfloat16, layout="contiguous", seed=0)
     return q, k, lse, alpha
 
 
+def pilot_chunk_work(c, device):
+    """One chunk's Pilot work as a callable, and its profiler and layer inputs.
+
+    Scoring of every layer (each layer its own q/k/lse tensors) through the
+    engine's profiler (one launch per layer unless its ``group_bytes`` is
+    set, as ``SparseConfig.scoring_group_bytes`` sets it), the stack, one
+    selection, then per sparse step one pack and one in-place merge of the
+    future tokens at D = hidden. The callable returns the selection.
+    """
+    B, F, Ns, L, T = c["B"], c["F"], c["Ns"], c["L"], c["T"]
+    hidden, N, M = c["Nh"] * c["d"], F * Ns, F * (c["Kc"] + c["Ks"])
+    layers = [scoring_inputs(c, device, seed=100 + l) for l in range(L)]
+    x = torch.randn(B, N, hidden, device=device, dtype=torch.bfloat16)
+    vel = torch.randn(B, M, hidden, device=device, dtype=torch.bfloat16)
+    offs = (torch.arange(F, device=device) * Ns)[None, :, None]
+    cache = x.clone()  # the full step's velocity, merged into in place as the engine does
+    profiler = ScoreProfiler(layers[0][3], L, B)
+
+    def work():
+        profiler.reset(layers[0][3])
+        for layer, (q, k, lse, _) in enumerate(layers):
+            profiler.record(layer, q, k, lse, c["d"] ** -0.5)
+        sel = swr.select_tokens(profiler.scores(), core=c["Kc"], anchors=c["Ks"])
+        flat = (sel + offs).reshape(B, M)
+        for _ in range(T - 1):
+            swr.pack_tokens(x, flat, check_index=False)
+            swr.scatter_merge_(vel, cache, flat, check_index=False)
+        return sel
+
+    return work, profiler, layers
+
+
 def score_bytes(q, k, lse, out_numel):
     return (q.numel() * q.element_size() + k.numel() * k.element_size() + lse.numel() * 4
             + out_numel * 4)
@@ -293,6 +326,9 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="fewer repetitions, smaller large shape")
     ap.add_argument("--json", metavar="PATH", help="write all numbers as JSON")
     ap.add_argument("--no-dense", action="store_true", help="skip the dense block-stack forwards")
+    ap.add_argument("--scoring-group-bytes", type=int, default=8 << 20, metavar="N",
+                    help="per chunk, also time Pilot's work with SparseConfig.scoring_group_bytes = N "
+                         "(layers scored per launch until their keys reach N bytes; 0: skip)")
     ap.add_argument("--sections", default=",".join(SECTIONS),
                     help=f"comma-separated subset of {','.join(SECTIONS)} (default: all); targets of "
                          "sections left out read n/a")
@@ -302,6 +338,8 @@ def main(argv=None):
     sections = {x.strip() for x in args.sections.split(",") if x.strip()}
     if not sections or sections - set(SECTIONS):
         ap.error(f"--sections: expected a subset of {','.join(SECTIONS)}, got {args.sections!r}")
+    if args.scoring_group_bytes < 0:
+        ap.error(f"--scoring-group-bytes must be >= 0, got {args.scoring_group_bytes}")
     device = torch.device(args.device)
     if device.type == "cuda" and not (torch.cuda.is_available() and swr.cuda_kernels_built()):
         sys.exit("--device cuda needs a GPU and a build with the CUDA kernels")
@@ -453,24 +491,17 @@ def main(argv=None):
             break
         B, F, Ns, L, T = c["B"], c["F"], c["Ns"], c["L"], c["T"]
         hidden, N, M = c["Nh"] * c["d"], F * Ns, F * (c["Kc"] + c["Ks"])
-        layers = [scoring_inputs(c, device, seed=100 + l) for l in range(L)]
-        x = torch.randn(B, N, hidden, device=device, dtype=torch.bfloat16)
-        vel = torch.randn(B, M, hidden, device=device, dtype=torch.bfloat16)
-        offs = (torch.arange(F, device=device) * Ns)[None, :, None]
-
-        cache = x.clone()  # the full step's velocity, merged into in place as the engine does
-
-        def work(layers=layers, x=x, vel=vel, offs=offs, c=c, cache=cache):
-            S = torch.stack([swr.action_future_scores(*t) for t in layers], 1)
-            sel = swr.select_tokens(S, core=c["Kc"], anchors=c["Ks"])
-            flat = (sel + offs).reshape(B, M)
-            for _ in range(T - 1):
-                swr.pack_tokens(x, flat, check_index=False)
-                swr.scatter_merge_(vel, cache, flat, check_index=False)
+        work, profiler, layers = pilot_chunk_work(c, device)
 
         eager_us = timer.time_us(work)
         graph_us = timer.graph_us(work)
         pilot = min(v for v in (eager_us, graph_us) if v is not None)
+        # The same work with SparseConfig.scoring_group_bytes = --scoring-group-bytes.
+        profiler.group_bytes = args.scoring_group_bytes
+        grouped_us = timer.graph_us(work) if args.scoring_group_bytes else None
+        layer_key_bytes = layers[0][1].numel() * layers[0][1].element_size()
+        grouped_launches = -(-L // max(1, -(-args.scoring_group_bytes // layer_key_bytes)))
+        profiler.group_bytes = 0
         # What the launches alone cost: a graph of as many trivial kernels as the
         # chunk's work issues. No per-launch design of this work can go below it.
         try:
@@ -481,14 +512,18 @@ def main(argv=None):
             n_kernels, floor_us = None, None
         entry = dict(preset=name, pilot_us=pilot, pilot_eager_us=eager_us, pilot_graph_us=graph_us,
                      layers=L, sparse_steps=T - 1, pack_shape=[B, N, M, hidden], dense_us=None,
-                     pct_dense=None, kernels=n_kernels, launch_floor_us=floor_us, floor_pct_dense=None)
-        del layers, x, vel
+                     pct_dense=None, kernels=n_kernels, launch_floor_us=floor_us, floor_pct_dense=None,
+                     scoring_group_bytes=args.scoring_group_bytes, pilot_graph_grouped_us=grouped_us,
+                     grouped_scoring_launches=grouped_launches if grouped_us is not None else None,
+                     grouped_pct_dense=None)
+        del layers, work, profiler
         if device.type == "cuda" and not args.no_dense:
             torch.cuda.empty_cache()
             try:
                 dus, S, hid = dense_forward_us(c, device, args.quick)
                 entry.update(dense_us=dus, tokens=S, hidden=hid, pct_dense=100.0 * pilot / dus,
-                             floor_pct_dense=None if floor_us is None else 100.0 * floor_us / dus)
+                             floor_pct_dense=None if floor_us is None else 100.0 * floor_us / dus,
+                             grouped_pct_dense=None if grouped_us is None else 100.0 * grouped_us / dus)
             except Exception as exc:  # noqa: BLE001
                 print(f"dense forward failed: {type(exc).__name__}: {exc}", file=sys.stderr)
                 torch.cuda.empty_cache()
@@ -578,11 +613,14 @@ def main(argv=None):
               f"{r['GBps']:7.0f} {r['pct_copy']:6.1f}" + (f"  ({r['note']})" if r["note"] else ""))
     print()
     print(f"{'per chunk':10s} {'L':>3s} {'T-1':>4s} {'Pilot eager us':>15s} {'Pilot graph us':>15s} "
-          f"{'dense fwd us':>13s} {'% dense':>8s} {'kernels':>8s} {'floor us':>9s} {'floor %':>8s}")
+          f"{'dense fwd us':>13s} {'% dense':>8s} {'kernels':>8s} {'floor us':>9s} {'floor %':>8s} "
+          f"{'grouped us':>11s} {'launches':>9s} {'grouped %':>10s}")
     for e in chunk:
         print(f"{e['preset']:10s} {e['layers']:3d} {e['sparse_steps']:4d} {f(e['pilot_eager_us'], '15.1f')} "
               f"{f(e['pilot_graph_us'], '15.1f')} {f(e['dense_us'], '13.0f')} {f(e['pct_dense'], '8.2f')} "
-              f"{f(e['kernels'], '8d')} {f(e['launch_floor_us'], '9.1f')} {f(e['floor_pct_dense'], '8.2f')}")
+              f"{f(e['kernels'], '8d')} {f(e['launch_floor_us'], '9.1f')} {f(e['floor_pct_dense'], '8.2f')} "
+              f"{f(e['pilot_graph_grouped_us'], '11.1f')} {f(e['grouped_scoring_launches'], '9d')} "
+              f"{f(e['grouped_pct_dense'], '10.2f')}")
     print()
     for t in targets:
         mark = {True: "MET", False: "MISSED", None: "n/a"}[t["met"]]
@@ -597,6 +635,8 @@ def main(argv=None):
                           "Pilot per chunk = L x scoring (distinct per-layer tensors) + stack + 1 selection + "
                           "(T-1) x (pack + in-place merge) of the future tokens at D = hidden (an upper bound), timed as "
                           "one unit: min(eager, CUDA graph replay), L2 flushed before each run",
+                          "grouped: the Pilot graph with SparseConfig.scoring_group_bytes = scoring_group_bytes "
+                          "(layers scored per launch until their keys reach it)",
                           "launch floor: CUDA graph replay of as many one-element add_ kernels as one Pilot "
                           "chunk launches (counted with torch.profiler), L2 flushed before each replay",
                           "dense forward: bf16 block stack, hidden = Nh*d, FFN 4x, SDPA (GQA), LayerNorm, "

@@ -120,3 +120,25 @@ def test_memory_report_rebuilds_the_peak_from_an_allocator_trace():
     start = mr.peak_from_trace(live, events[6:])
     assert start["peak"] == 1000 and start["setter"] == "(before the trace)"
     assert dict(start["sites"]) == {"weights": 1000}
+
+
+def test_pilot_chunk_work_scores_grouped_layers_alike(kernels, monkeypatch):
+    """The per-chunk Pilot work of the kernel benchmark (timed on a GPU only)
+    runs on the CPU at a small shape, and scoring its layers in groups (what
+    --scoring-group-bytes times) selects the same tokens with fewer launches."""
+    import torch
+
+    c = dict(Nh=4, Nkv=2, d=16, F=2, Ns=24, L=5, B=1, H=8, Kc=5, Ks=3, T=3)
+    work, profiler, layers = kernels.pilot_chunk_work(c, torch.device("cpu"))
+    batches = []
+    real = kernels.swr.action_future_scores
+    monkeypatch.setattr(kernels.swr.ops, "action_future_scores",
+                        lambda q, *a, **kw: batches.append(q.shape[0]) or real(q, *a, **kw))
+    per_layer = work()
+    assert batches == [1] * 5
+    layer_bytes = layers[0][1].numel() * layers[0][1].element_size()
+    profiler.group_bytes = 2 * layer_bytes
+    batches.clear()
+    grouped = work()
+    assert batches == [2, 2, 1]
+    assert per_layer.shape == (1, 2, 8) and torch.equal(grouped, per_layer)

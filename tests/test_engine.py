@@ -302,6 +302,78 @@ def test_eager_chunks_keep_one_score_map_and_no_per_layer_maps(monkeypatch):
     assert all(ref() is None for ref in per_layer)
 
 
+def test_scoring_group_bytes_must_be_a_non_negative_int():
+    with pytest.raises(ValueError, match="scoring_group_bytes must be >= 0, got -1"):
+        SparseConfig(core=2, anchors=1, scoring_group_bytes=-1)
+    with pytest.raises(TypeError, match="scoring_group_bytes must be an int, got bool"):
+        SparseConfig(core=2, anchors=1, scoring_group_bytes=True)
+
+
+def _layer_inputs(g, B, Nh, Nkv, H, N, d, dtype=torch.float32):
+    q = torch.randn(B, Nh, H, d, generator=g).to(dtype)
+    k = torch.randn(B, Nkv, N, d, generator=g).to(dtype)
+    lse = (torch.randn(B, Nh, H, generator=g) + 4.0).float()
+    return q, k, lse
+
+
+@pytest.mark.parametrize("group_layers", [2, 3, 7])
+def test_grouped_scoring_gives_the_per_layer_scores_with_fewer_launches(monkeypatch, group_layers):
+    """Layers scored together (inputs stacked along the batch) give exactly the
+    per-layer scores; a launch takes layers until their keys reach the byte
+    budget, the last launch the rest, and a layer whose shapes differ (here
+    layer 4's inputs in float16, its keys a non-contiguous view) starts a launch
+    of its own."""
+    g = torch.Generator().manual_seed(11)
+    B, Nh, Nkv, H, F, Ns, d, L = 2, 4, 2, 6, 3, 5, 8, 7
+    alpha = torch.rand(F, H // F, generator=g) + 0.1
+    alpha = alpha / alpha.sum(1, keepdim=True)
+    layers = [_layer_inputs(g, B, Nh, Nkv, H, F * Ns, d) for _ in range(L)]
+    wide = torch.randn(B, Nkv, F * Ns + 4, d, generator=g).half()
+    layers[4] = (layers[4][0].half(), wide[:, :, 2:2 + F * Ns], layers[4][2])
+    scale = d ** -0.5
+    want = torch.stack([ops.action_future_scores(q, k, lse, alpha, scale=scale) for q, k, lse in layers], 1)
+
+    batches = []
+    real = ops.action_future_scores
+    monkeypatch.setattr(ops, "action_future_scores",
+                        lambda q, *a, **kw: batches.append(q.shape[0]) or real(q, *a, **kw))
+    layer_bytes = layers[0][1].numel() * 4
+    profiler = ScoreProfiler(alpha, L, B, group_bytes=group_layers * layer_bytes)
+    for l, (q, k, lse) in enumerate(layers):
+        profiler.record(l, q, k, lse, scale)
+    got = profiler.scores()
+    assert torch.equal(got, want)
+    # Launches: layers 0-3 in groups of group_layers, layer 4 alone (its own shapes), then 5-6.
+    per_group = {2: [2, 2, 1, 2], 3: [3, 1, 1, 2], 7: [4, 1, 2]}[group_layers]
+    assert batches == [B * n for n in per_group]
+    with pytest.raises(RuntimeError, match="layer 1 profiled twice"):
+        profiler.reset(alpha)
+        profiler.record(1, *layers[1], scale)
+        profiler.record(1, *layers[1], scale)
+
+
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs a GPU"))])
+def test_grouped_scoring_leaves_sparse_chunks_unchanged(device):
+    """A whole sparse chunk with every layer scored in one launch: the same
+    scores, selection and latents as one launch per layer (on a GPU, with the
+    full step replayed as a CUDA graph)."""
+    backend = "graphs" if device == "cuda" else "eager"
+    want = make_policy("tiny", keep_scores=True, backend=backend)
+    grouped = make_policy("tiny", keep_scores=True, backend=backend, scoring_group_bytes=1 << 30)
+    inputs, noise = inputs_and_noise(want)
+    if device == "cuda":
+        for p in (want, grouped):
+            p.model.cuda()
+        inputs = WAMInputs(inputs.observation.cuda(), inputs.text.cuda())
+        noise = tuple(n.cuda() for n in noise)
+    ref = want.sample(inputs, noise=noise)
+    got = grouped.sample(inputs, noise=noise)
+    assert grouped.engine.config.scoring_group_bytes == 1 << 30
+    assert torch.equal(got.chunk.scores, ref.chunk.scores) and torch.equal(got.selection, ref.selection)
+    assert torch.equal(got.actions, ref.actions) and torch.equal(got.future_latents, ref.future_latents)
+
+
 # -- schedule and profiling -------------------------------------------------------------
 
 @pytest.mark.parametrize("full_steps", [(0,), (0, 2)])

@@ -61,6 +61,15 @@ class SparseConfig:
             pool. ``True``: always (with graphs one (B, L, F, Ns) float32
             buffer is kept, and each chunk's scores copied out of it);
             ``False``: never.
+        scoring_group_bytes: on full steps, score consecutive layers in one
+            launch until their future keys reach this many bytes (0, the
+            default: one launch per layer). Where one layer's scoring leaves
+            most of the GPU idle (fastwam-joint: 1.2 MB of keys, 14 thread
+            blocks a layer), fewer, fuller launches shorten the chunk's
+            profiling; the price is the pending layers' keys (and the key
+            tensors they are views of) held until their launch, up to about
+            this many bytes more at the full step's peak. The scores and the
+            selection are the same either way.
     """
 
     core: int
@@ -71,6 +80,7 @@ class SparseConfig:
     full_steps: tuple[int, ...] = (0,)
     backend: str = "auto"
     keep_scores: bool | None = None
+    scoring_group_bytes: int = 0
 
     def __post_init__(self):
         _positive_int("core", self.core, 0)
@@ -101,6 +111,7 @@ class SparseConfig:
             raise ValueError(f"SparseConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.keep_scores is not None and not isinstance(self.keep_scores, bool):
             raise TypeError(f"SparseConfig.keep_scores must be None, True or False, got {self.keep_scores!r}")
+        _positive_int("scoring_group_bytes", self.scoring_group_bytes, 0)
 
     @property
     def kept_per_frame(self) -> int:

@@ -127,26 +127,38 @@ class ScoreProfiler:
         cond_rows: B, rows of the conditional branch (the first B rows).
         capture: also keep each layer's ``q_act``, ``k_fut`` and ``lse``
             (tests and diagnostics; costs memory).
+        group_bytes: score consecutive layers in one launch, their inputs
+            stacked along the batch, until their future keys reach this many
+            bytes (``SparseConfig.scoring_group_bytes``); 0: one launch per
+            layer. The scores are the same (each batch row is scored on its
+            own); the pending layers' tensors stay alive until their launch.
     """
 
-    def __init__(self, alpha: torch.Tensor | None, num_layers: int, cond_rows: int, *, capture: bool = False):
+    def __init__(self, alpha: torch.Tensor | None, num_layers: int, cond_rows: int, *, capture: bool = False,
+                 group_bytes: int = 0):
         self.num_layers = num_layers
         self.cond_rows = cond_rows
         self.capture = capture
+        self.group_bytes = int(group_bytes)
         self.reset(alpha)
 
     def reset(self, alpha: torch.Tensor | None) -> None:
         """Starts a new forward: forgets the recorded layers, takes ``alpha``."""
         self.alpha = alpha
         self._scores: dict[int, torch.Tensor] = {}
+        self._pending: list[tuple] = []  # (layer, q_act, k_fut, lse, scale) not scored yet
         self.captured: dict[int, dict] = {}
 
     def record(self, layer: int, q_act: torch.Tensor, k_fut: torch.Tensor, lse: torch.Tensor, scale: float):
         """Scores one layer: q_act (B, Nh, H, d), k_fut (B, Nkv, F*Ns, d), lse (B, Nh, H)."""
-        if layer in self._scores:
+        if layer in self._scores or any(p[0] == layer for p in self._pending):
             raise RuntimeError(f"layer {layer} profiled twice in one forward: attention sites must have "
                                "distinct layer indices")
-        self._scores[layer] = ops.action_future_scores(q_act, k_fut, lse, self.alpha, scale=scale)
+        if self._pending and not _stackable(self._pending[0], (layer, q_act, k_fut, lse, scale)):
+            self._score_pending()
+        self._pending.append((layer, q_act, k_fut, lse, scale))
+        if sum(p[2].numel() * p[2].element_size() for p in self._pending) >= self.group_bytes:
+            self._score_pending()
         if self.capture:
             self.captured[layer] = dict(q_act=q_act.detach().clone(), k_fut=k_fut.detach().clone(),
                                         lse=lse.detach().clone(), scale=scale)
@@ -159,6 +171,7 @@ class ScoreProfiler:
         next forward (the engine reuses one profiler across chunks), and a
         compiled step would return them as extra outputs.
         """
+        self._score_pending()
         missing = [i for i in range(self.num_layers) if i not in self._scores]
         if missing:
             raise RuntimeError(f"no attention profile for layers {missing} of {self.num_layers}: the adapter's "
@@ -166,3 +179,22 @@ class ScoreProfiler:
         stacked = torch.stack([self._scores[i] for i in range(self.num_layers)], dim=1)
         self._scores = {}
         return stacked
+
+    def _score_pending(self) -> None:
+        """One launch for the pending layers (their inputs concatenated along the batch)."""
+        if not self._pending:
+            return
+        layers, q, k, lse, scales = zip(*self._pending)
+        self._pending = []
+        if len(layers) == 1:
+            self._scores[layers[0]] = ops.action_future_scores(q[0], k[0], lse[0], self.alpha, scale=scales[0])
+            return
+        scores = ops.action_future_scores(torch.cat(q), torch.cat(k), torch.cat(lse), self.alpha, scale=scales[0])
+        for layer, s in zip(layers, scores.split(q[0].shape[0])):
+            self._scores[layer] = s
+
+
+def _stackable(a: tuple, b: tuple) -> bool:
+    """Whether two pending layers' inputs can share a launch (same shapes, dtypes, devices, scale)."""
+    return a[4] == b[4] and all(x.shape == y.shape and x.dtype == y.dtype and x.device == y.device
+                                for x, y in zip(a[1:4], b[1:4]))
