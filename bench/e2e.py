@@ -144,7 +144,7 @@ def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> 
     model = build_model(cfg, seed=args.seed, device=device, dtype=dtype).eval()
     g = torch.Generator().manual_seed(args.seed + 1)
     inputs = example_inputs(cfg, 1, generator=g, device=device)
-    base = SparseConfig.for_preset(name)
+    base = SparseConfig.for_preset(name, scoring_group_bytes=args.scoring_group_bytes)
     variants = [v for v in VARIANTS if v[2] in args.backends]
     noise = None
     results = {}
@@ -258,9 +258,14 @@ def main(argv=None) -> int:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scoring-group-bytes", type=int, default=0, metavar="N",
+                        help="SparseConfig.scoring_group_bytes of the Sparse-WAM variants (default 0: "
+                             "one scoring launch per layer)")
     parser.add_argument("--json", default=None, help="write the figures here")
     args = parser.parse_args(argv)
     args.backends = tuple(b.strip() for b in args.backends.split(","))
+    if args.scoring_group_bytes < 0:
+        parser.error(f"--scoring-group-bytes must be >= 0, got {args.scoring_group_bytes}")
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda but no GPU is visible; use --device cpu for a smoke run")

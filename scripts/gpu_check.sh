@@ -40,6 +40,7 @@
 # SWR_E2E_PRESETS: "preset:backends:seconds" items for the e2e step, e.g.
 #   "cosmos3-edge:eager,graphs,compile+graphs:200".
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
+# SWR_E2E_ARGS: more arguments of bench/e2e.py, e.g. "--scoring-group-bytes 8388608".
 # SWR_MEMORY_BACKENDS: backends of the memory step (default "graphs");
 #   SWR_MEMORY_PRESET: its preset (default cosmos3-edge).
 # SWR_PROFILE: "preset:dense|sparse" items of the profile step.
@@ -281,7 +282,7 @@ step memory 120 "$PYW" scripts/memory_report.py --preset "${SWR_MEMORY_PRESET:-c
 for item in ${SWR_E2E_PRESETS:-cosmos3-edge:eager,graphs,compile+graphs:360 cosmos3-nano:eager,graphs,compile+graphs:540 fastwam-joint:eager,graphs,compile+graphs:540}; do
   name=${item%%:*}; rest=${item#*:}; backends=${rest%%:*}; limit=${rest##*:}
   step "e2e:$name" "$limit" "$PYW" bench/e2e.py --presets "$name" --backends "$backends" \
-    --runs "${SWR_RUNS:-30}" --warmup "${SWR_WARMUP:-5}" --json "$OUT/e2e_$name.json"
+    --runs "${SWR_RUNS:-30}" --warmup "${SWR_WARMUP:-5}" --json "$OUT/e2e_$name.json" ${SWR_E2E_ARGS:-}
 done
 # -v: each test's result is in the log as it finishes, even if the time limit cuts the run.
 step all-tests 300 "$PYW" -m pytest tests -q -v -p no:cacheprovider --durations=20 $XDIST \
