@@ -268,7 +268,7 @@ if [ ${#AB_PATCHES[@]} -gt 0 ]; then
   done
 fi
 # The engine on the card: graph replay and compiled steps against eager.
-step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py -k "${SWR_ENGINE_K:-cuda}" -v \
+step engine-tests 180 "$PYW" -m pytest tests/test_backends.py tests/test_engine.py tests/test_graphs.py tests/test_adapter.py -k "${SWR_ENGINE_K:-cuda}" -v \
   -p no:cacheprovider \
   -rfE --durations=8
 # Where a step's GPU time goes (GEMMs, attention, gaps): fastwam's dense and

@@ -39,3 +39,13 @@ def inputs_and_noise(policy, batch=2, seed=0):
 
 def rel_err(a, b):
     return float((a.double() - b.double()).norm() / b.double().norm())
+
+
+def take_the_graphs_path_on_the_cpu(monkeypatch):
+    """The engine then takes its graphs-backend path on the CPU: its runners
+    are "graphs" runners, whose StaticSteps run without capture (the same
+    static buffers and checks, the function run on them), and an adapter
+    with ``capturable_prepare`` gets its context from the context runner."""
+    from sparse_wam_rt.pilot.engine import PilotEngine
+
+    monkeypatch.setattr(PilotEngine, "backend", property(lambda self: "graphs"))

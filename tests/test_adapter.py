@@ -9,7 +9,7 @@ from sparse_wam_rt.adapters import Segment, TokenContext, TokenLayout, TokenTens
 from sparse_wam_rt.models.twin_tower import TwinTowerConfig, TwinTowerWAM
 from sparse_wam_rt.pilot import SamplerConfig, SparseConfig, enable
 
-from pilot_helpers import rel_err
+from pilot_helpers import rel_err, take_the_graphs_path_on_the_cpu
 
 
 def twin(core, anchors, steps=4, full_steps=(0,), seed=0):
@@ -155,3 +155,34 @@ def test_context_that_does_not_match_the_layout_is_refused_before_the_forward(mo
                     sampler=SamplerConfig(num_steps=2))
     with pytest.raises(ValueError, match=r"tokens\['clean'\] must have its token axis at dim 1 with 80 tokens"):
         policy.sample(torch.zeros(1, model.cfg.frame_tokens, model.cfg.latent_dim))
+
+
+def test_the_adapters_prepare_is_recorded_on_the_graphs_path(monkeypatch):
+    """TwinTowerAdapter declares prepare capturable (its tables are built once
+    per device): on the graphs path its context comes from the context runner,
+    one executor across chunks, and chunks match eager ones."""
+    policy = twin(5, 3)
+    cases = [data(policy, seed=s) for s in (0, 1)]
+    want = [policy.sample(obs, noise=noise) for obs, noise in cases]
+    take_the_graphs_path_on_the_cpu(monkeypatch)
+    got = [policy.sample(obs, noise=noise) for obs, noise in cases]
+    for g, w in zip(got, want):
+        assert torch.equal(g.selection, w.selection) and torch.equal(g.actions, w.actions)
+    assert policy.engine.runners["context"].recorded == 1
+    # The tables are built once: both chunks' contexts hold the same ones.
+    assert len(policy.adapter._tables) == 1
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_cuda_graphs_record_the_adapters_prepare_and_match_eager():
+    policy = twin(5, 3)
+    policy.model.cuda()
+    obs, noise = data(policy)
+    obs, noise = obs.cuda(), tuple(n.cuda() for n in noise)
+    want = policy.sample(obs, noise=noise)
+    policy.engine.config = policy.engine.config.replace(backend="graphs")
+    for _ in range(2):
+        got = policy.sample(obs, noise=noise)
+        assert torch.equal(got.selection, want.selection)
+        assert rel_err(got.actions, want.actions) < 1e-4
+    assert policy.engine.runners["context"].recorded == 1

@@ -16,7 +16,7 @@ from torch.utils import _pytree as pytree
 from sparse_wam_rt.models.wam import WAMInputs
 from sparse_wam_rt.pilot import SparseConfig
 
-from pilot_helpers import inputs_and_noise, make_policy, rel_err
+from pilot_helpers import inputs_and_noise, make_policy, rel_err, take_the_graphs_path_on_the_cpu
 
 
 def test_backend_is_validated_and_auto_resolves_per_device():
@@ -43,16 +43,6 @@ def test_one_executor_per_step_shape_reused_across_chunks():
     assert runners["sparse"].recorded == 2
     policy.sample_dense(conditions, noise=noise)
     assert runners["dense"].recorded == 1
-
-
-def take_the_graphs_path_on_the_cpu(monkeypatch):
-    """The engine then takes its graphs-backend path on the CPU: its runners
-    are "graphs" runners, whose StaticSteps run without capture (the same
-    static buffers and checks, the function run on them), and an adapter
-    with ``capturable_prepare`` gets its context from the context runner."""
-    from sparse_wam_rt.pilot.engine import PilotEngine
-
-    monkeypatch.setattr(PilotEngine, "backend", property(lambda self: "graphs"))
 
 
 @pytest.mark.parametrize("path", ["eager", "graphs-on-cpu"])

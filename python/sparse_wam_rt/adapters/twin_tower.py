@@ -4,9 +4,11 @@ The model's code is untouched. The adapter
 
 1. describes its token layout: ``[actions H | observation Ns | future F*Ns]``
    and the visibility its boolean mask encodes;
-2. builds the step-invariant inputs once per chunk: the complex rotary
-   factors (stored as real pairs so the engine can gather them per token) and
-   the observation's clean flag;
+2. builds the step-invariant inputs: the complex rotary factors (stored as
+   real pairs so the engine can gather them per token) and the observation's
+   clean flag, once per device, and the chunk's observation. That makes its
+   ``prepare`` capturable (no host-to-device copy after the first call), so
+   with CUDA graphs the engine records it too;
 3. replays the model's ``forward`` with its own submodules, taking lengths
    from the (possibly packed) tensors, inside :func:`route_sdpa` so that each
    layer's ``JointSelfAttention`` SDPA call reaches the engine.
@@ -27,9 +29,22 @@ __all__ = ["TwinTowerAdapter"]
 class TwinTowerAdapter(WAMAdapter):
     """Conditions: the observation frame, a tensor (B, Ns, latent_dim). No guidance."""
 
+    capturable_prepare = True  # the tables below are built once per device, at the first call
+
     def __init__(self, model: TwinTowerWAM):
         self.model = model
         self.cfg = model.cfg
+        self._tables: dict = {}  # device -> (rotary factors as real pairs, clean flag)
+
+    def _tables_on(self, device: torch.device):
+        """The chunk-invariant tables on ``device``, built at the first call there."""
+        if device not in self._tables:
+            m, c = self.model, self.cfg
+            freqs = torch.view_as_real(m.joint_freqs().to(device))[None]            # (1, N, d/2, 2)
+            clean = torch.zeros(1, (c.frames + 1) * c.frame_tokens, 1, device=device)
+            clean[:, :c.frame_tokens] = 1.0
+            self._tables[device] = (freqs, clean)
+        return self._tables[device]
 
     def layout(self) -> TokenLayout:
         c = self.cfg
@@ -51,11 +66,7 @@ class TwinTowerAdapter(WAMAdapter):
     def prepare(self, obs: torch.Tensor, *, unconditional: bool) -> TokenContext:
         if unconditional:
             raise ValueError("TwinTowerWAM has no condition to drop: use guidance_scale=1.0")
-        m, c = self.model, self.cfg
-        freqs = torch.view_as_real(m.joint_freqs().to(obs.device))[None]           # (1, N, d/2, 2)
-        n_video = (c.frames + 1) * c.frame_tokens
-        clean = torch.zeros(1, n_video, 1, device=obs.device)
-        clean[:, :c.frame_tokens] = 1.0
+        freqs, clean = self._tables_on(obs.device)
         return TokenContext(
             tokens={"freqs": TokenTensor(freqs, ("act", "obs", "fut")),
                     "clean": TokenTensor(clean, ("obs", "fut"))},
