@@ -129,6 +129,37 @@ def test_the_graphs_path_replays_prepare_and_matches_eager_chunks(monkeypatch, m
     assert engine.runners["context"].recorded == 2
 
 
+def test_a_prepare_that_cannot_be_recorded_names_capturable_prepare(monkeypatch):
+    from sparse_wam_rt.pilot.engine import StepRunner
+
+    policy = make_policy("tiny", backend="eager")
+    take_the_graphs_path_on_the_cpu(monkeypatch)
+    real_call = StepRunner.__call__
+
+    def capture_fails(self, step, inputs):
+        if type(step).__name__ == "ContextStep":
+            raise RuntimeError("operation not permitted when stream is capturing")
+        return real_call(self, step, inputs)
+
+    monkeypatch.setattr(StepRunner, "__call__", capture_fails)
+    conditions, noise = inputs_and_noise(policy, batch=1)
+    with pytest.raises(RuntimeError, match=r"JointWAMAdapter.prepare\(\) failed to be recorded as a CUDA graph "
+                                           r"\(RuntimeError: operation not permitted.*set it to False"):
+        policy.sample(conditions, noise=noise)
+    # A failure replaying a recorded prepare is not a capture problem: it propagates as it is.
+    monkeypatch.setattr(StepRunner, "__call__", real_call)
+    policy.sample(conditions, noise=noise)
+
+    def replay_fails(self, step, inputs):
+        if type(step).__name__ == "ContextStep":
+            raise ValueError("input 0 must be (1, 96, 16)")
+        return real_call(self, step, inputs)
+
+    monkeypatch.setattr(StepRunner, "__call__", replay_fails)
+    with pytest.raises(ValueError, match=r"^input 0 must be"):
+        policy.sample(conditions, noise=noise)
+
+
 def test_context_step_errors_name_the_problem():
     from sparse_wam_rt.pilot.engine import ContextStep
 

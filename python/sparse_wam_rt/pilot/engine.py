@@ -435,6 +435,11 @@ class StepRunner:
         return (type(step), step.structure(),
                 tuple((tuple(t.shape), t.dtype, t.device) for t in inputs))
 
+    def has_executor(self, step, inputs: list[torch.Tensor]) -> bool:
+        """Whether a call with this step and these inputs replays an executor
+        recorded before (rather than recording one)."""
+        return self._signature(step, inputs) in self._executors
+
     @property
     def recorded(self) -> int:
         """How many step shapes have been compiled/recorded so far."""
@@ -597,7 +602,20 @@ class PilotEngine:
         step = self._context_step
         # In the steps' shared pool: a pool of its own reserved 42 MiB more at
         # fastwam-joint (H200, run r against run q).
-        return step.context(self._runner("context", "graphs")(step, step.inputs(conditions)))
+        runner = self._runner("context", "graphs")
+        inputs = step.inputs(conditions)
+        replay = runner.has_executor(step, inputs)
+        try:
+            return step.context(runner(step, inputs))
+        except Exception as err:
+            if replay:  # it failed replaying a recorded graph, not recording one
+                raise
+            name = type(self.adapter).__name__
+            raise RuntimeError(
+                f"{name}.prepare() failed to be recorded as a CUDA graph ({type(err).__name__}: {err}). "
+                f"{name}.capturable_prepare is True, which promises a prepare() with no host "
+                "synchronisation and no host-to-device copy after its first call; set it to False "
+                "to build the context eagerly every chunk") from err
 
     def select(self, scores: torch.Tensor) -> torch.Tensor:
         """Kept positions (B, F, Kc+Ks) from scores (B, L, F, Ns)."""
