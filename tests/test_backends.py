@@ -183,10 +183,11 @@ def test_context_step_errors_name_the_problem():
         step.fn(*step.inputs(conditions))
 
 
-def test_compiled_sparse_chunk_matches_eager_on_cpu():
+@pytest.mark.parametrize("scoring_group_bytes", [0, 1 << 30])
+def test_compiled_sparse_chunk_matches_eager_on_cpu(scoring_group_bytes):
     torch._dynamo.reset()
     eager = make_policy("tiny", backend="eager", num_steps=3)
-    compiled = make_policy("tiny", backend="compile", num_steps=3)
+    compiled = make_policy("tiny", backend="compile", num_steps=3, scoring_group_bytes=scoring_group_bytes)
     conditions, noise = inputs_and_noise(eager, batch=1)
     want = eager.sample(conditions, noise=noise)
     got = compiled.sample(conditions, noise=noise)
