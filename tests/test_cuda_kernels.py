@@ -262,6 +262,27 @@ def test_select_adversarial(g, lam):
     assert torch.equal(got, torch.arange(9).expand(1, 3, 9))
 
 
+@pytest.mark.parametrize("fill", [True, False])
+def test_select_when_the_cores_fill_the_pool_or_not(g, fill):
+    """The anchors are ranked among the free positions (in no core set), of
+    which there are at least Ks. Where the cores fill the pool there are
+    exactly Ks, and every one is an anchor (the case at cosmos3-edge); here
+    built on purpose: frame f prefers block f of the positions, so the pool is
+    the first three blocks and the three frames' cores cover it."""
+    B, L, F, Ns, Kc, Ks = 2, 5, 3, 40, 10, 10
+    s = torch.rand(B, L, F, Ns, generator=g) * 1e-3
+    for f in range(F):
+        s[:, :, f, 10 * f:10 * f + 10] += 1.0 + torch.rand(B, L, 10, generator=g)
+    core = Kc if fill else 4  # 3 x 4 cores leave 18 of the 30 pool positions free too
+    got, expected = select_both(s, core=core, anchors=Ks, informative_layers=3)
+    check_rows(got, Ns, core + Ks)
+    assert torch.equal(got, expected)
+    if fill:  # each frame keeps its block and the 10 positions outside the pool
+        want = torch.stack([torch.cat([torch.arange(10 * f, 10 * f + 10), torch.arange(30, 40)])
+                            for f in range(F)])
+        assert torch.equal(got.cpu(), want.expand(B, F, Kc + Ks))
+
+
 def test_select_matches_cpu_kernel_on_random_scores(g):
     s = torch.rand(4, 28, 8, 340, generator=g) ** 2
     kw = dict(core=80, anchors=104)
