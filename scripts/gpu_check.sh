@@ -42,7 +42,8 @@
 # SWR_RUNS / SWR_WARMUP: e2e timed / warm-up chunks (30 / 5).
 # SWR_E2E_ARGS: more arguments of bench/e2e.py, e.g. "--scoring-group-bytes 8388608".
 # SWR_MEMORY_BACKENDS: backends of the memory step (default "graphs");
-#   SWR_MEMORY_PRESET: its preset (default cosmos3-edge).
+#   SWR_MEMORY_PRESET: its preset (default cosmos3-edge); SWR_MEMORY_ARGS: more
+#   arguments, e.g. "--chunks 36 --window 31 --release" (bench/e2e.py's protocol).
 # SWR_PROFILE: "preset:dense|sparse" items of the profile step.
 # SWR_ENGINE_K: pytest -k filter of the engine-tests step (default "cuda");
 # SWR_CUDA_K: of the cuda-tests step (default: none, every test).
@@ -277,7 +278,7 @@ for item in ${SWR_PROFILE:-cosmos3-edge:dense fastwam-joint:dense fastwam-joint:
   step "profile:$item" 60 "$PYW" scripts/profile_forward.py --preset "${item%%:*}" --step "${item##*:}"
 done
 # What Sparse-WAM keeps allocated that dense does not, by allocation site.
-step memory 120 "$PYW" scripts/memory_report.py --preset "${SWR_MEMORY_PRESET:-cosmos3-edge}" --backends "${SWR_MEMORY_BACKENDS:-graphs}"
+step memory 120 "$PYW" scripts/memory_report.py --preset "${SWR_MEMORY_PRESET:-cosmos3-edge}" --backends "${SWR_MEMORY_BACKENDS:-graphs}" ${SWR_MEMORY_ARGS:-}
 # One preset per call, so that a slow preset cannot take the others' figures with it.
 for item in ${SWR_E2E_PRESETS:-cosmos3-edge:eager,graphs,compile+graphs:360 cosmos3-nano:eager,graphs,compile+graphs:540 fastwam-joint:eager,graphs,compile+graphs:540}; do
   name=${item%%:*}; rest=${item#*:}; backends=${rest%%:*}; limit=${rest##*:}

@@ -2,6 +2,8 @@
 """What Sparse-WAM keeps allocated on the GPU that dense inference does not.
 
     python scripts/memory_report.py --preset cosmos3-edge --backends graphs,compile+graphs [--top 15]
+    python scripts/memory_report.py --preset fastwam-joint --backends graphs --chunks 36 --window 31 --release
+        (bench/e2e.py's protocol: 5 warm-up chunks, the cache emptied, 31 measured)
 
 For each backend, builds a fresh dense policy and a fresh Sparse-WAM policy in
 turn (as bench/e2e.py does), runs two chunks of each with the CUDA allocator
@@ -119,14 +121,16 @@ def reserved_by_pool() -> list[tuple[str, int, int, int]]:
     return sorted(((k, *v) for k, v in groups.items()), key=lambda g: -g[2])
 
 
-def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> dict:
+def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int, window: int = 1,
+            release: bool = False) -> dict:
     """Runs ``chunks`` chunks on a fresh policy; the allocator's view afterwards.
 
     ``at_peak`` is rebuilt over the whole run (the first chunk records the
     graphs, so that is the capture's peak); ``at_chunk_peak`` over the last
-    chunk alone, with the previous chunk's output dropped first, as
+    ``window`` chunks alone, each chunk's output dropped before the next, as
     bench/e2e.py's timed chunks run: the steady-state peak that its "peak"
-    column reads.
+    column reads. ``release``: empty the allocator's cache before that
+    window, as bench/e2e.py does before its timed chunks.
     """
     gc.collect()
     torch.cuda.empty_cache()
@@ -136,15 +140,19 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int) -> d
     noise = policy.engine.initial_noise(1, torch.Generator().manual_seed(2))
     run = (lambda: policy.sample(inputs, noise=noise)) if sparse else \
           (lambda: policy.sample_dense(inputs, noise=noise))
-    for _ in range(chunks - 1):
+    window = max(1, min(window, chunks - 1)) if chunks > 1 else 1
+    for _ in range(chunks - window):
         run()
     gc.collect()
     torch.cuda.synchronize()
     whole_peak = torch.cuda.max_memory_allocated()
+    if release:
+        torch.cuda.empty_cache()
     chunk_live, chunk_trace = allocator_state()
     torch.cuda.reset_peak_memory_stats()
-    out = run()
-    del out
+    for _ in range(window):
+        out = run()
+        del out
     gc.collect()
     torch.cuda.synchronize()
     chunk_peak = torch.cuda.max_memory_allocated()
@@ -182,12 +190,18 @@ def main(argv=None) -> int:
                    help="comma-separated SparseConfig backends (eager, graphs, compile, compile+graphs)")
     p.add_argument("--chunks", type=int, default=2, help="chunks per policy before reading (>= 1)")
     p.add_argument("--top", type=int, default=15, help="sites to print per backend")
+    p.add_argument("--window", type=int, default=1,
+                   help="chunks in the steady-state window (the last ones; bench/e2e.py times 31)")
+    p.add_argument("--release", action="store_true",
+                   help="empty the allocator's cache before the window, as bench/e2e.py does")
     args = p.parse_args(argv)
+    if args.chunks < 1:
+        p.error(f"--chunks must be >= 1, got {args.chunks}")
+    if not 1 <= args.window < max(2, args.chunks):
+        p.error(f"--window must be in [1, --chunks - 1], got {args.window} with --chunks {args.chunks}")
     if not torch.cuda.is_available():
         print("memory_report: needs a CUDA device", file=sys.stderr)
         return 2
-    if args.chunks < 1:
-        p.error(f"--chunks must be >= 1, got {args.chunks}")
     cfg = get_preset(args.preset)
     model = build_model(cfg, seed=0, device="cuda", dtype=torch.bfloat16).eval()
     inputs = example_inputs(cfg, 1, generator=torch.Generator().manual_seed(1), device="cuda")
@@ -198,8 +212,10 @@ def main(argv=None) -> int:
     for backend in [b for b in args.backends.split(",") if b]:
         torch._dynamo.reset()
         config = base.replace(backend=backend)
-        dense = measure(model, inputs, config, sparse=False, chunks=args.chunks)
-        sparse = measure(model, inputs, config, sparse=True, chunks=args.chunks)
+        dense = measure(model, inputs, config, sparse=False, chunks=args.chunks, window=args.window,
+                        release=args.release)
+        sparse = measure(model, inputs, config, sparse=True, chunks=args.chunks, window=args.window,
+                         release=args.release)
         print(f"\n{backend}: live between chunks dense {mib(dense['allocated'])}, sparse {mib(sparse['allocated'])}"
               f" ({mib(sparse['allocated'] - dense['allocated'])}); peak allocated {mib(dense['peak_allocated'])}"
               f" / {mib(sparse['peak_allocated'])}; peak reserved {mib(dense['peak_reserved'])}"
@@ -212,7 +228,7 @@ def main(argv=None) -> int:
             print(f"  at the peaks: the allocator trace filled its {TRACE_ENTRIES} entries; not rebuilt")
             continue
         for key, what in (("at_peak", "at the peaks of the whole run (the capture's)"),
-                          ("at_chunk_peak", "at the peaks of the last chunk (the timed, steady-state peak)")):
+                          ("at_chunk_peak", f"at the peaks of the last {args.window} chunk(s) (the timed, steady-state peak)")):
             dp, sp = dense[key], sparse[key]
             if dp is None or sp is None:
                 continue
@@ -223,7 +239,7 @@ def main(argv=None) -> int:
                 # free block too small to split counts all of it); the rebuild counts
                 # requested bytes. A gap between the two differences is that rounding.
                 dc, sc = dense["chunk_peak_allocated"], sparse["chunk_peak_allocated"]
-                print(f"  (max_memory_allocated over that chunk, as bench/e2e.py reads it: dense {mib(dc)},"
+                print(f"  (max_memory_allocated over that window, as bench/e2e.py reads it: dense {mib(dc)},"
                       f" sparse {mib(sc)} ({mib(sc - dc)}))")
             print_site_diff(dp["sites"], sp["sites"], args.top)
     torch.cuda.memory._record_memory_history(enabled=None)
