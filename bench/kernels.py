@@ -497,11 +497,15 @@ def main(argv=None):
         graph_us = timer.graph_us(work)
         pilot = min(v for v in (eager_us, graph_us) if v is not None)
         # The same work with SparseConfig.scoring_group_bytes = --scoring-group-bytes.
-        profiler.group_bytes = args.scoring_group_bytes
-        grouped_us = timer.graph_us(work) if args.scoring_group_bytes else None
-        layer_key_bytes = layers[0][1].numel() * layers[0][1].element_size()
-        grouped_launches = -(-L // max(1, -(-args.scoring_group_bytes // layer_key_bytes)))
-        profiler.group_bytes = 0
+        grouped_us = grouped_kernels = None
+        if args.scoring_group_bytes:
+            profiler.group_bytes = args.scoring_group_bytes
+            grouped_us = timer.graph_us(work)
+            try:
+                grouped_kernels = count_gpu_ops(work)
+            except Exception as exc:  # noqa: BLE001  (context, not a target)
+                print(f"kernel count failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+            profiler.group_bytes = 0
         # What the launches alone cost: a graph of as many trivial kernels as the
         # chunk's work issues. No per-launch design of this work can go below it.
         try:
@@ -514,7 +518,7 @@ def main(argv=None):
                      layers=L, sparse_steps=T - 1, pack_shape=[B, N, M, hidden], dense_us=None,
                      pct_dense=None, kernels=n_kernels, launch_floor_us=floor_us, floor_pct_dense=None,
                      scoring_group_bytes=args.scoring_group_bytes, pilot_graph_grouped_us=grouped_us,
-                     grouped_scoring_launches=grouped_launches if grouped_us is not None else None,
+                     grouped_kernels=grouped_kernels,
                      grouped_pct_dense=None)
         del layers, work, profiler
         if device.type == "cuda" and not args.no_dense:
@@ -614,12 +618,12 @@ def main(argv=None):
     print()
     print(f"{'per chunk':10s} {'L':>3s} {'T-1':>4s} {'Pilot eager us':>15s} {'Pilot graph us':>15s} "
           f"{'dense fwd us':>13s} {'% dense':>8s} {'kernels':>8s} {'floor us':>9s} {'floor %':>8s} "
-          f"{'grouped us':>11s} {'launches':>9s} {'grouped %':>10s}")
+          f"{'grouped us':>11s} {'kernels':>9s} {'grouped %':>10s}")
     for e in chunk:
         print(f"{e['preset']:10s} {e['layers']:3d} {e['sparse_steps']:4d} {f(e['pilot_eager_us'], '15.1f')} "
               f"{f(e['pilot_graph_us'], '15.1f')} {f(e['dense_us'], '13.0f')} {f(e['pct_dense'], '8.2f')} "
               f"{f(e['kernels'], '8d')} {f(e['launch_floor_us'], '9.1f')} {f(e['floor_pct_dense'], '8.2f')} "
-              f"{f(e['pilot_graph_grouped_us'], '11.1f')} {f(e['grouped_scoring_launches'], '9d')} "
+              f"{f(e['pilot_graph_grouped_us'], '11.1f')} {f(e['grouped_kernels'], '9d')} "
               f"{f(e['grouped_pct_dense'], '10.2f')}")
     print()
     for t in targets:

@@ -4,6 +4,7 @@
 // here touches tensor data.
 #pragma once
 
+#include <ATen/MemoryOverlap.h>
 #include <ATen/core/Tensor.h>
 #include <c10/util/Exception.h>
 #include <c10/util/Optional.h>
@@ -115,6 +116,24 @@ inline void check_merge_args(const at::Tensor& packed, const at::Tensor& cached,
   check_index(index, cached.size(0), cached.size(1));
   TORCH_CHECK(index.size(1) == packed.size(1), "index must be (B, M=", packed.size(1), "), got ",
               index.sizes());
+}
+
+// The in-place merge's arguments: those of the merge, and a cached with no
+// internal overlap. Returns the sources to read, packed and index, as copies
+// where they share cached's memory: the rows written must not be rows still
+// to be read.
+struct MergeSources {
+  at::Tensor packed, index;
+};
+
+inline MergeSources check_merge_inplace_args(const at::Tensor& packed, const at::Tensor& cached,
+                                             const at::Tensor& index) {
+  check_merge_args(packed, cached, index);
+  at::assert_no_internal_overlap(cached);
+  auto unaliased = [&](const at::Tensor& t) {
+    return t.storage().is_alias_of(cached.storage()) ? t.clone(at::MemoryFormat::Contiguous) : t;
+  };
+  return {unaliased(packed), unaliased(index)};
 }
 
 }  // namespace sparse_wam_rt

@@ -156,6 +156,8 @@ def test_tensor_tree_round_trip_and_structure():
         tree.rebuild(fresh[:3])
     with pytest.raises(TypeError, match=r"conditions\.obs: a object is neither a tensor"):
         TensorTree(_Conditions(object()), what="conditions")
+    anything = object()  # a step's context passes other objects through
+    assert TensorTree({"x": a, "fn": anything}, opaque_leaves=True).shell().rebuild([b])["fn"] is anything
 
 
 def test_static_step_capture_needs_cuda_tensors():

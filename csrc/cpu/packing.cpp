@@ -5,7 +5,6 @@
 #include <ATen/core/Tensor.h>
 #include <ATen/Dispatch.h>
 #include <ATen/ops/empty.h>
-#include <ATen/MemoryOverlap.h>
 #include <ATen/Parallel.h>
 
 #include <algorithm>
@@ -93,14 +92,9 @@ at::Tensor scatter_merge_cpu(const at::Tensor& packed, const at::Tensor& cached,
 
 void scatter_merge_inplace_cpu(const at::Tensor& packed, const at::Tensor& cached,
                                const at::Tensor& index) {
-  check_merge_args(packed, cached, index);
-  at::assert_no_internal_overlap(cached);
-  // Inputs that share cached's memory are read from copies: the rows written
-  // must not be rows still to be read.
-  const bool packed_aliases = packed.storage().is_alias_of(cached.storage());
-  const bool index_aliases = index.storage().is_alias_of(cached.storage());
-  const at::Tensor src = packed_aliases ? packed.clone(at::MemoryFormat::Contiguous) : packed.contiguous();
-  const at::Tensor idx = index_aliases ? index.clone(at::MemoryFormat::Contiguous) : index.contiguous();
+  const MergeSources in = check_merge_inplace_args(packed, cached, index);
+  const at::Tensor src = in.packed.contiguous();
+  const at::Tensor idx = in.index.contiguous();
   const int64_t B = cached.size(0), N = cached.size(1), M = index.size(1);
   // Rows are written through a contiguous buffer: cached itself when it is
   // contiguous, else a copy that is written back.

@@ -1,6 +1,5 @@
 // Launchers of pack_tokens' and scatter_merge's (functional and in-place) CUDA kernels (packing.cuh).
 #include <ATen/core/Tensor.h>
-#include <ATen/MemoryOverlap.h>
 #include <ATen/ops/empty.h>
 
 #include <algorithm>
@@ -139,21 +138,15 @@ at::Tensor pack_tokens_cuda(const at::Tensor& x, const at::Tensor& index) {
 
 void scatter_merge_inplace_cuda(const at::Tensor& packed, const at::Tensor& cached,
                                 const at::Tensor& index) {
-  check_merge_args(packed, cached, index);
   cuda::check_cuda_tensor("cached", cached);
-  at::assert_no_internal_overlap(cached);
-  // Inputs that share cached's memory are read from copies: the rows written
-  // must not be rows still to be read.
-  const bool packed_aliases = packed.storage().is_alias_of(cached.storage());
-  const bool index_aliases = index.storage().is_alias_of(cached.storage());
   const c10::cuda::CUDAGuard guard(cached.device());
+  const MergeSources in = check_merge_inplace_args(packed, cached, index);
   if (packed.numel() == 0) return;
   // Rows must be contiguous to be copied as units: write through a copy of
   // cached otherwise, then write it back.
   const at::Tensor dst = cached.stride(2) == 1 ? cached : cached.contiguous();
-  const at::Tensor rows = packed_aliases ? packed.clone(at::MemoryFormat::Contiguous)
-                         : packed.stride(2) == 1 ? packed : packed.contiguous();
-  launch_row_copy<true>("scatter_merge_", dst, index_aliases ? index.clone() : index, rows);
+  const at::Tensor rows = in.packed.stride(2) == 1 ? in.packed : in.packed.contiguous();
+  launch_row_copy<true>("scatter_merge_", dst, in.index, rows);
   if (!dst.is_same(cached)) cached.copy_(dst);
 }
 

@@ -34,7 +34,6 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import torch
-from torch.utils import _pytree as pytree
 
 from .. import ops
 from ..adapters.base import TokenContext, WAMAdapter
@@ -141,13 +140,10 @@ class StepFunction:
         self.attention = attention
         self.branches = sampler.branches
         self.guidance_scale = float(sampler.guidance_scale)
-        leaves, self._spec = pytree.tree_flatten(
-            ({k: t.data for k, t in context.tokens.items()}, dict(context.extras)))
-        self._tensor_slots = [i for i, leaf in enumerate(leaves) if isinstance(leaf, torch.Tensor)]
-        self._context_tensors = [leaves[i] for i in self._tensor_slots]
+        tree = TensorTree(context, what="context", opaque_leaves=True)
+        self._context_tensors = tree.tensors
         # The context's structure without its tensors: what fn rebuilds a context from.
-        self._leaves = [None if isinstance(leaf, torch.Tensor) else leaf for leaf in leaves]
-        self._token_kinds = {k: (type(tt), tt.span) for k, tt in context.tokens.items()}
+        self._context_tree = tree.shell()
         self._batch = context.batch
 
     def context_tensors(self) -> list[torch.Tensor]:
@@ -173,12 +169,7 @@ class StepFunction:
         return shell.fn
 
     def _context(self, tensors) -> TokenContext:
-        leaves = list(self._leaves)
-        for slot, t in zip(self._tensor_slots, tensors):
-            leaves[slot] = t
-        token_data, extras = pytree.tree_unflatten(leaves, self._spec)
-        tokens = {k: kind(token_data[k], span) for k, (kind, span) in self._token_kinds.items()}
-        return TokenContext(tokens=tokens, extras=extras, batch=self._batch)
+        return self._context_tree.rebuild(tensors)
 
     def _velocities(self, ctx, x_future, x_action, sigma, attention=None):
         """Guided float32 velocities of the forward over every branch."""
@@ -523,7 +514,7 @@ class PilotEngine:
         self.runners: dict[str, StepRunner] = {}
         self._graph_pool = None
         self.static_buffers = StaticBuffers()
-        self._context_step: ContextStep | None = None
+        self._context_step = ContextStep(adapter, unconditional=sampler.branches == 2)
 
     @property
     def backend(self) -> str:
@@ -586,7 +577,7 @@ class PilotEngine:
         keep = self.config.keep_scores
         return "graphs" not in self.backend if keep is None else keep
 
-    def prepare(self, conditions: Any, branches: int) -> TokenContext:
+    def prepare(self, conditions: Any) -> TokenContext:
         """The chunk's context over the full layout, batch B * branches.
 
         ``adapter.prepare``, eagerly; with a graphs backend and an adapter
@@ -594,12 +585,9 @@ class PilotEngine:
         (:class:`ContextStep`: the context is then the graph's outputs, read
         in place by the steps' graphs). Not compiled: it runs once a chunk.
         """
-        unconditional = branches == 2
-        if not (self.adapter.capturable_prepare and "graphs" in self.backend):
-            return self.adapter.prepare(conditions, unconditional=unconditional)
-        if self._context_step is None or self._context_step.unconditional != unconditional:
-            self._context_step = ContextStep(self.adapter, unconditional)
         step = self._context_step
+        if not (self.adapter.capturable_prepare and "graphs" in self.backend):
+            return self.adapter.prepare(conditions, unconditional=step.unconditional)
         # In the steps' shared pool: a pool of its own reserved 42 MiB more at
         # fastwam-joint (H200, run r against run q).
         runner = self._runner("context", "graphs")
@@ -653,7 +641,7 @@ class PilotEngine:
         x_f, x_a = self._check_noise(noise if noise is not None else self.initial_noise(batch, generator), batch)
         branches = self.sampler.branches
         self.static_buffers.new_epoch()  # a new chunk: its context is copied in once
-        ctx = self.prepare(conditions, branches)
+        ctx = self.prepare(conditions)
         check_context(ctx, self.layout, f"{type(self.adapter).__name__}.prepare()")
         if ctx.batch != batch * branches:
             raise ValueError(f"{type(self.adapter).__name__}.prepare() returned batch {ctx.batch}, expected "

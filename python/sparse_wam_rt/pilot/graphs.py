@@ -91,8 +91,10 @@ class TensorTree:
     Understands tensors, lists, tuples (named ones too), mappings (rebuilt as
     dicts) and dataclass instances (rebuilt from their ``__init__`` fields);
     any other leaf must be a constant (``None``, bool, int, float, str,
-    dtype, device), kept in the structure. That is what a function of tensors
-    needs of a condition object or a :class:`~sparse_wam_rt.adapters.TokenContext`:
+    dtype, device), kept in the structure, unless ``opaque_leaves`` keeps
+    every other object too, as it is (a step's context, whose extras may be
+    anything the forward needs). That is what a function of tensors needs of
+    a condition object or a :class:`~sparse_wam_rt.adapters.TokenContext`:
     its tensors as a flat list, and a way back.
 
     Attributes:
@@ -104,8 +106,9 @@ class TensorTree:
 
     _CONSTANTS = (type(None), bool, int, float, str, torch.dtype, torch.device)
 
-    def __init__(self, value: Any, *, what: str = "value"):
+    def __init__(self, value: Any, *, what: str = "value", opaque_leaves: bool = False):
         self.tensors: list[torch.Tensor] = []
+        self._opaque_leaves = opaque_leaves
         self.structure = self._strip(value, what)
         self.count = len(self.tensors)
 
@@ -114,6 +117,7 @@ class TensorTree:
         long-lived object keeps, so as not to keep one call's tensors alive."""
         shell = object.__new__(TensorTree)
         shell.tensors, shell.structure, shell.count = [], self.structure, self.count
+        shell._opaque_leaves = self._opaque_leaves
         return shell
 
     def _strip(self, v, where):
@@ -129,7 +133,7 @@ class TensorTree:
             return ("sequence", type(v), tuple(self._strip(x, f"{where}[{i}]") for i, x in enumerate(v)))
         if isinstance(v, Mapping):
             return ("dict", tuple((k, self._strip(x, f"{where}[{k!r}]")) for k, x in v.items()))
-        if isinstance(v, self._CONSTANTS):
+        if self._opaque_leaves or isinstance(v, self._CONSTANTS):
             return ("constant", v)
         raise TypeError(f"{where}: a {type(v).__name__} is neither a tensor nor a container of tensors "
                         "(list, tuple, mapping, dataclass) nor a constant")
