@@ -497,29 +497,59 @@ __global__ void __launch_bounds__(kRankThreads, 1) rank_kernel(const unsigned lo
         [&](int j, bool sel) { flag[j] = sel ? 1 : 0; });
   }
   __syncthreads();
+  int has_free = 0;  // whether this thread saw a free position
   for (int j = tid; j < Ns; j += blockDim.x) {
     uint8_t taken = 0;
     for (int f = 0; f < F; ++f) taken |= cf[(long long)f * Ns + j];
     is_free[j] = taken ? 0 : 1;
+    has_free |= taken ? 0 : 1;
   }
-  __syncthreads();
-  if (warp == 0)
+  // At least Ks positions are free (the cores lie in the pool, which leaves Ks
+  // out). Where exactly Ks are, every free position is an anchor and the
+  // ranking is skipped: at cosmos3-edge the cores fill the pool. With one
+  // position per thread (Ns <= blockDim) the count of threads is the count of
+  // free positions; with more, the ranking always runs.
+  const int threads_with_free = __syncthreads_count(has_free);
+  const bool free_are_anchors = Ns <= static_cast<int>(blockDim.x) && threads_with_free <= anchors;
+  if (warp == 0 && !free_are_anchors)
     warp_top_k<R>(
         Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return stab[j]; },
         [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; });
   __syncthreads();
+  const uint8_t* anchor_flags = free_are_anchors ? is_free : is_anchor;
   // Frame f keeps core(f) | anchors, emitted in ascending order by a ballot scan.
   for (int f = warp; f < F; f += nwarps) {
     const uint8_t* c = cf + (long long)f * Ns;
     long long* row = out + ((long long)b * F + f) * kept;
     int run = 0;
-    for (int base = 0; base < Ns; base += 32) {
-      const int j = base + lane;
-      const bool keep = j < Ns && (c[j] || is_anchor[j]);
+    // One round of the ballot scan: lanes that keep position j write it at
+    // their rank among this round's keepers, after the rounds before.
+    auto emit_round = [&](bool keep, int j) {
       const unsigned int bal = __ballot_sync(kFullMask, keep);
       const int pos = run + __popc(bal & ((1u << lane) - 1u));
       if (keep && pos < kept) row[pos] = j;
       run += __popc(bal);
+    };
+    if constexpr (R > 0) {
+      // Every flag of this lane first, as independent loads; then the scan,
+      // whose stores no longer sit between one round's loads and the next.
+      unsigned keep_bits = 0u;
+#pragma unroll
+      for (int r = 0; r < R; ++r) {
+        const int j = lane + 32 * r;
+        // | rather than ||: both loads issue, neither waits for the other
+        keep_bits |= (j < Ns ? static_cast<unsigned>(c[j] | anchor_flags[j]) != 0u : false) ? 1u << r : 0u;
+      }
+#pragma unroll
+      for (int r = 0; r < R; ++r) {
+        if (32 * r >= Ns) break;  // warp-uniform
+        emit_round((keep_bits >> r) & 1u, lane + 32 * r);
+      }
+    } else {
+      for (int base = 0; base < Ns; base += 32) {
+        const int j = base + lane;
+        emit_round(j < Ns && (c[j] || anchor_flags[j]), j);
+      }
     }
     // Never leave a slot unwritten (cannot happen: |core(f)| + |anchors| == kept).
     for (int pos = run + lane; pos < kept; pos += 32) row[pos] = -1;
