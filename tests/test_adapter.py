@@ -1,11 +1,11 @@
 """Bring-your-own-WAM: the independently written TwinTowerWAM through its adapter,
-the layout contract, and route_sdpa."""
+the layout contract, and SdpaRouter."""
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from sparse_wam_rt.adapters import Segment, TokenContext, TokenLayout, TokenTensor, TwinTowerAdapter, route_sdpa
+from sparse_wam_rt.adapters import Segment, TokenContext, TokenLayout, TokenTensor, TwinTowerAdapter, SdpaRouter
 from sparse_wam_rt.models.twin_tower import TwinTowerConfig, TwinTowerWAM
 from sparse_wam_rt.pilot import SamplerConfig, SparseConfig, enable
 
@@ -76,7 +76,7 @@ def test_guidance_is_refused_for_a_model_without_conditions():
                sampler=SamplerConfig(num_steps=2, guidance_scale=2.0)).sample(data(policy)[0])
 
 
-# -- route_sdpa ---------------------------------------------------------------------------
+# -- SdpaRouter ---------------------------------------------------------------------------
 
 class Site(torch.nn.Module):
     def __init__(self, calls=1):
@@ -89,7 +89,7 @@ class Site(torch.nn.Module):
         return q
 
 
-def test_route_sdpa_routes_only_inside_sites():
+def test_sdpa_router_routes_only_inside_sites_and_only_inside_route():
     seen = []
 
     def attention(layer, q, k, v, scale=None):
@@ -97,20 +97,50 @@ def test_route_sdpa_routes_only_inside_sites():
         return torch.zeros_like(q)
     sites = [Site(), Site()]
     q = torch.randn(1, 2, 5, 4)
-    with route_sdpa(sites, attention):
+    want = F.scaled_dot_product_attention(q, q, q)
+    router = SdpaRouter(sites)
+    assert torch.equal(sites[0](q), want)  # the hooks are inert outside a route
+    with router.route(attention):
         assert sites[1](q).eq(0).all() and sites[0](q).eq(0).all()
         outside = F.scaled_dot_product_attention(q, q, q)
-    assert seen == [1, 0] and not outside.eq(0).all()
-    assert not sites[0](q).eq(0).all()  # hooks removed on exit
+    assert seen == [1, 0] and torch.equal(outside, want)
+    assert torch.equal(sites[0](q), want) and seen == [1, 0]
+    router.remove()
+    assert not sites[0]._forward_pre_hooks and not sites[0]._forward_hooks
 
 
-def test_route_sdpa_needs_exactly_one_call_per_site():
+def test_sdpa_router_needs_exactly_one_call_per_site_and_no_nesting():
     q = torch.randn(1, 1, 3, 4)
     for calls, message in ((2, "more than once"), (0, "made 0 scaled_dot_product_attention calls")):
         site = Site(calls=calls)
+        router = SdpaRouter([site])
         with pytest.raises(RuntimeError, match=message):
-            with route_sdpa([site], lambda layer, q, k, v, scale=None: q):
+            with router.route(lambda layer, q, k, v, scale=None: q):
                 site(q)
+        assert router.attention is None and router.active is None  # left clean after the error
+    with pytest.raises(RuntimeError, match="do not nest"):
+        with router.route(lambda *a, **k: a[1]), router.route(lambda *a, **k: a[1]):
+            pass
+    with pytest.raises(ValueError, match="sites: expected at least one"):
+        SdpaRouter([])
+
+
+def test_sdpa_router_compiles_whole():
+    sites = [Site(), Site()]
+    router = SdpaRouter(sites)
+
+    def attention(layer, q, k, v, scale=None):
+        return q * (layer + 2)
+
+    def forward(q):
+        with router.route(attention):
+            for site in sites:
+                q = site(q)
+        return q
+    q = torch.randn(1, 2, 5, 4)
+    got = torch.compile(forward, fullgraph=True, dynamic=False)(q)
+    assert torch.equal(got, q * 6) and torch.equal(forward(q), q * 6)
+    assert router.attention is None
 
 
 # -- the layout contract -------------------------------------------------------------------
@@ -173,16 +203,31 @@ def test_the_adapters_prepare_is_recorded_on_the_graphs_path(monkeypatch):
     assert len(policy.adapter._tables) == 1
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+def test_the_twin_tower_steps_compile_whole_and_match_eager():
+    """The router's hooks are registered once, with the adapter, so the model's
+    own forward traces under torch.compile(fullgraph=True): no fallback."""
+    policy = twin(5, 3)
+    obs, noise = data(policy)
+    want = policy.sample(obs, noise=noise)
+    policy.engine.config = policy.engine.config.replace(backend="compile")
+    got = policy.sample(obs, noise=noise)
+    assert torch.equal(got.selection, want.selection) and rel_err(got.actions, want.actions) < 1e-5
+    assert {k: r.fell_back for k, r in policy.engine.runners.items()} == {"full": {}, "sparse": {}}
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 def test_cuda_graphs_record_the_adapters_prepare_and_match_eager():
     policy = twin(5, 3)
     policy.model.cuda()
     obs, noise = data(policy)
     obs, noise = obs.cuda(), tuple(n.cuda() for n in noise)
+    policy.engine.config = policy.engine.config.replace(backend="eager")
     want = policy.sample(obs, noise=noise)
-    policy.engine.config = policy.engine.config.replace(backend="graphs")
-    for _ in range(2):
-        got = policy.sample(obs, noise=noise)
-        assert torch.equal(got.selection, want.selection)
-        assert rel_err(got.actions, want.actions) < 1e-4
-    assert policy.engine.runners["context"].recorded == 1
+    for backend in ("graphs", "compile+graphs"):
+        policy.engine.config = policy.engine.config.replace(backend=backend)
+        for _ in range(2):
+            got = policy.sample(obs, noise=noise)
+            assert torch.equal(got.selection, want.selection)
+            assert rel_err(got.actions, want.actions) < 1e-4
+        assert policy.engine.runners["context"].recorded == 1
+        assert not any(r.fell_back for r in policy.engine.runners.values()), backend

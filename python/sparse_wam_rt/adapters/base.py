@@ -26,7 +26,7 @@ norms, projections, modulation, FFNs and heads act per token), and must take
 its sequence lengths from the tensors it is given, never from a config: the
 packed forward is then the same code on a shorter sequence. Models that call
 ``torch.nn.functional.scaled_dot_product_attention`` inside attention modules
-need no edit: :func:`sparse_wam_rt.adapters.route_sdpa` intercepts those
+need no edit: :class:`sparse_wam_rt.adapters.SdpaRouter` intercepts those
 calls (see ``adapters/twin_tower.py`` for a complete example).
 
 Latents travel as tokens: future latents (B, F*Ns, C) frame-major in layout

@@ -2,20 +2,23 @@
 
 Most DiT code computes q, k, v inside an attention module (after q/k norms and
 rotary embedding) and then calls ``torch.nn.functional.scaled_dot_product_attention``.
-:func:`route_sdpa` turns such modules into attention sites without editing
-them: while the context is active, an SDPA call made *inside* ``sites[i]``
-goes to ``attention(i, q, k, v, scale=...)`` instead; SDPA calls elsewhere
-(cross-attention modules, other code) run unchanged.
+:class:`SdpaRouter` turns such modules into attention sites without editing
+them: inside ``router.route(attention)``, an SDPA call made *inside*
+``sites[i]`` goes to ``attention(i, q, k, v, scale=...)`` instead; SDPA calls
+elsewhere (cross-attention modules, other code) run unchanged.
 
-It uses a ``TorchFunctionMode`` (PyTorch's supported interception point) and
-module forward hooks that mark which site is running; both are removed on
-exit.
+It is a ``TorchFunctionMode`` (PyTorch's supported interception point) plus
+forward hooks on the sites that mark which site is running. The hooks are
+registered once, when the router is built, and do nothing outside ``route``:
+registering hooks is not something ``torch.compile(fullgraph=True)`` can trace,
+while calling modules that carry hooks and entering a mode are, so a step that
+routes through a router compiles whole.
 """
 
 from __future__ import annotations
 
 import contextlib
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -23,22 +26,91 @@ from torch.overrides import TorchFunctionMode
 
 from .base import AttentionFn
 
-__all__ = ["route_sdpa"]
+__all__ = ["SdpaRouter"]
+
+# Tensor methods written in Python (torch/_tensor.py) end in ``super().<name>()``,
+# which Dynamo cannot trace when a TorchFunctionMode hands it the Python method
+# (pytorch/pytorch#179853, still so in 2.13). Under torch.compile the router
+# calls the C function these wrap instead; eager calls are passed on as they came.
+_COMPILABLE_EQUIVALENT = ((torch.Tensor.unflatten, torch.unflatten),)
+
+_SDPA_ARGS = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")
 
 
-class _SdpaRouter(TorchFunctionMode):
-    def __init__(self, attention: AttentionFn):
+class SdpaRouter(TorchFunctionMode):
+    """Sends the SDPA call inside ``sites[i]`` to an attention function.
+
+    Args:
+        sites: one module per layer, each making exactly one joint-attention
+            SDPA call per forward (layer ``i`` = ``sites[i]``). Each gets a
+            forward pre-hook and a forward hook, inert outside :meth:`route`
+            (:meth:`remove` takes them off).
+
+    The model's ``attn_mask`` argument at those calls is ignored: the engine
+    applies the visibility the adapter declared in its ``TokenLayout``
+    (tests compare the two). ``is_causal=True`` and dropout are refused.
+    """
+
+    def __init__(self, sites: Sequence[torch.nn.Module]):
         super().__init__()
-        self.attention = attention
-        self.active: int | None = None
-        self.calls = 0
+        if not sites:
+            raise ValueError("sites: expected at least one attention module, got none")
+        self.attention: AttentionFn | None = None  # set only inside route()
+        self.active: int | None = None             # the site whose forward is running
+        self.calls = 0                             # SDPA calls made by that site so far
+        self._handles = []
+        for i, site in enumerate(sites):
+            self._handles.append(site.register_forward_pre_hook(self._entering(i)))
+            self._handles.append(site.register_forward_hook(self._leaving(i)))
+
+    def _entering(self, index: int):
+        def hook(module, args):
+            if self.attention is not None:
+                self.active, self.calls = index, 0
+        return hook
+
+    def _leaving(self, index: int):
+        def hook(module, args, output):
+            if self.attention is None:
+                return
+            if self.calls != 1:
+                raise RuntimeError(f"attention site {index} ({type(module).__name__}) made {self.calls} "
+                                   "scaled_dot_product_attention calls, expected exactly 1")
+            self.active = None
+        return hook
+
+    @contextlib.contextmanager
+    def route(self, attention: AttentionFn) -> Iterator["SdpaRouter"]:
+        """Context manager: SDPA calls inside ``sites[i]`` go to ``attention(i, ...)``.
+
+        Args:
+            attention: the engine's attention function,
+                ``attention(layer, q, k, v, scale=None) -> (B, Nh, N, d)``.
+        """
+        if self.attention is not None:
+            raise RuntimeError("SdpaRouter.route is already active: routes do not nest")
+        self.attention, self.active, self.calls = attention, None, 0
+        try:
+            with self:
+                yield self
+        finally:
+            self.attention, self.active = None, None
+
+    def remove(self) -> None:
+        """Take the router's hooks off its sites."""
+        for handle in self._handles:
+            handle.remove()
+        self._handles = []
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
         if func is not F.scaled_dot_product_attention or self.active is None:
+            if torch.compiler.is_compiling():
+                for python_method, c_function in _COMPILABLE_EQUIVALENT:
+                    if func is python_method:
+                        func = c_function
             return func(*args, **kwargs)
-        names = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")
-        bound = dict(zip(names, args))
+        bound = dict(zip(_SDPA_ARGS, args))
         bound.update(kwargs)
         if bound.get("dropout_p", 0.0) not in (0, 0.0):
             raise ValueError(f"attention site {self.active}: dropout_p must be 0 at inference, "
@@ -53,44 +125,3 @@ class _SdpaRouter(TorchFunctionMode):
         # The layout's visibility replaces the model's own attn_mask.
         return self.attention(self.active, bound["query"], bound["key"], bound["value"],
                               scale=bound.get("scale"))
-
-
-@contextlib.contextmanager
-def route_sdpa(sites: Sequence[torch.nn.Module], attention: AttentionFn):
-    """Context manager: SDPA calls inside ``sites[i]`` go to ``attention(i, ...)``.
-
-    Args:
-        sites: one module per layer, each making exactly one joint-attention
-            SDPA call per forward (layer ``i`` = ``sites[i]``).
-        attention: the engine's attention function,
-            ``attention(layer, q, k, v, scale=None) -> (B, Nh, N, d)``.
-
-    The model's ``attn_mask`` argument at those calls is ignored: the engine
-    applies the visibility the adapter declared in its ``TokenLayout``
-    (tests compare the two). ``is_causal=True`` and dropout are refused.
-    """
-    router = _SdpaRouter(attention)
-    handles = []
-
-    def enter(index):
-        def hook(module, args, kwargs=None):
-            router.active, router.calls = index, 0
-        return hook
-
-    def leave(index):
-        def hook(module, args, output, kwargs=None):
-            if router.calls != 1:
-                raise RuntimeError(f"attention site {index} ({type(module).__name__}) made {router.calls} "
-                                   "scaled_dot_product_attention calls, expected exactly 1")
-            router.active = None
-        return hook
-
-    try:
-        for i, site in enumerate(sites):
-            handles.append(site.register_forward_pre_hook(enter(i)))
-            handles.append(site.register_forward_hook(leave(i)))
-        with router:
-            yield router
-    finally:
-        for h in handles:
-            h.remove()

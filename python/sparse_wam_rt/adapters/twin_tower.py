@@ -10,8 +10,10 @@ The model's code is untouched. The adapter
    ``prepare`` capturable (no host-to-device copy after the first call), so
    with CUDA graphs the engine records it too;
 3. replays the model's ``forward`` with its own submodules, taking lengths
-   from the (possibly packed) tensors, inside :func:`route_sdpa` so that each
-   layer's ``JointSelfAttention`` SDPA call reaches the engine.
+   from the (possibly packed) tensors, inside an :class:`SdpaRouter`'s route so
+   that each layer's ``JointSelfAttention`` SDPA call reaches the engine. The
+   router is built once, with the adapter (its hooks stay on the model's
+   attention modules, inert outside a route), so compiled steps trace it.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import torch
 
 from ..models.twin_tower import TwinTowerWAM
 from .base import AttentionSpec, TokenContext, TokenTensor, WAMAdapter
-from .intercept import route_sdpa
+from .intercept import SdpaRouter
 from .layout import Segment, TokenLayout
 
 __all__ = ["TwinTowerAdapter"]
@@ -35,6 +37,7 @@ class TwinTowerAdapter(WAMAdapter):
         self.model = model
         self.cfg = model.cfg
         self._tables: dict = {}  # device -> (rotary factors as real pairs, clean flag)
+        self.router = SdpaRouter([layer.attn for layer in model.layers])
 
     def _tables_on(self, device: torch.device):
         """The chunk-invariant tables on ``device``, built at the first call there."""
@@ -81,7 +84,7 @@ class TwinTowerAdapter(WAMAdapter):
         a = m.action_in(x_action)
         ev = m.video_time(sigma[:, None] * (1 - clean))
         ea = m.action_time(sigma)[:, None]
-        with route_sdpa([layer.attn for layer in m.layers], attention):
+        with self.router.route(attention):
             for layer in m.layers:
                 a, video = layer(a, video, ea, ev, freqs, None)
         return m.video_out(video[:, obs.shape[1]:]), m.action_out(a)
