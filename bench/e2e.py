@@ -164,6 +164,9 @@ def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> 
             out = run()
             results[label] = dict(median_ms=ms, min_ms=min(samples), max_ms=max(samples), **memory(),
                                   actions=out.actions.float().cpu())
+            # Not kept past this variant: alive through the next variant's window, its
+            # chunk (future latents and actions) would count in that variant's peak.
+            del out
         except Exception as err:  # record and go on: one failing backend must not hide the rest
             log(f"{name}: {label} FAILED: {type(err).__name__}: {err}")
             results[label] = dict(error=f"{type(err).__name__}: {err}")
