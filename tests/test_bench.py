@@ -65,6 +65,26 @@ def test_e2e_keeps_pilots_breakdown_of_a_cpu_run(tmp_path):
     assert overhead["total_pct"] == pytest.approx(100 * sum(overhead["parts_ms"].values()) / overhead["chunk_ms"])
 
 
+def test_e2e_memory_windows_see_no_earlier_variants_chunk(monkeypatch):
+    # A variant's peak must count its own chunks only: a chunk result left
+    # alive from the variant before would sit inside the next window.
+    import gc
+
+    from sparse_wam_rt.pilot.engine import ChunkResult
+    e2e = _load(ROOT / "bench" / "e2e.py", "bench_e2e_windows")
+    live_at_window = []
+    window = e2e._memory_window
+
+    def counting_window(device):
+        gc.collect()
+        live_at_window.append(sum(isinstance(o, ChunkResult) for o in gc.get_objects()))
+        return window(device)
+    monkeypatch.setattr(e2e, "_memory_window", counting_window)
+    assert e2e.main(["--device", "cpu", "--presets", "tiny", "--backends", "eager",
+                     "--runs", "1", "--warmup", "1"]) == 0
+    assert live_at_window == [0, 0]
+
+
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the no-GPU message")
 @pytest.mark.parametrize("script", ["profile_selection.py", "memory_report.py", "profile_forward.py"])
 def test_gpu_diagnostics_say_they_need_a_gpu(script, capsys):
