@@ -32,6 +32,8 @@ __all__ = ["SdpaRouter"]
 # which Dynamo cannot trace when a TorchFunctionMode hands it the Python method
 # (pytorch/pytorch#179853, still so in 2.13). Under torch.compile the router
 # calls the C function these wrap instead; eager calls are passed on as they came.
+# Pairs scanned by identity, not a dict: Dynamo did not match the traced method
+# as a dict key (the lookup missed and the graph broke).
 _COMPILABLE_EQUIVALENT = ((torch.Tensor.unflatten, torch.unflatten),)
 
 _SDPA_ARGS = ("query", "key", "value", "attn_mask", "dropout_p", "is_causal", "scale", "enable_gqa")

@@ -97,6 +97,7 @@ def build_model(preset: str | WAMConfig, *, seed: int = 0, device=None, dtype=No
     model = model.to(dtype=dtype).eval()
     if device.type == "cuda":
         _compact(model)
+        torch.cuda.empty_cache()  # the old blocks' segments, now free, back to the device
     return model
 
 
@@ -127,8 +128,6 @@ def _compact(model: torch.nn.Module, align: int = 256) -> None:
             view = flat[o:o + t.numel()].view(t.shape)
             view.copy_(t)
             t.data = view
-    if any(t.is_cuda for t in tensors.values()):
-        torch.cuda.empty_cache()  # the old blocks' segments, now free, back to the device
 
 
 def _shrink(n: int, factor: int) -> int:
