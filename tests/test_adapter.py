@@ -1,6 +1,8 @@
 """Bring-your-own-WAM: the independently written TwinTowerWAM through its adapter,
 the layout contract, and SdpaRouter."""
 
+import gc
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -213,6 +215,22 @@ def test_the_twin_tower_steps_compile_whole_and_match_eager():
     got = policy.sample(obs, noise=noise)
     assert torch.equal(got.selection, want.selection) and rel_err(got.actions, want.actions) < 1e-5
     assert {k: r.fell_back for k, r in policy.engine.runners.items()} == {"full": {}, "sparse": {}}
+
+
+def test_a_dropped_twin_tower_adapter_takes_its_hooks_off_the_model():
+    model = TwinTowerWAM(TwinTowerConfig())
+    attn = model.layers[0].attn
+    first = TwinTowerAdapter(model)
+    assert len(attn._forward_pre_hooks) == 1 and len(attn._forward_hooks) == 1
+    second = TwinTowerAdapter(model)
+    assert len(attn._forward_pre_hooks) == 2
+    del first
+    gc.collect()
+    assert len(attn._forward_pre_hooks) == 1 and len(attn._forward_hooks) == 1
+    assert second.router._handles  # the live adapter keeps its own
+    del second
+    gc.collect()
+    assert not attn._forward_pre_hooks and not attn._forward_hooks
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")

@@ -13,10 +13,13 @@ The model's code is untouched. The adapter
    from the (possibly packed) tensors, inside an :class:`SdpaRouter`'s route so
    that each layer's ``JointSelfAttention`` SDPA call reaches the engine. The
    router is built once, with the adapter (its hooks stay on the model's
-   attention modules, inert outside a route), so compiled steps trace it.
+   attention modules, inert outside a route), so compiled steps trace it; they
+   come off when the adapter is garbage-collected.
 """
 
 from __future__ import annotations
+
+import weakref
 
 import torch
 
@@ -38,6 +41,9 @@ class TwinTowerAdapter(WAMAdapter):
         self.cfg = model.cfg
         self._tables: dict = {}  # device -> (rotary factors as real pairs, clean flag)
         self.router = SdpaRouter([layer.attn for layer in model.layers])
+        # The hooks close over the router, not the adapter, so an adapter that is
+        # dropped takes its hooks off the model instead of leaving them behind.
+        weakref.finalize(self, self.router.remove)
 
     def _tables_on(self, device: torch.device):
         """The chunk-invariant tables on ``device``, built at the first call there."""
