@@ -109,6 +109,8 @@ def test_sdpa_router_routes_only_inside_sites_and_only_inside_route():
     assert torch.equal(sites[0](q), want) and seen == [1, 0]
     router.remove()
     assert not sites[0]._forward_pre_hooks and not sites[0]._forward_hooks
+    with pytest.raises(RuntimeError, match="after remove"), router.route(attention):
+        pass
 
 
 def test_sdpa_router_needs_exactly_one_call_per_site_and_no_nesting():
@@ -227,7 +229,7 @@ def test_a_dropped_twin_tower_adapter_takes_its_hooks_off_the_model():
     del first
     gc.collect()
     assert len(attn._forward_pre_hooks) == 1 and len(attn._forward_hooks) == 1
-    assert second.router._handles  # the live adapter keeps its own
+    assert second.router.hooked  # the live adapter keeps its own
     del second
     gc.collect()
     assert not attn._forward_pre_hooks and not attn._forward_hooks

@@ -61,6 +61,7 @@ class SdpaRouter(TorchFunctionMode):
         self.active: int | None = None             # the site whose forward is running
         self.calls = 0                             # SDPA calls made by that site so far
         self._handles = []
+        self.hooked = True  # a plain flag, not the handles: Dynamo traces route() and cannot read those
         for i, site in enumerate(sites):
             self._handles.append(site.register_forward_pre_hook(self._entering(i)))
             self._handles.append(site.register_forward_hook(self._leaving(i)))
@@ -91,6 +92,8 @@ class SdpaRouter(TorchFunctionMode):
         """
         if self.attention is not None:
             raise RuntimeError("SdpaRouter.route is already active: routes do not nest")
+        if not self.hooked:  # without its hooks no call would reach `attention`: refuse, not pass through
+            raise RuntimeError("SdpaRouter.route after remove(): the router's hooks are off its sites")
         self.attention, self.active, self.calls = attention, None, 0
         try:
             with self:
@@ -99,10 +102,11 @@ class SdpaRouter(TorchFunctionMode):
             self.attention, self.active = None, None
 
     def remove(self) -> None:
-        """Take the router's hooks off its sites."""
+        """Take the router's hooks off its sites; :meth:`route` refuses from then on."""
         for handle in self._handles:
             handle.remove()
         self._handles = []
+        self.hooked = False
 
     def __torch_function__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
