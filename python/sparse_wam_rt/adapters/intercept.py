@@ -18,6 +18,7 @@ routes through a router compiles whole.
 from __future__ import annotations
 
 import contextlib
+import weakref
 from typing import Iterator, Sequence
 
 import torch
@@ -47,13 +48,17 @@ class SdpaRouter(TorchFunctionMode):
             SDPA call per forward (layer ``i`` = ``sites[i]``). Each gets a
             forward pre-hook and a forward hook, inert outside :meth:`route`
             (:meth:`remove` takes them off).
+        owner: optional object (say, the adapter that builds the router) whose
+            garbage collection calls :meth:`remove`. The hooks hold the router,
+            not the owner, so an owner that is dropped does not leave them on
+            the model.
 
     The model's ``attn_mask`` argument at those calls is ignored: the engine
     applies the visibility the adapter declared in its ``TokenLayout``
     (tests compare the two). ``is_causal=True`` and dropout are refused.
     """
 
-    def __init__(self, sites: Sequence[torch.nn.Module]):
+    def __init__(self, sites: Sequence[torch.nn.Module], owner: object | None = None):
         super().__init__()
         if not sites:
             raise ValueError("sites: expected at least one attention module, got none")
@@ -65,6 +70,8 @@ class SdpaRouter(TorchFunctionMode):
         for i, site in enumerate(sites):
             self._handles.append(site.register_forward_pre_hook(self._entering(i)))
             self._handles.append(site.register_forward_hook(self._leaving(i)))
+        if owner is not None:
+            weakref.finalize(owner, self.remove)
 
     def _entering(self, index: int):
         def hook(module, args):

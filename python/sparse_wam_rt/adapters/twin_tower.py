@@ -19,8 +19,6 @@ The model's code is untouched. The adapter
 
 from __future__ import annotations
 
-import weakref
-
 import torch
 
 from ..models.twin_tower import TwinTowerWAM
@@ -40,10 +38,7 @@ class TwinTowerAdapter(WAMAdapter):
         self.model = model
         self.cfg = model.cfg
         self._tables: dict = {}  # device -> (rotary factors as real pairs, clean flag)
-        self.router = SdpaRouter([layer.attn for layer in model.layers])
-        # The hooks close over the router, not the adapter, so an adapter that is
-        # dropped takes its hooks off the model instead of leaving them behind.
-        weakref.finalize(self, self.router.remove)
+        self.router = SdpaRouter([layer.attn for layer in model.layers], owner=self)
 
     def _tables_on(self, device: torch.device):
         """The chunk-invariant tables on ``device``, built at the first call there."""
