@@ -38,7 +38,8 @@ inline ScoreDims check_scores_args(const at::Tensor& q_act, const at::Tensor& k_
                                    const std::optional<at::Tensor>& visible) {
   check_float_tensor("q_act", q_act, 4);
   check_float_tensor("k_fut", k_fut, 4);
-  check_float_tensor("lse", lse, 3);
+  TORCH_CHECK(lse.dim() == 3, "lse must have 3 dims, got shape ", lse.sizes());
+  TORCH_CHECK(lse.scalar_type() == at::kFloat, "lse must be float32, got ", lse.scalar_type());
   check_float_tensor("alpha", alpha, 2);
   check_same_device("k_fut", k_fut, q_act, "q_act");
   check_same_device("lse", lse, q_act, "q_act");

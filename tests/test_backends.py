@@ -92,6 +92,55 @@ def test_executors_keep_no_chunk_tensors_alive(monkeypatch, mode, path):
     assert torch.equal(second.actions, want.actions)
 
 
+def with_a_gain_in_the_context(monkeypatch, policy, gain):
+    """The adapter's context carries ``gain["value"]``, a float in its extras,
+    and its forward scales the action velocity by it."""
+    adapter = policy.engine.adapter
+    prepare, forward = adapter.prepare, adapter.forward
+
+    def prepare_with_gain(*args, **kwargs):
+        ctx = prepare(*args, **kwargs)
+        ctx.extras = {**ctx.extras, "gain": gain["value"]}
+        return ctx
+
+    def forward_with_gain(context, *args):
+        v_future, v_action = forward(context, *args)
+        return v_future, v_action * context.extras["gain"]
+
+    monkeypatch.setattr(adapter, "prepare", prepare_with_gain)
+    monkeypatch.setattr(adapter, "forward", forward_with_gain)
+
+
+@pytest.mark.parametrize("path", ["eager", "graphs-on-cpu"])
+@pytest.mark.parametrize("mode", ["sparse", "dense"])
+def test_a_context_value_that_is_not_a_tensor_is_never_stale(monkeypatch, mode, path):
+    # A value of the context that is not a tensor, changed between chunks: an
+    # eager runner runs each chunk with its own; a recorded (or compiled)
+    # executor has the first chunk's baked in, so it refuses, naming the value.
+    policy = make_policy("tiny", backend="eager")
+    gain = {"value": 1.0}
+    with_a_gain_in_the_context(monkeypatch, policy, gain)
+    if path == "graphs-on-cpu":
+        take_the_graphs_path_on_the_cpu(monkeypatch)
+        monkeypatch.setattr(type(policy.engine.adapter), "capturable_prepare", False)
+    sample = policy.sample if mode == "sparse" else policy.sample_dense
+    conditions, noise = inputs_and_noise(policy, batch=1)
+    first = sample(conditions, noise=noise)
+    assert torch.equal(sample(conditions, noise=noise).actions, first.actions)  # unchanged: reused
+    gain["value"] = 2.0
+    if path == "graphs-on-cpu":
+        with pytest.raises(ValueError, match=r"context\.extras\['gain'\]: 1\.0 -> 2\.0\).*as tensors"):
+            sample(conditions, noise=noise)
+        return
+    second = sample(conditions, noise=noise)
+    fresh = make_policy("tiny", backend="eager")
+    with_a_gain_in_the_context(monkeypatch, fresh, gain)
+    want = fresh.sample(conditions, noise=noise) if mode == "sparse" else fresh.sample_dense(conditions, noise=noise)
+    assert not torch.equal(second.actions, first.actions)
+    assert torch.equal(second.actions, want.actions) and torch.equal(second.future_latents, want.future_latents)
+    assert all(r.recorded == 1 for r in policy.engine.runners.values())  # replaced, not piled up
+
+
 @pytest.mark.parametrize("mode", ["sparse", "dense"])
 def test_the_graphs_path_replays_prepare_and_matches_eager_chunks(monkeypatch, mode):
     """On the graphs path the chunk's context comes from the context runner:

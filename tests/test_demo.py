@@ -73,6 +73,13 @@ def test_demo_rejects_invalid_budgets_before_running(capsys):
     assert "core + anchors = 90 + 10 = 100 exceeds tokens per frame Ns = 96" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("flag", ["--steps", "--chunks", "--batch"])
+def test_demo_rejects_a_zero_count_instead_of_taking_the_default(capsys, flag):
+    rc = cli.main(["demo", flag, "0", "--progress", "off"])
+    assert rc == 2
+    assert f"{flag} must be >= 1, got 0" in capsys.readouterr().err
+
+
 def test_unknown_preset_is_rejected():
     with pytest.raises(SystemExit) as err:
         cli.main(["demo", "--preset", "nope"])

@@ -602,6 +602,15 @@ def test_other_invalid_settings_raise_clear_errors(no_compute):
     inputs = WAMInputs(torch.zeros(1, 96, 16), torch.zeros(1, 8, 32))
     with pytest.raises(ValueError, match=r"noise\[0\] \(future latents\) must have shape \(B, F\*Ns, C\) = \(1, 192, 16\)"):
         policy.sample(inputs, noise=(torch.zeros(1, 190, 16), torch.zeros(1, 16, 4)))
+    with pytest.raises(TypeError, match=r"noise must be a pair of tensors .* got Tensor"):
+        policy.sample(inputs, noise=torch.zeros(1, 192, 16))
+    with pytest.raises(TypeError, match=r"SparseConfig.full_steps must be a sequence of step indices, e.g. \(0,\), got 0"):
+        SparseConfig(core=4, anchors=2, full_steps=0)
+    for field, value, match in (("shift", float("inf"), "shift must be finite and > 0, got inf"),
+                                ("shift", True, "shift must be finite and > 0, got True"),
+                                ("guidance_scale", float("nan"), "guidance_scale must be finite and >= 0, got nan")):
+        with pytest.raises(ValueError, match=f"SamplerConfig.{match}"):
+            SamplerConfig(num_steps=4, **{field: value})
 
 
 def test_paper_settings():
@@ -652,6 +661,45 @@ def test_flash_lse_path_falls_back_to_repeated_kv_heads(monkeypatch, native_gqa)
     assert profiling._flash_native_gqa is native_gqa
     # Native: two calls with 2 kv heads. Rejected: one failed try, then 4 repeated heads twice.
     assert calls == ([2, 2] if native_gqa else [2, 4, 4])
+
+
+def test_flash_lse_path_falls_back_per_head_dim_and_never_on_out_of_memory(monkeypatch):
+    """An op that rejects one head dim sends that (dtype, head dim) to the
+    fallback, with a warning, and no other; running out of memory is raised,
+    not taken for an unsupported input (the fallback needs more memory)."""
+    from sparse_wam_rt.pilot import profiling
+
+    calls = []
+
+    def fake_flash(q, k, v, scale, cond_rows, a0, a1):
+        calls.append(q.shape[-1])
+        if q.shape[-1] == 8:
+            raise RuntimeError("flash attention does not support this head dim")
+        if q.shape[-1] == 24:
+            raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB")
+        out = torch.nn.functional.scaled_dot_product_attention(q, k, v, scale=scale)
+        return out, profiling.action_logsumexp(q[:cond_rows, :, a0:a1], k[:cond_rows], scale)
+
+    monkeypatch.setattr(profiling, "_flash_capable",
+                        lambda q: (q.dtype, q.shape[-1]) not in profiling._flash_unsupported)
+    monkeypatch.setattr(profiling, "_flash_with_lse", fake_flash)
+    monkeypatch.setattr(profiling, "_flash_unsupported", set())
+    g = torch.Generator().manual_seed(4)
+
+    def attend(d):
+        q, k, v = (torch.randn(2, 3, 10, d, generator=g) for _ in range(3))
+        out, lse = profiling.attention_with_action_lse(q, k, v, scale=0.4, action_rows=(6, 10), cond_rows=1)
+        torch.testing.assert_close(out, torch.nn.functional.scaled_dot_product_attention(q, k, v, scale=0.4))
+        torch.testing.assert_close(lse, profiling.action_logsumexp(q[:1, :, 6:10], k[:1], 0.4))
+
+    with pytest.warns(RuntimeWarning, match="float32 and head dim 8"):
+        attend(8)
+    attend(8)  # no second try of the op
+    attend(16)
+    with pytest.raises(torch.OutOfMemoryError):
+        attend(24)
+    assert calls == [8, 16, 24]
+    assert profiling._flash_unsupported == {(torch.float32, 8)}
 
 
 # -- CUDA (skipped without a GPU and CUDA kernels): what the CPU cannot check --------------

@@ -149,9 +149,21 @@ def test_tensor_tree_round_trip_and_structure():
     assert type(back["kv"]) is list
     # Equal structures differ only in tensors; a None where a tensor was, or a
     # different constant, is another structure.
-    assert TensorTree(back).structure == tree.structure
+    assert TensorTree(back).structure == tree.structure and tree.difference(TensorTree(back)) is None
     assert TensorTree({**value, "cond": _Conditions(a, b)}).structure != tree.structure
     assert TensorTree({**value, "dtype": torch.float16}).structure != tree.structure
+    # difference() names the first leaf that differs, with both sides.
+    changes = {
+        "v['cond'].text: None -> a tensor": {**value, "cond": _Conditions(a, b)},
+        "v['dtype']: torch.bfloat16 -> torch.float16": {**value, "dtype": torch.float16},
+        "v['kv'][1][1]: 1.5 -> 2.5": {**value, "kv": [_Pair(b, c), (d, 2.5, "x")]},
+        "v['kv']: 2 items -> 1": {**value, "kv": [_Pair(b, c)]},
+        "v['kv'][0]: a _Pair -> a tuple": {**value, "kv": [(b, c), (d, 1.5, "x")]},
+        "v: fields/keys ['cond', 'kv', 'dtype', 'shape'] -> ['cond', 'kv', 'dtype']":
+            {k: x for k, x in value.items() if k != "shape"},
+    }
+    for want, changed in changes.items():
+        assert tree.difference(TensorTree(changed), "v") == want
     with pytest.raises(ValueError, match="4 tensors expected, got 3"):
         tree.rebuild(fresh[:3])
     with pytest.raises(TypeError, match=r"conditions\.obs: a object is neither a tensor"):

@@ -10,6 +10,7 @@ from sparse_wam_rt.models import (JointWAM, WAMConfig, WAMInputs, build_model, c
 from sparse_wam_rt.models.flops import attention_pairs, scoring_flops
 from sparse_wam_rt.models.rope import apply_rope, rope_angles_1d, rope_factors, rope_table, rotate
 from sparse_wam_rt.models.wam import Modulation
+from sparse_wam_rt.pilot import SparseConfig, enable
 from sparse_wam_rt.pilot.attention import attention_pairs as layout_pairs
 
 from pilot_helpers import PRESET_CASES, small_config
@@ -67,6 +68,29 @@ def test_forward_shapes_and_structure(name):
     if cfg.mixture_of_transformers:
         assert model.blocks[0].action.qkv.in_features == cfg.action_hidden != cfg.video_hidden
     assert model.blocks[0].video.qkv.out_features == (cfg.num_heads + 2 * cfg.num_kv_heads) * cfg.head_dim
+
+
+def test_the_model_refuses_grad_mode_with_a_clear_error_and_the_engine_never_needs_it():
+    cfg = small_config("tiny")
+    model = build_model(cfg)
+    inputs = example_inputs(cfg, 1, generator=torch.Generator().manual_seed(0))
+    x_f = torch.randn(1, cfg.future_frames * cfg.tokens_per_frame, cfg.latent_channels)
+    x_a = torch.randn(1, cfg.action_horizon, cfg.action_dim)
+    with pytest.raises(RuntimeError, match=r"JointWAM is an inference model .* torch.no_grad\(\)"):
+        model(inputs, x_f, x_a, torch.tensor([0.5]))
+    with torch.no_grad():
+        want = model(inputs, x_f, x_a, torch.tensor([0.5]))
+    model.requires_grad_(False)  # frozen: grad mode is fine
+    got = model(inputs, x_f, x_a, torch.tensor([0.5]))
+    assert all(torch.equal(g, w) for g, w in zip(got, want))
+    model.requires_grad_(True)
+    # The engine samples without autograd whatever the caller's grad mode.
+    policy = enable(model, SparseConfig.for_preset("tiny", backend="eager"))
+    noise = policy.engine.initial_noise(1, torch.Generator().manual_seed(1))
+    chunk = policy.engine.run_chunk(inputs, noise)
+    with torch.inference_mode():
+        sampled = policy.engine.run_chunk(inputs, noise)
+    assert torch.equal(chunk.actions, sampled.actions) and not chunk.actions.requires_grad
 
 
 def _velocities(model, cfg, x_a, x_f=None, obs=None, seed=0):

@@ -409,6 +409,7 @@ def _scores_args(**over):
     (dict(k_fut=torch.randn(2, 3, 20, 16)), ValueError, "Nh=4 .* multiple of kv heads Nkv=3"),
     (dict(k_fut=torch.randn(2, 2, 21, 16)), ValueError, r"F\*Ns\) = 21 must be a positive multiple of F=4"),
     (dict(lse=torch.randn(2, 3, 8)), ValueError, r"lse must have shape \(B, Nh, H\) = \(2, 4, 8\), got \(2, 3, 8\)"),
+    (dict(lse=torch.randn(2, 4, 8).bfloat16()), TypeError, r"lse must have dtype in \(float32\), got bfloat16"),
     (dict(alpha=torch.ones(3, 2)), ValueError, "H=8 .* divisible by .* F=3"),
     (dict(alpha=torch.ones(2, 2)), ValueError, r"alpha must have shape \(F, H/F\) = \(2, 4\), got \(2, 2\)"),
     (dict(visible=torch.ones(8, 20)), TypeError, "visible must have dtype in .*bool.*got float32"),
@@ -420,6 +421,24 @@ def test_scores_bad_input(over, exc, match):
     a = _scores_args(**over)
     with pytest.raises(exc, match=match):
         swr.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"], visible=a.get("visible"))
+
+
+def test_the_reference_refuses_bad_shapes_and_budgets_too():
+    # The error messages point users at the reference: it must not reshape a
+    # wrong input silently (a transposed lse has the right number of elements).
+    a = _scores_args()
+    with pytest.raises(ValueError, match=r"lse must have shape \(B, Nh, H\) = \(2, 4, 8\), got \(2, 8, 4\)"):
+        ref.action_future_scores(a["q_act"], a["k_fut"], a["lse"].transpose(1, 2), a["alpha"])
+    with pytest.raises(ValueError, match=r"alpha must have shape \(F, H/F\)"):
+        ref.action_future_scores(a["q_act"], a["k_fut"], a["lse"], torch.ones(3, 2))
+    with pytest.raises(ValueError, match=r"visible must have shape \(H, F\*Ns\) = \(8, 20\), got \(8, 19\)"):
+        ref.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"], visible=torch.ones(8, 19, dtype=torch.bool))
+    scores = torch.rand(1, 2, 3, 10)
+    for kwargs in (dict(core=5, anchors=6), dict(core=1, anchors=2, informative_layers=0), dict(core=-1, anchors=2)):
+        with pytest.raises(ValueError, match="core >= 0, anchors >= 0, informative_layers >= 1"):
+            ref.select_tokens(scores, **kwargs)
+    with pytest.raises(ValueError, match=r"scores must have shape \(B, L, F, Ns\), got \(2, 3, 10\)"):
+        ref.select_tokens(scores[0], core=1, anchors=1)
 
 
 @pytest.mark.parametrize("kwargs,exc,match", [
@@ -458,6 +477,10 @@ def test_select_and_quality_bad_scores():
      RuntimeError, "index is on meta but x is on cpu"),
     (lambda: swr.scatter_merge(torch.randn(2, 2, 3), torch.randn(2, 5, 4), torch.zeros(2, 2, dtype=torch.long)),
      ValueError, r"packed must have shape \(B=2, M, D=4\), got \(2, 2, 3\)"),
+    (lambda: swr.scatter_merge(torch.randn(2, 2, 3), torch.randn(2, 5, 3), [[0, 1], [2, 3]]),
+     TypeError, "index must be a torch.Tensor, got list"),
+    (lambda: swr.scatter_merge_(torch.randn(2, 2, 3), torch.randn(2, 5, 3), [[0, 1], [2, 3]]),
+     TypeError, "index must be a torch.Tensor, got list"),
     (lambda: swr.scatter_merge(torch.randn(2, 2, 3).half(), torch.randn(2, 5, 3), torch.zeros(2, 2, dtype=torch.long)),
      TypeError, "packed dtype torch.float16 must match cached dtype torch.float32"),
     (lambda: swr.scatter_merge(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.zeros(2, 3, dtype=torch.long)),
@@ -491,6 +514,9 @@ def test_compiled_ops_check_their_arguments_too():
     with pytest.raises(RuntimeError, match="H=8 must be divisible by F=3"):
         torch.ops.sparse_wam_rt.action_future_scores(torch.randn(1, 2, 8, 4), torch.randn(1, 2, 9, 4),
                                                      torch.randn(1, 2, 8), torch.ones(3, 2), 0.5, None)
+    with pytest.raises(RuntimeError, match="lse must be float32, got Half"):
+        torch.ops.sparse_wam_rt.action_future_scores(torch.randn(1, 2, 8, 4), torch.randn(1, 2, 8, 4),
+                                                     torch.randn(1, 2, 8).half(), torch.ones(2, 4) / 4, 0.5, None)
 
 
 def test_missing_backend_is_a_clear_error():

@@ -160,15 +160,15 @@ def run_demo(args) -> dict:
     on_gpu = device.type == "cuda"
     args.chunks = args.chunks if args.chunks is not None else (30 if on_gpu else 5)
     args.warmup = args.warmup if args.warmup is not None else (5 if on_gpu else 1)
-    for name in ("chunks", "batch"):
-        if getattr(args, name) < 1:
+    for name in ("chunks", "batch", "steps"):
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.warmup < 0:
         raise ValueError(f"--warmup must be >= 0, got {args.warmup}")
     cfg = get_preset(args.preset)
     if args.scaled:
         cfg = scaled_down(cfg)
-    sampler = SamplerConfig(num_steps=args.steps or cfg.num_steps, shift=cfg.shift,
+    sampler = SamplerConfig(num_steps=cfg.num_steps if args.steps is None else args.steps, shift=cfg.shift,
                             guidance_scale=cfg.guidance_scale)
     sparse = _sparse_config(args, cfg, args.preset)
     model = build_model(cfg, seed=args.seed, device=device, dtype=dtype)

@@ -72,7 +72,9 @@ def _check_scores_args(q_act, k_fut, lse, alpha, scale, visible) -> tuple[int, i
     """Validates action_future_scores' arguments; returns (B, F, Ns)."""
     _tensor("q_act", q_act, 4, _FLOATS)
     _tensor("k_fut", k_fut, 4, _FLOATS)
-    _tensor("lse", lse, 3, _FLOATS)
+    # float32 only (ALGORITHM.md): a 16-bit lse shifts every exp(logit - lse) of its row,
+    # by up to 1 % in bfloat16.
+    _tensor("lse", lse, 3, (torch.float32,))
     _tensor("alpha", alpha, 2, _FLOATS)
     if visible is not None:
         _tensor("visible", visible, 2, (torch.bool,))
@@ -162,6 +164,7 @@ def _check_pack_args(x, index) -> None:
 def _check_merge_args(packed, cached, index) -> None:
     _tensor("packed", packed, 3, _FLOATS)
     _tensor("cached", cached, 3, _FLOATS)
+    _tensor("index", index, 2)
     _same_device(packed=packed, cached=cached, index=index)
     if packed.dtype != cached.dtype:
         raise TypeError(f"packed dtype {packed.dtype} must match cached dtype {cached.dtype}")
@@ -216,9 +219,11 @@ def action_future_scores(q_act, k_fut, lse, alpha, *, scale=None, visible=None) 
         k_fut: (B, Nkv, F*Ns, d), same dtype, future-frame keys, frame-major;
             Nh must be a multiple of Nkv (GQA: head h reads kv head
             ``h // (Nh // Nkv)``). Any strides.
-        lse: (B, Nh, H) natural-log log-sum-exp of each action query over all
-            keys it attends to (float32 preferred).
-        alpha: (F, G) query weights with G = H / F (see ``query_weights``).
+        lse: (B, Nh, H) float32, natural-log log-sum-exp of each action query
+            over all keys it attends to. Any strides.
+        alpha: (F, G) query weights with G = H / F (see ``query_weights``):
+            non-negative, rows summing to 1; their values are not checked
+            (that would read the device).
         scale: softmax scale; default ``d ** -0.5``.
         visible: optional bool (H, F*Ns) visibility of future keys to action
             queries; masked keys contribute 0.

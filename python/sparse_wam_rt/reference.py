@@ -64,6 +64,14 @@ def query_weights(group_size: int, kind: str = "central") -> torch.Tensor:
     return (w / w.sum()).to(torch.float32)
 
 
+def _expect(ok: bool, message: str) -> None:
+    """The reference's own argument checks: shapes and budgets only (it takes
+    any floating dtype, float64 included, for exact comparisons), so that a
+    wrong shape is an error here too rather than a silent reshape."""
+    if not ok:
+        raise ValueError(message)
+
+
 def action_future_scores(
     q_act: torch.Tensor,
     k_fut: torch.Tensor,
@@ -88,9 +96,22 @@ def action_future_scores(
         float32 (B, F, Ns): ``S[b,f,j] = 1/Nh sum_h sum_g alpha[f,g] *
         exp(scale <q[b,h,f*G+g], k[b,h//(Nh/Nkv),f*Ns+j]> - lse[b,h,f*G+g])``.
     """
+    _expect(q_act.dim() == 4 and k_fut.dim() == 4 and alpha.dim() == 2,
+            f"q_act (B, Nh, H, d), k_fut (B, Nkv, F*Ns, d) and alpha (F, G) expected, got shapes "
+            f"{tuple(q_act.shape)}, {tuple(k_fut.shape)} and {tuple(alpha.shape)}")
     B, Nh, H, d = q_act.shape
     Nkv, FNs = k_fut.shape[1], k_fut.shape[2]
     F, G = alpha.shape
+    _expect(k_fut.shape[0] == B and k_fut.shape[3] == d and Nkv >= 1 and Nh % Nkv == 0,
+            f"k_fut must have shape (B={B}, Nkv, F*Ns, d={d}) with Nh={Nh} a multiple of Nkv, "
+            f"got {tuple(k_fut.shape)}")
+    _expect(F >= 1 and F * G == H and FNs > 0 and FNs % F == 0,
+            f"alpha must have shape (F, H/F) with F dividing H={H} and k_fut dim 2 = {FNs}, "
+            f"got {tuple(alpha.shape)}")
+    # A transposed lse of the same size would otherwise be reshaped silently.
+    _expect(tuple(lse.shape) == (B, Nh, H), f"lse must have shape (B, Nh, H) = {(B, Nh, H)}, got {tuple(lse.shape)}")
+    _expect(visible is None or tuple(visible.shape) == (H, FNs),
+            f"visible must have shape (H, F*Ns) = {(H, FNs)}, got {None if visible is None else tuple(visible.shape)}")
     Ns = FNs // F
     if scale is None:
         scale = d ** -0.5
@@ -186,7 +207,11 @@ def select_tokens(
     Returns:
         int64 (B, F, core + anchors): each frame's kept positions, ascending.
     """
+    _expect(scores.dim() == 4, f"scores must have shape (B, L, F, Ns), got {tuple(scores.shape)}")
     B, L, F, Ns = scores.shape
+    _expect(min(core, anchors) >= 0 and informative_layers >= 1 and core + anchors <= Ns,
+            f"core >= 0, anchors >= 0, informative_layers >= 1 and core + anchors <= Ns={Ns} expected, "
+            f"got core={core}, anchors={anchors}, informative_layers={informative_layers}")
     device, scores = scores.device, scores.detach().cpu()  # a plain per-sample loop: CPU
     _, _, Q_all = _layer_quality64(scores)
     s_all = _sanitise(scores)

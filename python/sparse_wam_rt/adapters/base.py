@@ -110,7 +110,9 @@ class TokenContext:
         tokens: per-token tensors the engine gathers when it packs.
         extras: anything else the forward needs, passed through unchanged
             (tensors without a token axis over the future segment, lists,
-            ``None``).
+            ``None``). Values that are not tensors are baked into compiled
+            and recorded steps: ones that change per chunk must be tensors
+            there (the engine raises, naming the value, if one changes).
         batch: B', rows per forward: B, or 2B when the unconditional branch
             of classifier-free guidance is batched behind the conditional one.
     """

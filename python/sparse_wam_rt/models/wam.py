@@ -497,6 +497,10 @@ class JointWAM(nn.Module):
         """
         cfg = self.config
         B, dtype = ctx.batch, self.patch_embed.weight.dtype
+        if torch.is_grad_enabled() and self.patch_embed.weight.requires_grad:
+            raise RuntimeError("JointWAM is an inference model (it updates activations in place, which "
+                               "autograd cannot differentiate): call it under torch.no_grad() or "
+                               "torch.inference_mode(), or freeze it with requires_grad_(False)")
         clean = [ctx.text_prefix] if ctx.text_prefix is not None else []
         clean.append(ctx.observation)
         n_clean = sum(t.shape[1] for t in clean)

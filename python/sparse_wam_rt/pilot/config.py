@@ -100,7 +100,11 @@ class SparseConfig:
         elif not isinstance(self.query_weights, torch.Tensor):
             raise TypeError(f"SparseConfig.query_weights must be a str or a tensor, got "
                             f"{type(self.query_weights).__name__}")
-        steps = tuple(self.full_steps)
+        try:
+            steps = tuple(self.full_steps)
+        except TypeError:
+            raise TypeError(f"SparseConfig.full_steps must be a sequence of step indices, e.g. (0,), "
+                            f"got {self.full_steps!r}") from None
         if not steps or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in steps):
             raise ValueError(f"SparseConfig.full_steps must be non-negative ints, got {self.full_steps!r}")
         if 0 not in steps:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import copy
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -155,6 +156,12 @@ class StepFunction:
         computes or returns (here: the forward's rows B'): steps that differ
         here need executors of their own."""
         return (self._batch,)
+
+    def context_shell(self) -> TensorTree | None:
+        """The context without its tensors: the non-tensor values (layout,
+        constants in ``extras``) that :meth:`executor_fn` keeps, and that a
+        compiled or recorded executor bakes in."""
+        return self._context_tree
 
     def executor_fn(self):
         """:meth:`fn` of a copy of this step that holds none of its chunk's tensors.
@@ -378,6 +385,11 @@ class ContextStep:
                              "prepare() needs one structure per condition shape")
         return tuple(tree.tensors)
 
+    def context_shell(self) -> None:
+        """None: the conditions' structure is part of :meth:`structure`, so a
+        new one gets an executor of its own."""
+        return None
+
     def executor_fn(self):
         """:meth:`fn` (this object holds no chunk tensors)."""
         return self.fn
@@ -397,7 +409,12 @@ class StepRunner:
     (``graphs``) once, and later steps of that shape, in this chunk or the
     next, only supply their tensors. That is valid because a step's
     non-tensor structure (adapter, attention plan, context layout, guidance)
-    is fixed per policy and shape.
+    is fixed per policy and shape. The context's non-tensor values (its
+    :meth:`~StepFunction.context_shell`: e.g. a float in ``extras``) are
+    checked against the executor's at each new step object: where one
+    changed, an eager runner makes a new executor for it, and a compiled or
+    recorded one, which has the old value baked in, raises ``ValueError``
+    naming it (pass values that change per chunk as tensors).
 
     Args:
         backend: a concrete backend from :func:`~sparse_wam_rt.pilot.graphs.resolve_backend`.
@@ -420,6 +437,8 @@ class StepRunner:
         self.fallback = fallback
         self.fell_back: dict[str, str] = {}  # step class name -> why it runs uncompiled
         self._executors: dict[tuple, Any] = {}
+        self._shells: dict[tuple, TensorTree | None] = {}  # signature -> the executor's context shell
+        self._checked: dict[tuple, weakref.ref] = {}  # signature -> the last step checked against it
 
     @staticmethod
     def _signature(step: StepFunction, inputs: list[torch.Tensor]) -> tuple:
@@ -451,10 +470,28 @@ class StepRunner:
                              per_call_inputs=step.per_step_inputs)
         return run
 
+    def _reusable(self, key: tuple, step) -> bool:
+        """Whether the executor of ``key`` computes what ``step`` would: its
+        context's non-tensor values are the same (checked once per step object)."""
+        checked = self._checked.get(key)
+        if checked is not None and checked() is step:
+            return True
+        recorded, current = self._shells[key], step.context_shell()
+        changed = recorded.difference(current, "context") if recorded is not None else None
+        if changed and self.backend != "eager":
+            raise ValueError(
+                f"{type(step).__name__}: the chunk's context differs from the one its {self.backend} "
+                f"executor was made with, in a value that is not a tensor ({changed}). A compiled or "
+                "recorded step has such values baked in: pass values that change from chunk to chunk as "
+                "tensors, or use backend='eager'")
+        if not changed:
+            self._checked[key] = weakref.ref(step)
+        return not changed
+
     def __call__(self, step: StepFunction, inputs: list[torch.Tensor]):
         key = self._signature(step, inputs)
         run = self._executors.get(key)
-        if run is not None:
+        if run is not None and self._reusable(key, step):
             return run(*inputs)
         compiled = "compile" in self.backend
         try:
@@ -470,7 +507,8 @@ class StepRunner:
                           RuntimeWarning, stacklevel=3)
             run = self._executor(step, inputs, compiled=False)
             out = run(*inputs)
-        self._executors[key] = run
+        self._executors[key], self._shells[key] = run, step.context_shell()
+        self._checked[key] = weakref.ref(step)
         return out
 
 
@@ -561,6 +599,10 @@ class PilotEngine:
         return x_f.to(self.adapter.device), x_a.to(self.adapter.device)
 
     def _check_noise(self, noise, batch):
+        if not (isinstance(noise, (tuple, list)) and len(noise) == 2
+                and all(isinstance(t, torch.Tensor) for t in noise)):
+            raise TypeError("noise must be a pair of tensors (x_future (B, F*Ns, C), x_action (B, H, A)), "
+                            f"got {type(noise).__name__}")
         x_f, x_a = noise
         want_f = (batch, self.layout.future.length, self.channels)
         want_a = (batch, self.layout.action_horizon, self.action_dim)
@@ -618,6 +660,7 @@ class PilotEngine:
 
     # -- the chunk loop --------------------------------------------------------
 
+    @torch.no_grad()  # a sampler: no step is differentiated (the model updates activations in place)
     def run_chunk(self, conditions: Any, noise=None, *, mode: str = "sparse",
                   generator: torch.Generator | None = None, trace: bool = False,
                   capture: bool = False) -> ChunkResult:

@@ -138,6 +138,12 @@ class TensorTree:
         raise TypeError(f"{where}: a {type(v).__name__} is neither a tensor nor a container of tensors "
                         "(list, tuple, mapping, dataclass) nor a constant")
 
+    def difference(self, other: "TensorTree", where: str = "value") -> str | None:
+        """Where ``other``'s structure first differs from this one's, as
+        ``"path: old -> new"`` (paths from ``where``), or ``None`` where they
+        are equal: two values then differ only in their tensors."""
+        return _first_difference(self.structure, other.structure, where)
+
     def rebuild(self, tensors: Sequence[torch.Tensor]) -> Any:
         """The value with ``tensors`` (one per :attr:`tensors` entry, in order) in place of its own."""
         if len(tensors) != self.count:
@@ -158,6 +164,50 @@ class TensorTree:
         if kind == "dict":
             return {k: cls._build(x, tensors) for k, x in node[1]}
         return node[1](cls._build(x, tensors) for x in node[2])  # a list, tuple or subclass
+
+
+def _same_constant(a, b) -> bool:
+    if a is b:
+        return True
+    try:
+        return bool(a == b)  # an opaque leaf may compare in ways bool() refuses (arrays): then "changed"
+    except Exception:
+        return False
+
+
+def _describe(node) -> str:
+    kind = node[0]
+    if kind == "constant":
+        return repr(node[1])
+    return "a tensor" if kind == "tensor" else f"a {node[1].__name__ if kind != 'dict' else 'dict'}"
+
+
+def _first_difference(a, b, where: str) -> str | None:
+    """The first leaf, depth first, where two TensorTree structures differ."""
+    kind = a[0]
+    if kind != b[0] or (kind in ("dataclass", "namedtuple", "sequence") and a[1] is not b[1]):
+        return f"{where}: {_describe(a)} -> {_describe(b)}"
+    if kind == "tensor":
+        return None
+    if kind == "constant":
+        return None if _same_constant(a[1], b[1]) else f"{where}: {a[1]!r} -> {b[1]!r}"
+    if kind == "dataclass" or kind == "dict":
+        items_a, items_b = (a[2], b[2]) if kind == "dataclass" else (a[1], b[1])
+        keys_a, keys_b = [k for k, _ in items_a], [k for k, _ in items_b]
+        if keys_a != keys_b:
+            return f"{where}: fields/keys {keys_a} -> {keys_b}"
+        for (k, x), (_, y) in zip(items_a, items_b):
+            found = _first_difference(x, y, f"{where}.{k}" if kind == "dataclass" else f"{where}[{k!r}]")
+            if found:
+                return found
+        return None
+    if len(a[2]) != len(b[2]):
+        return f"{where}: {len(a[2])} items -> {len(b[2])}"
+    for i, (x, y) in enumerate(zip(a[2], b[2])):
+        found = _first_difference(x, y, f"{where}[{i}]")
+        if found:
+            return found
+    return None
 
 
 class StaticBuffers:

@@ -51,7 +51,10 @@ def action_logsumexp(q_act: torch.Tensor, keys: torch.Tensor, scale: float) -> t
     return torch.logsumexp(logits, dim=-1).reshape(B, Nh, H)
 
 
-_flash_failed = False
+#: (dtype, head dim) pairs the flash op failed on: they take the fallback
+#: (attention plus the action rows' LSE computed apart) from then on. Per
+#: pair, so that one model's unsupported head dim does not slow another's.
+_flash_unsupported: set[tuple[torch.dtype, int]] = set()
 #: Whether the flash op takes fewer kv heads than query heads (GQA) in this
 #: build: ``None`` until an eager call has tried; a failure switches to
 #: repeating k/v per query head. Traced code (torch.compile) cannot catch the
@@ -75,8 +78,15 @@ def _flash_with_lse(q, k, v, scale, cond_rows, a0, a1):
 
 
 def _flash_capable(q: torch.Tensor) -> bool:
-    return (not _flash_failed and q.is_cuda and q.dtype in (torch.float16, torch.bfloat16)
-            and q.shape[-1] % 8 == 0 and q.shape[-1] <= 256)
+    return (q.is_cuda and q.dtype in (torch.float16, torch.bfloat16) and q.shape[-1] % 8 == 0
+            and q.shape[-1] <= 256 and (q.dtype, q.shape[-1]) not in _flash_unsupported)
+
+
+def _is_unsupported(err: RuntimeError) -> bool:
+    """Whether a flash call's error says the op cannot take these inputs (and
+    the fallback should), rather than that the GPU ran out of memory, which
+    the fallback, materialising the logits, would only make worse."""
+    return not isinstance(err, torch.OutOfMemoryError)
 
 
 def attention_with_action_lse(q, k, v, *, scale: float, action_rows: tuple[int, int], cond_rows: int):
@@ -93,7 +103,7 @@ def attention_with_action_lse(q, k, v, *, scale: float, action_rows: tuple[int, 
     Returns:
         ``(out (B', Nh, n_q, d), lse float32 (B, Nh, H))``.
     """
-    global _flash_failed, _flash_native_gqa
+    global _flash_native_gqa
     a0, a1 = action_rows
     if _flash_capable(q):
         rep = q.shape[1] // k.shape[1]
@@ -106,13 +116,18 @@ def attention_with_action_lse(q, k, v, *, scale: float, action_rows: tuple[int, 
                     out = _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
                     _flash_native_gqa = True
                     return out
-                except RuntimeError:
+                except RuntimeError as err:
+                    if not _is_unsupported(err):
+                        raise
                     _flash_native_gqa = False
             return _flash_with_lse(q, *_kv_for_flash(k, v, rep), scale, cond_rows, a0, a1)
         except RuntimeError as err:  # e.g. an unsupported head dim on this GPU
-            _flash_failed = True
-            warnings.warn(f"flash SDPA with log-sum-exp failed ({err}); computing the action-row LSE "
-                          "separately from now on", RuntimeWarning, stacklevel=2)
+            if not _is_unsupported(err):
+                raise
+            _flash_unsupported.add((q.dtype, q.shape[-1]))
+            warnings.warn(f"flash SDPA with log-sum-exp failed for {q.dtype} and head dim {q.shape[-1]} "
+                          f"({err}); computing their action-row LSE separately from now on",
+                          RuntimeWarning, stacklevel=2)
     out = F.scaled_dot_product_attention(q, k, v, scale=scale, enable_gqa=k.shape[1] != q.shape[1])
     return out, action_logsumexp(q[:cond_rows, :, a0:a1], k[:cond_rows], scale)
 

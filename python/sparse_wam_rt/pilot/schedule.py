@@ -8,11 +8,18 @@ which steps run dense (full) or packed (sparse). ALGORITHM.md section 4.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import torch
 
 __all__ = ["SamplerConfig", "flow_matching_sigmas", "euler_update", "StepSchedule"]
+
+
+def _real(v) -> bool:
+    """An int or a float, not a bool (True would pass for 1)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -34,10 +41,10 @@ class SamplerConfig:
     def __post_init__(self):
         if isinstance(self.num_steps, bool) or not isinstance(self.num_steps, int) or self.num_steps < 1:
             raise ValueError(f"SamplerConfig.num_steps must be a positive int, got {self.num_steps!r}")
-        if not (isinstance(self.shift, (int, float)) and self.shift > 0):
-            raise ValueError(f"SamplerConfig.shift must be > 0, got {self.shift!r}")
-        if not (isinstance(self.guidance_scale, (int, float)) and self.guidance_scale >= 0):
-            raise ValueError(f"SamplerConfig.guidance_scale must be >= 0, got {self.guidance_scale!r}")
+        if not (_real(self.shift) and 0 < self.shift < math.inf):
+            raise ValueError(f"SamplerConfig.shift must be finite and > 0, got {self.shift!r}")
+        if not (_real(self.guidance_scale) and 0 <= self.guidance_scale < math.inf):
+            raise ValueError(f"SamplerConfig.guidance_scale must be finite and >= 0, got {self.guidance_scale!r}")
 
     @property
     def branches(self) -> int:
