@@ -73,9 +73,11 @@ def test_the_declared_visibility_is_the_models_mask():
 
 def test_guidance_is_refused_for_a_model_without_conditions():
     policy = twin(4, 2)
-    with pytest.raises(ValueError, match="no condition to drop"):
-        enable(policy.model, policy.config, adapter=policy.adapter,
-               sampler=SamplerConfig(num_steps=2, guidance_scale=2.0)).sample(data(policy)[0])
+    with pytest.raises(ValueError, match="guidance_scale = 2.0, but TwinTowerAdapter has no condition to drop"):
+        enable(policy.model, policy.config, adapter=policy.adapter,  # at enable(): before any compute
+               sampler=SamplerConfig(num_steps=2, guidance_scale=2.0))
+    with pytest.raises(ValueError, match="TwinTowerWAM has no condition to drop"):  # the adapter's own check
+        policy.adapter.prepare(data(policy)[0], unconditional=True)
 
 
 # -- SdpaRouter ---------------------------------------------------------------------------

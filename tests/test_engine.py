@@ -602,6 +602,10 @@ def test_other_invalid_settings_raise_clear_errors(no_compute):
     inputs = WAMInputs(torch.zeros(1, 96, 16), torch.zeros(1, 8, 32))
     with pytest.raises(ValueError, match=r"noise\[0\] \(future latents\) must have shape \(B, F\*Ns, C\) = \(1, 192, 16\)"):
         policy.sample(inputs, noise=(torch.zeros(1, 190, 16), torch.zeros(1, 16, 4)))
+    no_text = build_model(get_preset("tiny").replace(text_mode="none", text_tokens=0, text_dim=0, guidance_scale=1.0))
+    with pytest.raises(ValueError, match="guidance_scale = 2.0, but JointWAMAdapter has no condition to drop"):
+        enable(no_text, SparseConfig(core=4, anchors=2), sampler=SamplerConfig(num_steps=4, guidance_scale=2.0))
+    enable(no_text, SparseConfig(core=4, anchors=2), sampler=SamplerConfig(num_steps=4))  # no guidance: fine
     with pytest.raises(TypeError, match=r"noise must be a pair of tensors .* got Tensor"):
         policy.sample(inputs, noise=torch.zeros(1, 192, 16))
     with pytest.raises(TypeError, match=r"SparseConfig.full_steps must be a sequence of step indices, e.g. \(0,\), got 0"):

@@ -141,6 +141,11 @@ class WAMAdapter(abc.ABC):
     #: are alive through the chunk (at fastwam-joint, 360 MiB of text K/V).
     capturable_prepare: bool = False
 
+    #: Whether :meth:`prepare` can build an unconditional branch (a condition
+    #: to drop), which classifier-free guidance (``guidance_scale != 1``) needs;
+    #: the engine refuses guidance for an adapter without one, before any compute.
+    supports_guidance: bool = True
+
     @abc.abstractmethod
     def layout(self) -> TokenLayout:
         """The full (dense) token layout of one forward."""

@@ -31,6 +31,8 @@ class JointWAMAdapter(WAMAdapter):
             raise TypeError(f"JointWAMAdapter needs a JointWAM, got {type(model).__name__}")
         self.model = model
         self.config = model.config
+        # With no text there is no condition to drop: both branches would be the same forward.
+        self.supports_guidance = model.config.text_mode != "none"
 
     def layout(self) -> TokenLayout:
         cfg = self.config

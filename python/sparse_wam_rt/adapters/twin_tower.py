@@ -33,6 +33,7 @@ class TwinTowerAdapter(WAMAdapter):
     """Conditions: the observation frame, a tensor (B, Ns, latent_dim). No guidance."""
 
     capturable_prepare = True  # the tables below are built once per device, at the first call
+    supports_guidance = False  # the observation is its only condition
 
     def __init__(self, model: TwinTowerWAM):
         self.model = model

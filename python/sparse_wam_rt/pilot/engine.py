@@ -529,6 +529,10 @@ class PilotEngine:
             raise TypeError(f"config must be a SparseConfig, got {type(config).__name__}")
         if not isinstance(sampler, SamplerConfig):
             raise TypeError(f"sampler must be a SamplerConfig, got {type(sampler).__name__}")
+        if sampler.branches == 2 and not adapter.supports_guidance:
+            raise ValueError(f"SamplerConfig.guidance_scale = {sampler.guidance_scale}, but "
+                             f"{type(adapter).__name__} has no condition to drop for the unconditional "
+                             "branch: use guidance_scale=1.0")
         self.adapter = adapter
         self.config = config
         self.sampler = sampler
