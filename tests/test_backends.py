@@ -269,7 +269,9 @@ def test_a_step_that_fails_to_compile_falls_back_only_under_auto(monkeypatch, fa
     with torch.inference_mode():
         ctx = engine.adapter.prepare(conditions, unconditional=engine.sampler.branches == 2)
         step = engine.build_sparse_step(ctx, chunk.selection)
-        inputs = step.inputs(noise[0], noise[1], engine.sigmas("cpu")[1], torch.randn_like(noise[0]))
+        cached = torch.randn_like(noise[0])
+        inputs = step.inputs(noise[0], noise[1], engine.sigmas("cpu")[1], cached)
+        want = step.fn(*step.inputs(noise[0], noise[1], engine.sigmas("cpu")[1], cached.clone()))
         runner = StepRunner("compile", fallback=fallback)
         if not fallback:
             with pytest.raises(torch._dynamo.exc.Unsupported, match="stand-in"):
@@ -277,7 +279,6 @@ def test_a_step_that_fails_to_compile_falls_back_only_under_auto(monkeypatch, fa
             return
         with pytest.warns(RuntimeWarning, match="torch.compile failed for the SparseStep .*running it with eager"):
             got = runner(step, inputs)
-        want = step.fn(*inputs)
         assert all(torch.equal(g, w) for g, w in zip(got, want))
         assert "SparseStep" in runner.fell_back and runner.recorded == 1
         runner(step, inputs)  # the uncompiled executor is kept: no second warning, no retry
@@ -334,9 +335,11 @@ def test_cuda_graph_step_replay_matches_eager_step(backend, kind):
             x_a = torch.randn(noise[1].shape, device="cuda", generator=g)
             extra = {"sparse": [torch.randn(noise[0].shape, device="cuda", generator=g)],
                      "full": [engine.alpha("cuda")], "full-selecting": [engine.alpha("cuda")], "dense": []}[kind]
-            inputs = step.inputs(x_f, x_a, engine.sigmas("cuda")[k], *extra)
-            want = step.fn(*inputs)
-            got = runner(step, inputs)
+            sigma = engine.sigmas("cuda")[k]
+            # fn merges a sparse step's velocity into its cache in place: its own
+            # copy, so that the runner's merge is checked against an untouched cache.
+            want = step.fn(*step.inputs(x_f, x_a, sigma, *[t.clone() for t in extra]))
+            got = runner(step, step.inputs(x_f, x_a, sigma, *extra))
             assert len(got) == len(want)
             for w, o in zip(want, got):
                 assert torch.equal(o, w) if w.dtype == torch.int64 else rel_err(o, w) < 1e-5
@@ -428,7 +431,9 @@ def test_graph_runners_fill_shared_buffers_once_per_chunk():
         assert bank.copies == full.per_step_inputs
         step = engine.build_sparse_step(ctx, chunk.selection)
         cached = torch.randn_like(x_f)
-        want = step.fn(*step.inputs(x_f, x_a, sigmas[1], cached))
+        # fn merges into the cache it is given, in place: its own copy, so that
+        # the runner's merge is checked against an untouched cache.
+        want = step.fn(*step.inputs(x_f, x_a, sigmas[1], cached.clone()))
         for k in (1, 2, 3):
             got = runners["sparse"](step, step.inputs(x_f, x_a, sigmas[k], cached))
             if k == 1:

@@ -44,11 +44,11 @@ def poison_allocator(nbytes):
 
 
 def scores_cuda(inp, **kw):
+    args = [inp[k].to(CUDA) for k in ("q_act", "k_fut", "lse", "alpha")]
+    visible = None if inp["visible"] is None else inp["visible"].to(CUDA)
+    # After the inputs' copies, so that the poisoned block is left for the output.
     poison_allocator(4 * inp["q_act"].shape[0] * inp["F"] * inp["Ns"])
-    out = swr.action_future_scores(inp["q_act"].to(CUDA), inp["k_fut"].to(CUDA), inp["lse"].to(CUDA),
-                                   inp["alpha"].to(CUDA),
-                                   visible=None if inp["visible"] is None else inp["visible"].to(CUDA),
-                                   **kw)
+    out = swr.action_future_scores(*args, visible=visible, **kw)
     assert out.dtype == torch.float32 and out.is_cuda
     assert torch.isfinite(out).all()
     return out.cpu()
@@ -180,8 +180,9 @@ def test_layer_quality_vs_reference(g, dtype, shape):
         s[-1, 2, :, :3] = float("nan")
         s[-1, 1, 0, 0] = float("inf")
         s[0, 1, -1, -1] = -3.0
-    poison_allocator(4 * shape[0] * shape[1])
-    got = swr.layer_quality(s.to(CUDA))
+    on_device = s.to(CUDA)
+    poison_allocator(4 * shape[0] * shape[1])  # after the input's copy: left for the outputs
+    got = swr.layer_quality(on_device)
     for a, e in zip(got, ref.layer_quality(s)):
         assert a.dtype == torch.float32 and a.shape == shape[:2]
         torch.testing.assert_close(a.cpu(), e, rtol=1e-6, atol=1e-7)
@@ -192,8 +193,10 @@ def test_layer_quality_vs_reference(g, dtype, shape):
 # --------------------------------------------------------------------------
 
 def select_both(scores, **kw):
+    on_device = scores.to(CUDA)
+    # After the input's copy, so that the poisoned block is left for the output (allocated first).
     poison_allocator(8 * scores.shape[0] * scores.shape[2] * (kw["core"] + kw["anchors"]))
-    got = swr.select_tokens(scores.to(CUDA), **kw).cpu()
+    got = swr.select_tokens(on_device, **kw).cpu()
     expected = ref.select_tokens(scores.cpu(), **kw)
     return got, expected
 
@@ -368,8 +371,9 @@ def test_select_at_every_range_limit_vs_cpu_kernel(g):
     # reference bit for bit.
     s = (torch.rand(16, 64, 16, 4096, generator=g) ** 3).to(torch.bfloat16)
     kw = dict(core=700, anchors=900, informative_layers=6, cv_penalty=0.7)
-    poison_allocator(8 * 16 * 16 * 1600)
-    got = swr.select_tokens(s.to(CUDA), **kw).cpu()
+    on_device = s.to(CUDA)
+    poison_allocator(8 * 16 * 16 * 1600)  # after the input's copy: left for the output
+    got = swr.select_tokens(on_device, **kw).cpu()
     check_rows(got, 4096, 1600)
     assert torch.equal(got, swr.select_tokens(s, **kw))
     Rg, Eg, Qg = (t.cpu() for t in swr.layer_quality(s[:2].to(CUDA)))
@@ -380,8 +384,9 @@ def test_select_at_every_range_limit_vs_cpu_kernel(g):
 @pytest.mark.parametrize("shape", [(2, 3, 17, 50), (1, 2, 40, 33)])
 def test_layer_quality_more_frames_than_warps(g, shape):
     s = torch.rand(*shape, generator=g) ** 4
-    poison_allocator(4 * shape[0] * shape[1])
-    for a, e in zip(swr.layer_quality(s.to(CUDA)), ref.layer_quality(s)):
+    on_device = s.to(CUDA)
+    poison_allocator(4 * shape[0] * shape[1])  # after the input's copy: left for the outputs
+    for a, e in zip(swr.layer_quality(on_device), ref.layer_quality(s)):
         torch.testing.assert_close(a.cpu(), e, rtol=1e-6, atol=1e-7)
 
 
@@ -428,8 +433,9 @@ def test_pack_merge_vs_reference(g, dtype, D, index_dtype):
     B, N, M = 2, 301, 181
     x = torch.randn(B, N, D, generator=g).to(dtype)
     idx = rows_perm(g, B, N, M).to(index_dtype)
-    poison_allocator(B * M * D * x.element_size())
-    packed = swr.pack_tokens(x.to(CUDA), idx.to(CUDA))
+    x_dev, idx_dev = x.to(CUDA), idx.to(CUDA)
+    poison_allocator(B * M * D * x.element_size())  # after the inputs' copies: left for the output
+    packed = swr.pack_tokens(x_dev, idx_dev)
     assert torch.equal(packed.cpu(), ref.pack_tokens(x, idx.long()))
     fresh = torch.randn(B, M, D, generator=g).to(dtype)
     for merged in both_merges(fresh.to(CUDA), x.to(CUDA), idx.to(CUDA)):

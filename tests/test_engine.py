@@ -12,6 +12,7 @@ from sparse_wam_rt.adapters import JointWAMAdapter, Segment, TokenLayout, WAMAda
 from sparse_wam_rt.models import WAMConfig, WAMInputs, build_model, get_preset
 from sparse_wam_rt.pilot import SamplerConfig, SparseConfig, enable, flow_matching_sigmas
 from sparse_wam_rt.pilot.attention import LayoutAttention, plan_query_blocks
+from sparse_wam_rt.pilot.engine import DenseStep
 from sparse_wam_rt.pilot.measures import core_score_maps, cross_frame_overlap, cross_step_overlap, overlap
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
@@ -34,11 +35,62 @@ def test_keep_all_reproduces_dense(name, full_steps):
 
 
 def test_sparse_run_is_close_but_not_equal_to_dense():
+    # A sanity bound (this seed: actions 0.009, latents 0.09); the oracle below is the real check.
     policy = make_policy("tiny")
     inputs, noise = inputs_and_noise(policy)
     dense, sparse = policy.sample_dense(inputs, noise=noise), policy.sample(inputs, noise=noise)
-    err = rel_err(sparse.actions, dense.actions)
-    assert 0 < err < 0.2
+    assert 0 < rel_err(sparse.actions, dense.actions) < 0.05
+    assert 0 < rel_err(sparse.future_latents, dense.future_latents) < 0.15
+
+
+@pytest.mark.parametrize("name", ["tiny", "fastwam-joint", "cosmos3-nano"])
+def test_a_partial_sparse_step_is_the_dense_forward_with_the_omitted_keys_hidden(name):
+    """An oracle for a sparse step that keeps only some tokens, independent of
+    the packing: every layer but attention works token by token (rotary
+    positions stay the original ones), so the packed forward's velocities at
+    the kept rows equal a dense forward whose attention hides every omitted
+    future token as a key."""
+    policy = make_policy(name, num_steps=4)
+    eng, layout = policy.engine, policy.engine.layout
+    inputs, (x_f, x_a) = inputs_and_noise(policy)
+    with torch.inference_mode():
+        chunk = eng.run_chunk(inputs, (x_f, x_a))
+        ctx = eng.adapter.prepare(inputs, unconditional=eng.sampler.branches == 2)
+        step = eng.build_sparse_step(ctx, chunk.selection)
+        sigma = eng.sigmas("cpu")[1]
+        v_f, v_a = step(x_f, x_a, sigma, torch.zeros_like(x_f))
+        kept = step.plan.kept_mask()  # (B, F*Ns)
+        assert 0 < kept.sum() < kept.numel()  # a partial selection
+        keep = torch.ones(kept.shape[0], layout.total, dtype=torch.bool)
+        f0, f1 = layout.bounds(layout.future.name)
+        keep[:, f0:f1] = kept
+        keep = keep.repeat(eng.sampler.branches, 1)  # both guidance branches keep the same tokens
+        mask = layout.visibility_mask()[None] & keep[:, None, :]  # (rows, N, N)
+
+        def omitted_keys_hidden(layer, q, k, v, scale=None):
+            return torch.nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None],
+                                                                    scale=scale, enable_gqa=True)
+        want_f, want_a = DenseStep(eng.adapter, ctx, omitted_keys_hidden, eng.sampler)(x_f, x_a, sigma)
+    torch.testing.assert_close(v_f[kept], want_f[kept], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(v_a, want_a, rtol=1e-4, atol=1e-5)
+    assert torch.equal(v_f[~kept], torch.zeros_like(v_f[~kept]))  # omitted rows: the cache's
+
+
+def test_a_dense_chunk_is_the_euler_loop_of_section_4():
+    # Independent of euler_update: the loop written out from ALGORITHM.md.
+    policy = make_policy("tiny", num_steps=3)
+    eng = policy.engine
+    inputs, (x_f, x_a) = inputs_and_noise(policy)
+    out = policy.sample_dense(inputs, noise=(x_f, x_a))
+    s = flow_matching_sigmas(3, eng.sampler.shift)
+    with torch.inference_mode():
+        step = DenseStep(eng.adapter, eng.adapter.prepare(inputs, unconditional=True), eng.dense_attention,
+                         eng.sampler)
+        for k in range(3):
+            v_f, v_a = step(x_f, x_a, s[k])
+            x_f, x_a = x_f + (s[k + 1] - s[k]) * v_f, x_a + (s[k + 1] - s[k]) * v_a
+    torch.testing.assert_close(out.actions, x_a, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out.future_latents, x_f, rtol=1e-5, atol=1e-6)
 
 
 # -- packing ------------------------------------------------------------------------------
@@ -144,23 +196,36 @@ def test_pack_context_refuses_indices_that_do_not_match_the_context():
             plan.context_indices(eng.adapter.prepare(inputs, unconditional=False))
 
 
-def test_omitted_tokens_take_the_cached_velocity_and_actions_are_recomputed():
-    policy = make_policy("tiny", num_steps=4)
+@pytest.mark.parametrize("full_steps", [(0,), (0, 2)], ids=["default", "refresh"])
+def test_omitted_tokens_take_the_cached_velocity_and_actions_are_recomputed(full_steps):
+    policy = make_policy("tiny", num_steps=4, full_steps=full_steps)
     inputs, noise = inputs_and_noise(policy)
     out = policy.sample(inputs, noise=noise, trace=True)
     records = out.chunk.records
-    assert [r.kind for r in records] == ["full", "sparse", "sparse", "sparse"]
-    cache = records[0].v_future
-    F = out.selection.shape[1]
-    kept_rows = (out.selection + torch.arange(F)[:, None] * policy.layout.tokens_per_frame).flatten(1)
-    mask = torch.zeros(cache.shape[:2], dtype=torch.bool).scatter_(1, kept_rows, True)
-    for r in records[1:]:
-        assert r.cached is not None and torch.equal(r.cached, cache)
+    assert [r.kind for r in records] == ["full" if k in full_steps else "sparse" for k in range(4)]
+    # Each sparse step runs on its latest full step's selection and cache. The
+    # result keeps the last selection; step 0's is that of the same chunk
+    # without the refresh (the same model and inputs up to step 0).
+    selections = {full_steps[-1]: out.selection}
+    if len(full_steps) > 1:
+        selections[0] = make_policy("tiny", num_steps=4).sample(inputs, noise=noise).selection
+    F, Ns = out.selection.shape[1], policy.layout.tokens_per_frame
+    latest = None
+    for k, r in enumerate(records):
+        if r.kind == "full":
+            latest = k
+            continue
+        cache = records[latest].v_future
+        assert r.cached is cache  # the trace's cache is its full step's record, not a copy
+        kept_rows = (selections[latest] + torch.arange(F)[:, None] * Ns).flatten(1)
+        mask = torch.zeros(cache.shape[:2], dtype=torch.bool).scatter_(1, kept_rows, True)
         assert torch.equal(r.v_future[~mask], cache[~mask])                 # omitted: cached, exactly
         assert not torch.equal(r.v_future[mask], cache[mask])               # kept: this step's
         # The trace's packed velocity: the kept rows, in the plan's index order.
         rows = kept_rows[:, :, None].expand(-1, -1, cache.shape[-1])
         assert torch.equal(r.v_future_packed, r.v_future.gather(1, rows))
+    if len(full_steps) > 1:  # the refresh step re-profiled: a new cache
+        assert not torch.equal(records[2].v_future, records[1].v_future)
     actions = [r.v_action for r in records]
     assert all(not torch.equal(a, b) for a, b in zip(actions, actions[1:]))
 
@@ -411,17 +476,41 @@ def test_sigmas_follow_the_shifted_schedule():
 
 @pytest.mark.parametrize("name", ["tiny", "cosmos3-edge"])
 def test_engine_scores_equal_reference_on_captured_qk(name):
-    policy = make_policy(name)
+    policy = make_policy(name, keep_scores=True)
     inputs, noise = inputs_and_noise(policy)
     with torch.inference_mode():
-        chunk = policy.engine.run_chunk(inputs, noise, capture=True)
+        chunk = policy.engine.run_chunk(inputs, noise, capture=True)  # a diagnostic forward that keeps q/k/lse
+        production = policy.engine.run_chunk(inputs, noise)  # the full step the timed path runs
     captured = chunk.captures[0]
     alpha = policy.engine.alpha("cpu")
     for layer, c in captured.items():
         ref = reference.action_future_scores(c["q_act"], c["k_fut"], c["lse"], alpha, scale=c["scale"])
         assert torch.allclose(chunk.scores[:, layer], ref, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(production.scores, chunk.scores, rtol=1e-6, atol=1e-9)
+    assert torch.equal(production.selection, chunk.selection)
     mass = chunk.scores.sum(-1)
     assert (mass > 0).all() and (mass <= 1 + 1e-5).all()   # attention mass, not a distribution
+
+
+def test_the_selection_settings_and_query_weights_reach_the_engine():
+    policy = make_policy("tiny", informative_layers=1, cv_penalty=0.0, query_weights="uniform")
+    eng, layout = policy.engine, policy.engine.layout
+    F, G = layout.future_frames, layout.action_horizon // layout.future_frames
+    uniform = torch.full((F, G), 1.0 / G)
+    assert torch.equal(eng.alpha("cpu"), uniform)
+    inputs, noise = inputs_and_noise(policy)
+    with torch.inference_mode():
+        captured = eng.run_chunk(inputs, noise, capture=True).captures[0]
+        production = eng.run_chunk(inputs, noise)
+    for layer, c in captured.items():
+        want = reference.action_future_scores(c["q_act"], c["k_fut"], c["lse"], uniform, scale=c["scale"])
+        torch.testing.assert_close(production.scores[:, layer], want, rtol=1e-5, atol=1e-7)
+    c = policy.config
+    want = reference.select_tokens(production.scores, core=c.core, anchors=c.anchors, informative_layers=1,
+                                   cv_penalty=0.0)
+    assert torch.equal(production.selection, want)
+    # The settings matter on this input: the defaults would select otherwise.
+    assert not torch.equal(want, reference.select_tokens(production.scores, core=c.core, anchors=c.anchors))
 
 
 def _materialised(layout, q, k, v, scale):
@@ -714,8 +803,15 @@ cuda = pytest.mark.skipif(not (torch.cuda.is_available() and ops.cuda_kernels_bu
 
 @cuda
 @pytest.mark.parametrize("name", ["fastwam", "prefix+full"])
-def test_cuda_flash_lse_matches_materialised_attention(name):
+def test_cuda_flash_lse_matches_materialised_attention(monkeypatch, name):
     """bf16 on CUDA takes the flash op's own log-sum-exp (no separate LSE pass)."""
+    from sparse_wam_rt.pilot import profiling
+
+    def no_separate_pass(*args):
+        raise AssertionError("the separate LSE pass ran: the flash path fell back")
+
+    # The fallback would meet the same tolerances: make it fail instead.
+    monkeypatch.setattr(profiling, "action_logsumexp", no_separate_pass)
     layout = LAYOUTS[name]
     g = torch.Generator().manual_seed(5)
     B, Nh, Nkv, d = 2, 4, 2, 64
