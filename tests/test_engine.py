@@ -616,6 +616,27 @@ def test_overlap_measures():
     assert maps.shape == (2, 2, policy.layout.tokens_per_frame)
 
 
+def test_core_score_maps_are_V_of_section_3():
+    g = torch.Generator().manual_seed(0)
+    s = torch.rand(2, 5, 3, 20, generator=g) ** 3
+    _, _, Q = reference.layer_quality(s)
+    got = core_score_maps(s, 2)
+    for b in range(2):
+        top = reference.topk_indices(Q[b], 2)
+        q = Q[b, top].double()
+        torch.testing.assert_close(got[b], (q[:, None, None] * s[b, top].double()).sum(0) / q.sum())
+
+
+def test_overlaps_on_maps_with_known_answers():
+    one_hot = torch.zeros(1, 1, 2, 4)
+    one_hot[0, 0, 0, 0] = one_hot[0, 0, 1, 3] = 1.0  # the two frames on disjoint tokens
+    assert cross_frame_overlap([one_hot], 1) == 0.0
+    half, shifted = torch.zeros(1, 1, 2, 4), torch.zeros(1, 1, 2, 4)
+    half[0, 0, :, :2] = 0.5
+    shifted[0, 0, :, 1:3] = 0.5  # one token of two shared
+    assert math.isclose(cross_step_overlap([half, shifted], 1), 0.5)
+
+
 # -- no host synchronisation in the sparse step ------------------------------------------
 
 @pytest.mark.parametrize("kind", ["sparse", "full", "full-selecting", "dense"])
@@ -671,6 +692,38 @@ def test_h_not_divisible_by_f_raises_before_compute(no_compute):
     model = build_model(get_preset("tiny").replace(action_horizon=10, future_frames=4, num_layers=1))
     with pytest.raises(ValueError, match=r"H = 10 .* divisible by the number of future frames F = 4"):
         enable(model, SparseConfig(core=4, anchors=2))
+
+
+@pytest.mark.parametrize("kw,exc,match", [
+    (dict(core=0, anchors=0), ValueError, r"core \+ anchors must be >= 1 .* got 0 \+ 0"),
+    (dict(informative_layers=0), ValueError, "SparseConfig.informative_layers must be >= 1, got 0"),
+    (dict(cv_penalty=float("nan")), ValueError, "cv_penalty must be finite and >= 0, got nan"),
+    (dict(cv_penalty=float("inf")), ValueError, "cv_penalty must be finite and >= 0, got inf"),
+    (dict(cv_penalty=True), TypeError, "cv_penalty must be a float, got bool"),
+    (dict(full_steps=(0, -1)), ValueError, r"full_steps must be non-negative ints, got \(0, -1\)"),
+    (dict(query_weights="gauss"), ValueError, "query_weights must be 'central', 'uniform' or a tensor, got 'gauss'"),
+    (dict(query_weights=[1.0, 2.0]), TypeError, "query_weights must be a str or a tensor, got list"),
+])
+def test_sparse_config_refuses_bad_fields(kw, exc, match):
+    with pytest.raises(exc, match=match):
+        SparseConfig(**{"core": 1, "anchors": 1, **kw})
+
+
+def test_engine_level_bad_inputs_name_what_is_wrong():
+    model = build_model(get_preset("tiny"))
+    for weights in (torch.tensor([1.0, -1.0] * 4), torch.full((8,), float("nan")), torch.zeros(2, 8)):
+        with pytest.raises(ValueError, match="query_weights must be finite, non-negative, and every row"):
+            enable(model, SparseConfig(core=4, anchors=2, query_weights=weights))
+    with pytest.raises(ValueError, match="SamplerConfig.num_steps must be a positive int, got 0"):
+        SamplerConfig(num_steps=0)
+    with pytest.raises(TypeError, match="adapter must be a sparse_wam_rt.adapters.WAMAdapter, got Linear"):
+        enable(model, SparseConfig(core=4, anchors=2), adapter=torch.nn.Linear(1, 1))
+    policy = make_policy("tiny")
+    inputs, (x_f, x_a) = inputs_and_noise(policy, batch=1)
+    with pytest.raises(ValueError, match=r"noise\[1\] \(actions\) must have shape \(B, H, A\) = \(1, 16, 4\), got \(1, 15, 4\)"):
+        policy.sample(inputs, noise=(x_f, x_a[:, 1:]))
+    with pytest.raises(ValueError, match="mode must be one of"):
+        policy.engine.run_chunk(inputs, (x_f, x_a), mode="fast")
 
 
 def test_other_invalid_settings_raise_clear_errors(no_compute):

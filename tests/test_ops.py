@@ -423,6 +423,17 @@ def test_scores_bad_input(over, exc, match):
         swr.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"], visible=a.get("visible"))
 
 
+def test_scores_bad_scale_and_empty_queries():
+    a = _scores_args()
+    with pytest.raises(TypeError, match="scale must be a float or None, got str"):
+        swr.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"], scale="0.3")
+    with pytest.raises(TypeError, match=r"alpha must have dtype in \(float32, float16, bfloat16\), got float64"):
+        swr.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"].double())
+    empty = _scores_args(q_act=torch.randn(2, 4, 8, 0), k_fut=torch.randn(2, 2, 20, 0))
+    with pytest.raises(ValueError, match=r"q_act must have no empty dimension, got shape \(2, 4, 8, 0\)"):
+        swr.action_future_scores(empty["q_act"], empty["k_fut"], empty["lse"], empty["alpha"])
+
+
 def test_the_reference_refuses_bad_shapes_and_budgets_too():
     # The error messages point users at the reference: it must not reshape a
     # wrong input silently (a transposed lse has the right number of elements).
@@ -448,6 +459,7 @@ def test_the_reference_refuses_bad_shapes_and_budgets_too():
     (dict(core=1.5, anchors=2), TypeError, "core must be an int, got float"),
     (dict(core=1, anchors=2, informative_layers=0), ValueError, "informative_layers must be >= 1"),
     (dict(core=1, anchors=2, cv_penalty=-1.0), ValueError, "cv_penalty must be finite and >= 0"),
+    (dict(core=1, anchors=2, cv_penalty=float("nan")), ValueError, "cv_penalty must be finite and >= 0, got nan"),
 ])
 def test_select_bad_input(kwargs, exc, match):
     with pytest.raises(exc, match=match):
@@ -477,6 +489,8 @@ def test_select_and_quality_bad_scores():
      RuntimeError, "index is on meta but x is on cpu"),
     (lambda: swr.scatter_merge(torch.randn(2, 2, 3), torch.randn(2, 5, 4), torch.zeros(2, 2, dtype=torch.long)),
      ValueError, r"packed must have shape \(B=2, M, D=4\), got \(2, 2, 3\)"),
+    (lambda: swr.scatter_merge(torch.randn(1, 2, 3), torch.randn(1, 5, 3, device="meta"), torch.tensor([[0, 1]])),
+     RuntimeError, "cached is on meta but packed is on cpu"),
     (lambda: swr.scatter_merge(torch.randn(2, 2, 3), torch.randn(2, 5, 3), [[0, 1], [2, 3]]),
      TypeError, "index must be a torch.Tensor, got list"),
     (lambda: swr.scatter_merge_(torch.randn(2, 2, 3), torch.randn(2, 5, 3), [[0, 1], [2, 3]]),
