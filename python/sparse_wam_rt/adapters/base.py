@@ -139,6 +139,8 @@ class WAMAdapter(abc.ABC):
     #: steps' graphs read in place. Otherwise each chunk builds its context
     #: eagerly and copies it into the steps' static buffers, and both copies
     #: are alive through the chunk (at fastwam-joint, 360 MiB of text K/V).
+    #: The conditions' non-tensor values are part of what is recorded: each
+    #: new value records a graph of its own, so pass per-chunk values as tensors.
     capturable_prepare: bool = False
 
     #: Whether :meth:`prepare` can build an unconditional branch (a condition
