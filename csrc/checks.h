@@ -81,8 +81,9 @@ inline void check_select_args(const at::Tensor& scores, int64_t core, int64_t an
   check_scores_tensor(scores);
   TORCH_CHECK(core >= 0, "core must be >= 0, got ", core);
   TORCH_CHECK(anchors >= 0, "anchors must be >= 0, got ", anchors);
-  TORCH_CHECK(core + anchors <= scores.size(3), "core + anchors = ", core + anchors,
-              " exceeds Ns = ", scores.size(3));
+  // core <= Ns - anchors rather than core + anchors <= Ns: no overflow for huge arguments.
+  TORCH_CHECK(anchors <= scores.size(3) && core <= scores.size(3) - anchors, "core + anchors = ", core,
+              " + ", anchors, " exceeds Ns = ", scores.size(3));
   TORCH_CHECK(informative_layers >= 1, "informative_layers must be >= 1, got ", informative_layers);
   TORCH_CHECK(cv_penalty >= 0.0 && cv_penalty < INFINITY, "cv_penalty must be finite and >= 0, got ",
               cv_penalty);

@@ -146,6 +146,19 @@ def test_scores_keys_with_padded_rows_or_a_strided_head_dim(device, gen, dtype):
         torch.testing.assert_close(got.cpu(), expected, rtol=2e-5, atol=1e-7)
 
 
+def test_hidden_keys_contribute_zero_even_where_their_term_overflows(device, gen):
+    inp = scoring_inputs(gen, B=1, Nh=2, Nkv=1, H=4, d=8, F=2, Ns=7, with_visible=True)
+    k = inp["k_fut"].clone()
+    k[0, 0, 3] = 1e30  # one future key whose terms are inf (or NaN) for every query
+    visible = inp["visible"].clone()
+    visible[:, 3] = False  # ... and hidden from every action query
+    expected = ref.action_future_scores(inp["q_act"], k, inp["lse"], inp["alpha"], visible=visible)
+    assert torch.isfinite(expected).all()
+    got = swr.action_future_scores(inp["q_act"].to(device), k.to(device), inp["lse"].to(device),
+                                   inp["alpha"].to(device), visible=visible.to(device)).cpu()
+    torch.testing.assert_close(got, expected, rtol=2e-5, atol=1e-7)
+
+
 def test_scores_propagate_nan_and_keep_overflow_and_underflow(device, gen):
     inp = scoring_inputs(gen, B=3, Nh=2, Nkv=2, H=4, d=16, F=2, Ns=21)
     q, lse = inp["q_act"].clone(), inp["lse"].clone()
@@ -517,14 +530,44 @@ def test_packing_bad_input(call, exc, match):
         call()
 
 
+def test_in_place_merge_writes_only_the_kept_rows_of_a_strided_cache():
+    # Rows that overlap in memory (stride 2 < D = 3): only the kept row may be
+    # written, as the reference's scatter_ does, never a stale copy of the rest.
+    def overlapping():
+        return torch.arange(12.0).as_strided((1, 4, 3), (12, 2, 1))
+    index, packed = torch.tensor([[1]]), torch.full((1, 1, 3), -1.0)
+    want = ref.scatter_merge_(packed, overlapping(), index)
+    got = swr.scatter_merge_(packed, overlapping(), index)
+    assert torch.equal(got, want) and torch.equal(got.as_strided((12,), (1,)), want.as_strided((12,), (1,)))
+
+
+def test_in_place_merge_refuses_autograd_and_bumps_the_version():
+    cached, packed, index = torch.randn(1, 4, 3), torch.randn(1, 2, 3), torch.tensor([[0, 2]])
+    leaf = torch.randn(1, 4, 3, requires_grad=True)
+    with pytest.raises(RuntimeError, match="scatter_merge_: packed or cached requires grad"):
+        swr.scatter_merge_(packed, leaf, index)
+    with torch.no_grad():
+        swr.scatter_merge_(packed, leaf, index)  # fine without autograd
+    # A tensor saved for a backward pass and then merged into: autograd must notice.
+    weight = torch.randn(1, 4, 3, requires_grad=True)
+    loss = (weight * cached).sum()  # saves cached for the gradient of weight
+    version = cached._version
+    swr.scatter_merge_(packed, cached, index)
+    assert cached._version > version
+    with pytest.raises(RuntimeError, match="modified by an inplace operation"):
+        loss.backward()
+
+
 def test_compiled_ops_check_their_arguments_too():
     # A direct torch.ops call bypasses ops.py; the C++ checks must still refuse.
     with pytest.raises(RuntimeError, match=r"outside \[0, 5\)"):
         torch.ops.sparse_wam_rt.pack_tokens(torch.randn(2, 5, 3), torch.tensor([[0, 7]] * 2))
     with pytest.raises(RuntimeError, match="row 1 repeats 2"):  # rows are copied in parallel: no repeats
         torch.ops.sparse_wam_rt.scatter_merge_(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.tensor([[0, 1], [2, 2]]))
-    with pytest.raises(RuntimeError, match="core \\+ anchors = 11 exceeds Ns = 10"):
+    with pytest.raises(RuntimeError, match="core \\+ anchors = 5 \\+ 6 exceeds Ns = 10"):
         torch.ops.sparse_wam_rt.select_tokens(torch.rand(1, 2, 3, 10), 5, 6, 6, 1.0)
+    with pytest.raises(RuntimeError, match="exceeds Ns = 10"):  # a sum past int64's range is refused too
+        torch.ops.sparse_wam_rt.select_tokens(torch.rand(1, 2, 3, 10), 2**62, 2**62, 6, 1.0)
     with pytest.raises(RuntimeError, match="H=8 must be divisible by F=3"):
         torch.ops.sparse_wam_rt.action_future_scores(torch.randn(1, 2, 8, 4), torch.randn(1, 2, 9, 4),
                                                      torch.randn(1, 2, 8), torch.ones(3, 2), 0.5, None)

@@ -96,9 +96,11 @@ void scatter_merge_inplace_cpu(const at::Tensor& packed, const at::Tensor& cache
   const at::Tensor src = in.packed.contiguous();
   const at::Tensor idx = in.index.contiguous();
   const int64_t B = cached.size(0), N = cached.size(1), M = index.size(1);
-  // Rows are written through a contiguous buffer: cached itself when it is
-  // contiguous, else a copy that is written back.
-  at::Tensor dst = cached.is_contiguous() ? cached : cached.contiguous();
+  // A contiguous cached takes the rows straight into its memory; any other is
+  // written through its own strides below (only the M kept rows move: a
+  // contiguous copy written back would move all N, and, where cached's rows
+  // overlap in memory, write stale rows over merged ones).
+  const bool contiguous = cached.is_contiguous();
   const int64_t row_bytes = cached.size(2) * cached.element_size();
   AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_merge_inplace_cpu", [&] {
     check_rows_in_range<index_t>(idx, N);
@@ -114,12 +116,14 @@ void scatter_merge_inplace_cpu(const at::Tensor& packed, const at::Tensor& cache
         h = 1;
       }
     }
+    if (!contiguous) return;
     copy_rows<index_t>(
-        static_cast<const char*>(src.data_ptr()), M, static_cast<char*>(dst.data_ptr()), N, B, M,
+        static_cast<const char*>(src.data_ptr()), M, static_cast<char*>(cached.data_ptr()), N, B, M,
         row_bytes, [](int64_t, int64_t m) { return m; },
         [&](int64_t b, int64_t m) { return static_cast<int64_t>(ip[b * M + m]); });
   });
-  if (!dst.is_same(cached)) cached.copy_(dst);
+  if (!contiguous)
+    cached.scatter_(1, idx.to(at::kLong).unsqueeze(-1).expand({B, M, cached.size(2)}), src);
 }
 
 }  // namespace sparse_wam_rt

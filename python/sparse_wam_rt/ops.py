@@ -340,10 +340,17 @@ def scatter_merge_(packed, cached, index, *, check_index: bool = True) -> torch.
         ``cached``.
     """
     _check_merge_args(packed, cached, index)
+    if torch.is_grad_enabled() and (packed.requires_grad or cached.requires_grad):
+        raise RuntimeError("scatter_merge_: packed or cached requires grad, and the in-place merge has no "
+                           "autograd formula; call it under torch.no_grad() or torch.inference_mode()")
     if check_index:
         _check_index_values(index, cached.shape[1], distinct=True)
     _require_backend("scatter_merge_", cached)
     _OPS.scatter_merge_(packed, cached, index)
+    if not (torch.compiler.is_compiling() or cached.is_inference()):
+        # The compiled kernel does not bump cached's version counter itself:
+        # autograd then sees the change to a tensor an earlier graph saved.
+        torch.autograd.graph.increment_version(cached)
     return cached
 
 

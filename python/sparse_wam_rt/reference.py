@@ -124,7 +124,9 @@ def action_future_scores(
     if visible is not None:
         blocks = visible.reshape(F, G, F, Ns)
         own = torch.stack([blocks[f, :, f, :] for f in range(F)])  # (F, G, Ns)
-        prob = prob * own.to(prob.dtype)
+        # Hidden keys contribute exactly 0, even where their term is inf or NaN
+        # (a product with 0 would turn those into NaN).
+        prob = torch.where(own, prob, torch.zeros_like(prob))
     weighted = prob * alpha.float().reshape(1, 1, F, G, 1)
     return weighted.sum(dim=(1, 3)) / Nh
 
