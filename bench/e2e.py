@@ -15,7 +15,8 @@ warm-up chunks).
 Variants: dense eager; dense optimised (CUDA graphs, and CUDA graphs +
 torch.compile); Sparse-WAM eager, + CUDA graphs, + compile (+ graphs). The
 matched speedup compares Sparse-WAM with the dense baseline of the same
-backend. ``err/dns`` is the relative error of the action chunk against dense
+backend; ``vs best`` compares it with the fastest dense variant (dense
+optimised), ``vs eager`` with dense eager. ``err/dns`` is the relative error of the action chunk against dense
 eager, ``err/eag`` against Sparse-WAM eager (graph replay and compiled steps
 must reproduce eager sparse inference). The FLOPs-ideal speedup is dense FLOPs / sparse FLOPs, efficiency =
 matched speedup / ideal.
@@ -132,9 +133,16 @@ def summarise(name, cfg, base, results, parts=None) -> dict:
     if parts is not None and sparse_done:
         best = min(sparse_done, key=lambda k: results[k]["median_ms"])
         chunk_ms = results[best]["median_ms"]
+        eager_ms = results.get("sparse eager", {}).get("median_ms")
+        # The pieces are timed eagerly, one by one: total_pct reads them against the
+        # fastest sparse chunk (the strictest reading, though that chunk may replay
+        # graphs), total_pct_vs_sparse_eager against the eager chunk (like for like).
         row["pilot_overhead"] = dict(reference_variant=best, chunk_ms=chunk_ms, parts_ms=parts,
+                                     parts_timed="eagerly, each piece alone; scoring one launch per layer",
                                      parts_pct={k: 100.0 * v / chunk_ms for k, v in parts.items()},
-                                     total_pct=100.0 * sum(parts.values()) / chunk_ms)
+                                     total_pct=100.0 * sum(parts.values()) / chunk_ms,
+                                     total_pct_vs_sparse_eager=(100.0 * sum(parts.values()) / eager_ms
+                                                                if eager_ms else None))
     return row
 
 
@@ -160,6 +168,9 @@ def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> 
             for _ in range(args.warmup):
                 run()
             memory = _memory_window(device)
+            # One untimed chunk inside the window: the window's release sends the
+            # cached blocks back, and the first chunk after it allocates anew.
+            run()
             ms, samples = median_ms(run, device, warmup=0, runs=args.runs)
             out = run()
             results[label] = dict(median_ms=ms, min_ms=min(samples), max_ms=max(samples), **memory(),
@@ -228,7 +239,7 @@ def _fmt(x, width: int, spec: str, suffix: str = "") -> str:
 
 
 def print_table(rows) -> None:
-    print(f"{'preset':<15} {'variant':<22} {'ms/chunk':>9} {'vs eager':>8} {'vs matched':>10} "
+    print(f"{'preset':<15} {'variant':<22} {'ms/chunk':>9} {'vs eager':>8} {'vs best':>8} {'vs matched':>10} "
           f"{'ideal':>6} {'eff':>5} {'peak GiB':>8} {'rsv GiB':>8} {'err/dns':>8} {'err/eag':>8}")
     for row in rows:
         for label, v in row["variants"].items():
@@ -238,6 +249,7 @@ def print_table(rows) -> None:
             sparse = label.startswith("sparse")
             print(f"{row['preset']:<15} {label:<22} {v['median_ms']:>9.2f} "
                   f"{_fmt(v.get('speedup_vs_dense_eager'), 8, '.2f', 'x')} "
+                  f"{_fmt(v.get('speedup_vs_dense_best'), 8, '.2f', 'x')} "
                   f"{_fmt(v.get('speedup_vs_matched_dense'), 10, '.2f', 'x')} "
                   f"{_fmt(row['ideal_speedup'] if sparse else None, 6, '.2f')} "
                   f"{_fmt(v.get('efficiency_vs_ideal'), 5, '.2f')} {_fmt(v.get('peak_gib'), 8, '.3f')} "
@@ -247,8 +259,10 @@ def print_table(rows) -> None:
         if "pilot_overhead" in row:
             o = row["pilot_overhead"]
             parts = ", ".join(f"{k} {v:.2f}%" for k, v in o["parts_pct"].items())
+            vs_eager = o.get("total_pct_vs_sparse_eager")
             print(f"{row['preset']:<15} Pilot overhead ({o['reference_variant']}): {o['total_pct']:.2f}% "
-                  f"of the chunk ({parts}); FLOPs {row['flops_pct']:.1f}% of dense")
+                  f"of the chunk ({parts})" + ("" if vs_eager is None else f"; {vs_eager:.2f}% of sparse eager"))
+        print(f"{row['preset']:<15} FLOPs {row['flops_pct']:.1f}% of dense, ideal speedup {row['ideal_speedup']:.2f}x")
 
 
 def main(argv=None) -> int:
@@ -269,6 +283,8 @@ def main(argv=None) -> int:
     args.backends = tuple(b.strip() for b in args.backends.split(","))
     if args.scoring_group_bytes < 0:
         parser.error(f"--scoring-group-bytes must be >= 0, got {args.scoring_group_bytes}")
+    if args.runs < 1 or args.warmup < 0:
+        parser.error(f"--runs must be >= 1 and --warmup >= 0, got {args.runs} and {args.warmup}")
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda but no GPU is visible; use --device cpu for a smoke run")
