@@ -290,6 +290,14 @@ class Block(torch.nn.Module):
 
 
 def dense_forward_us(c, device, quick):
+    """One forward of a same-shape bf16 block stack: ``(eager us, graph us, S, hidden)``.
+
+    Medians of CUDA-event timings, eagerly and as a CUDA graph replay (``None``
+    if capture fails). Pilot's work is read against the forward timed the same
+    way: at FastWAM's few hundred tokens an eager forward is bound by the
+    host's launch rate, which differs from machine to machine (13.0 against
+    8.1 ms for the same code, bench/RESULTS.md), and a replayed graph is not.
+    """
     hidden = c["Nh"] * c["d"]
     S = (c["F"] + 1) * c["Ns"] + c["H"]
     stack = torch.nn.Sequential(*[Block(hidden, c["Nh"], c["Nkv"], c["d"], 4 * hidden)
@@ -298,21 +306,43 @@ def dense_forward_us(c, device, quick):
     for p_ in stack.parameters():
         torch.nn.init.normal_(p_, std=0.02)
     x = torch.randn(c["B"], S, hidden, device=device, dtype=torch.bfloat16)
+    runs = 5 if quick else 11
+
+    def median_event_us(fn):
+        ts = []
+        for _ in range(runs):
+            s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            s.record()
+            fn()
+            e.record()
+            torch.cuda.synchronize()
+            ts.append(s.elapsed_time(e) * 1000.0)
+        return statistics.median(ts)
+
+    graph_us = None
     with torch.inference_mode():
         for _ in range(2):
             stack(x)
         torch.cuda.synchronize()
-        ts = []
-        for _ in range(3 if quick else 7):
-            s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            s.record()
-            stack(x)
-            e.record()
+        eager_us = median_event_us(lambda: stack(x))
+        try:
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            with torch.cuda.stream(side):  # warm-up off the capture stream, as capture wants
+                stack(x)
+            torch.cuda.current_stream().wait_stream(side)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                stack(x)
+            graph.replay()
             torch.cuda.synchronize()
-            ts.append(s.elapsed_time(e) * 1000.0)
+            graph_us = median_event_us(graph.replay)
+            del graph
+        except Exception as exc:  # noqa: BLE001  (eager stays the reference then)
+            print(f"dense forward graph failed: {type(exc).__name__}: {exc}", file=sys.stderr)
     del stack, x
     torch.cuda.empty_cache()
-    return statistics.median(ts), S, hidden
+    return eager_us, graph_us, S, hidden
 
 
 # --------------------------------------------------------------------------
@@ -524,8 +554,15 @@ def main(argv=None):
         if device.type == "cuda" and not args.no_dense:
             torch.cuda.empty_cache()
             try:
-                dus, S, hid = dense_forward_us(c, device, args.quick)
-                entry.update(dense_us=dus, tokens=S, hidden=hid, pct_dense=100.0 * pilot / dus,
+                eager_dus, graph_dus, S, hid = dense_forward_us(c, device, args.quick)
+                # Graph against graph where both replayed (the launch floor and the
+                # grouped work are graphs too); else the best of Pilot's two against eager.
+                paired = graph_dus is not None and graph_us is not None
+                dus, mine = (graph_dus, graph_us) if paired else (eager_dus, pilot)
+                entry.update(dense_us=dus, dense_eager_us=eager_dus, dense_graph_us=graph_dus, tokens=S,
+                             hidden=hid, pct_dense=100.0 * mine / dus,
+                             pct_dense_timing="graph vs graph" if paired else "min(eager, graph) vs eager",
+                             pct_dense_eager=None if eager_us is None else 100.0 * eager_us / eager_dus,
                              floor_pct_dense=None if floor_us is None else 100.0 * floor_us / dus,
                              grouped_pct_dense=None if grouped_us is None else 100.0 * grouped_us / dus)
             except Exception as exc:  # noqa: BLE001
@@ -638,13 +675,17 @@ def main(argv=None):
                           "replay; loop_us: back-to-back eager calls incl. host overhead",
                           "Pilot per chunk = L x scoring (distinct per-layer tensors) + stack + 1 selection + "
                           "(T-1) x (pack + in-place merge) of the future tokens at D = hidden (an upper bound), timed as "
-                          "one unit: min(eager, CUDA graph replay), L2 flushed before each run",
+                          "one unit: pilot_us = min(eager, CUDA graph replay), L2 flushed before each run; pct_dense "
+                          "reads pilot_graph_us against the dense graph replay where both exist",
                           "grouped: the Pilot graph with SparseConfig.scoring_group_bytes = scoring_group_bytes "
                           "(layers scored per launch until their keys reach it)",
                           "launch floor: CUDA graph replay of as many one-element add_ kernels as one Pilot "
                           "chunk launches (counted with torch.profiler), L2 flushed before each replay",
                           "dense forward: bf16 block stack, hidden = Nh*d, FFN 4x, SDPA (GQA), LayerNorm, "
-                          "tokens = (F+1)*Ns + H, inference_mode, CUDA events median"])
+                          "tokens = (F+1)*Ns + H, inference_mode, CUDA events median, eagerly "
+                          "(dense_eager_us) and as a CUDA graph replay (dense_graph_us); dense_us and "
+                          "pct_dense pair graph with graph where both replayed (pct_dense_timing), "
+                          "pct_dense_eager eager with eager"])
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=1, default=lambda o: None)
         print(f"\nwrote {args.json}")
