@@ -726,6 +726,26 @@ def test_engine_level_bad_inputs_name_what_is_wrong():
         policy.engine.run_chunk(inputs, (x_f, x_a), mode="fast")
 
 
+def test_an_adapter_that_breaks_its_contract_is_named(monkeypatch):
+    from sparse_wam_rt.pilot.engine import PilotEngine
+
+    policy = make_policy("tiny")
+    adapter, engine = policy.engine.adapter, policy.engine
+    with pytest.raises(TypeError, match="config must be a SparseConfig, got dict"):
+        PilotEngine(adapter, {}, engine.sampler)
+    with pytest.raises(TypeError, match="sampler must be a SamplerConfig, got NoneType"):
+        PilotEngine(adapter, engine.config, None)
+    inputs, noise = inputs_and_noise(policy, batch=1)
+    prepare, forward = adapter.prepare, adapter.forward
+    monkeypatch.setattr(adapter, "prepare", lambda c, **kw: prepare(c, unconditional=False))  # drops a branch
+    with pytest.raises(ValueError, match=r"JointWAMAdapter.prepare\(\) returned batch 1, expected B \* branches = 1 \* 2"):
+        policy.sample(inputs, noise=noise)
+    monkeypatch.setattr(adapter, "prepare", prepare)
+    monkeypatch.setattr(adapter, "forward", lambda *a: (lambda f, v: (f[:, 1:], v))(*forward(*a)))
+    with pytest.raises(ValueError, match="JointWAMAdapter.forward returned velocities of shapes"):
+        policy.sample(inputs, noise=noise)
+
+
 def test_other_invalid_settings_raise_clear_errors(no_compute):
     model = build_model(get_preset("tiny"))
     with pytest.raises(ValueError, match="unknown preset 'nope'"):
