@@ -353,7 +353,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
                     choices=["cpu", "cuda"])
-    ap.add_argument("--quick", action="store_true", help="fewer repetitions, smaller large shape")
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (the large shape stays the full F*Ns = 32768 keys on CUDA)")
     ap.add_argument("--json", metavar="PATH", help="write all numbers as JSON")
     ap.add_argument("--no-dense", action="store_true", help="skip the dense block-stack forwards")
     ap.add_argument("--scoring-group-bytes", type=int, default=8 << 20, metavar="N",
