@@ -125,8 +125,8 @@ class Timer:
         torch.cuda.synchronize()
         return 1000.0 * statistics.median(a.elapsed_time(b) for a, b in zip(starts, ends))
 
-    def graph_us(self, fn) -> float | None:
-        """Replay time of a CUDA graph of fn (None on CPU or if capture fails)."""
+    def capture(self, fn) -> "torch.cuda.CUDAGraph | None":
+        """A CUDA graph of fn, warmed up on a side stream (None on CPU or if capture fails)."""
         if not self.cuda:
             return None
         try:
@@ -139,10 +139,15 @@ class Timer:
             g = torch.cuda.CUDAGraph()
             with torch.cuda.graph(g):
                 fn()
-            return self.time_us(g.replay)
+            return g
         except Exception as exc:  # noqa: BLE001
             print(f"  (graph capture failed: {type(exc).__name__}: {exc})", file=sys.stderr)
             return None
+
+    def graph_us(self, fn) -> float | None:
+        """Replay time of a CUDA graph of fn (None on CPU or if capture fails)."""
+        g = self.capture(fn)
+        return None if g is None else self.time_us(g.replay)
 
     def loop_us(self, fn, n=None) -> float:
         """Per-call time of back-to-back calls (host overhead included)."""
@@ -289,7 +294,7 @@ class Block(torch.nn.Module):
         return x + self.fc2(tnf.gelu(self.fc1(self.norm2(x)), approximate="tanh"))
 
 
-def dense_forward_us(c, device, quick):
+def dense_forward_us(c, device, timer):
     """One forward of a same-shape bf16 block stack: ``(eager us, graph us, S, hidden)``.
 
     Medians of CUDA-event timings, eagerly and as a CUDA graph replay (``None``
@@ -306,7 +311,7 @@ def dense_forward_us(c, device, quick):
     for p_ in stack.parameters():
         torch.nn.init.normal_(p_, std=0.02)
     x = torch.randn(c["B"], S, hidden, device=device, dtype=torch.bfloat16)
-    runs = 5 if quick else 11
+    runs = 5 if timer.quick else 11
 
     def median_event_us(fn):
         ts = []
@@ -319,28 +324,15 @@ def dense_forward_us(c, device, quick):
             ts.append(s.elapsed_time(e) * 1000.0)
         return statistics.median(ts)
 
-    graph_us = None
     with torch.inference_mode():
         for _ in range(2):
             stack(x)
         torch.cuda.synchronize()
         eager_us = median_event_us(lambda: stack(x))
-        try:
-            side = torch.cuda.Stream()
-            side.wait_stream(torch.cuda.current_stream())
-            with torch.cuda.stream(side):  # warm-up off the capture stream, as capture wants
-                stack(x)
-            torch.cuda.current_stream().wait_stream(side)
-            graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph):
-                stack(x)
-            graph.replay()
-            torch.cuda.synchronize()
-            graph_us = median_event_us(graph.replay)
-            del graph
-        except Exception as exc:  # noqa: BLE001  (eager stays the reference then)
-            print(f"dense forward graph failed: {type(exc).__name__}: {exc}", file=sys.stderr)
-    del stack, x
+        # Events rather than timer.time_us: a forward of 9-150 ms would get one or two do_bench samples.
+        graph = timer.capture(lambda: stack(x))
+        graph_us = None if graph is None else median_event_us(graph.replay)
+    del stack, x, graph
     torch.cuda.empty_cache()
     return eager_us, graph_us, S, hidden
 
@@ -554,7 +546,7 @@ def main(argv=None):
         if device.type == "cuda" and not args.no_dense:
             torch.cuda.empty_cache()
             try:
-                eager_dus, graph_dus, S, hid = dense_forward_us(c, device, args.quick)
+                eager_dus, graph_dus, S, hid = dense_forward_us(c, device, timer)
                 # Graph against graph where both replayed (the launch floor and the
                 # grouped work are graphs too); else the best of Pilot's two against eager.
                 paired = graph_dus is not None and graph_us is not None

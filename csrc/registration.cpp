@@ -2,9 +2,31 @@
 // backend's kernels are bound to them. Python fake (meta) kernels live in
 // python/sparse_wam_rt/ops.py.
 #include <Python.h>
+#include <ATen/core/LegacyTypeDispatch.h>
+#include <ATen/core/dispatch/Dispatcher.h>
 #include <torch/library.h>
 
 #include "ops.h"
+
+namespace {
+
+// scatter_merge_ at the ADInplaceOrView key: the backend kernel, then a bump of
+// cached's version counter, as every in-place ATen op does, so that autograd
+// sees the change to a tensor it saved for a backward pass. Not reached for
+// inference tensors or in inference mode (they track no version).
+void scatter_merge_inplace_or_view(const at::Tensor& packed, const at::Tensor& cached,
+                                   const at::Tensor& index) {
+  static const auto op = c10::Dispatcher::singleton()
+                             .findSchemaOrThrow("sparse_wam_rt::scatter_merge_", "")
+                             .typed<void(const at::Tensor&, const at::Tensor&, const at::Tensor&)>();
+  {
+    at::AutoDispatchBelowADInplaceOrView below;
+    op.call(packed, cached, index);
+  }
+  cached.unsafeGetTensorImpl()->bump_version();
+}
+
+}  // namespace
 
 extern "C" {
 // Makes the shared library importable as `sparse_wam_rt._C`; importing it runs
@@ -34,6 +56,10 @@ TORCH_LIBRARY_IMPL(sparse_wam_rt, CPU, m) {
   m.impl("pack_tokens", &sparse_wam_rt::pack_tokens_cpu);
   m.impl("scatter_merge", &sparse_wam_rt::scatter_merge_cpu);
   m.impl("scatter_merge_", &sparse_wam_rt::scatter_merge_inplace_cpu);
+}
+
+TORCH_LIBRARY_IMPL(sparse_wam_rt, ADInplaceOrView, m) {
+  m.impl("scatter_merge_", &scatter_merge_inplace_or_view);
 }
 
 #ifdef SPARSE_WAM_RT_WITH_CUDA

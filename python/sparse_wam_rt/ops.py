@@ -346,11 +346,7 @@ def scatter_merge_(packed, cached, index, *, check_index: bool = True) -> torch.
     if check_index:
         _check_index_values(index, cached.shape[1], distinct=True)
     _require_backend("scatter_merge_", cached)
-    _OPS.scatter_merge_(packed, cached, index)
-    if not (torch.compiler.is_compiling() or cached.is_inference()):
-        # The compiled kernel does not bump cached's version counter itself:
-        # autograd then sees the change to a tensor an earlier graph saved.
-        torch.autograd.graph.increment_version(cached)
+    _OPS.scatter_merge_(packed, cached, index)  # bumps cached's version (registration.cpp)
     return cached
 
 

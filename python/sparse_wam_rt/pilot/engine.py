@@ -437,8 +437,8 @@ class StepRunner:
         self.fallback = fallback
         self.fell_back: dict[str, str] = {}  # step class name -> why it runs uncompiled
         self._executors: dict[tuple, Any] = {}
-        self._shells: dict[tuple, TensorTree | None] = {}  # signature -> the executor's context shell
-        self._checked: dict[tuple, weakref.ref] = {}  # signature -> the last step checked against it
+        # signature -> (the executor's context shell, the last step object found to match it)
+        self._made_with: dict[tuple, tuple[TensorTree | None, weakref.ref]] = {}
 
     @staticmethod
     def _signature(step: StepFunction, inputs: list[torch.Tensor]) -> tuple:
@@ -473,11 +473,10 @@ class StepRunner:
     def _reusable(self, key: tuple, step) -> bool:
         """Whether the executor of ``key`` computes what ``step`` would: its
         context's non-tensor values are the same (checked once per step object)."""
-        checked = self._checked.get(key)
-        if checked is not None and checked() is step:
+        recorded, checked = self._made_with[key]
+        if checked() is step:
             return True
-        recorded, current = self._shells[key], step.context_shell()
-        changed = recorded.difference(current, "context") if recorded is not None else None
+        changed = recorded.difference(step.context_shell(), "context") if recorded is not None else None
         if changed and self.backend != "eager":
             raise ValueError(
                 f"{type(step).__name__}: the chunk's context differs from the one its {self.backend} "
@@ -485,7 +484,7 @@ class StepRunner:
                 "recorded step has such values baked in: pass values that change from chunk to chunk as "
                 "tensors, or use backend='eager'")
         if not changed:
-            self._checked[key] = weakref.ref(step)
+            self._made_with[key] = recorded, weakref.ref(step)
         return not changed
 
     def __call__(self, step: StepFunction, inputs: list[torch.Tensor]):
@@ -507,8 +506,8 @@ class StepRunner:
                           RuntimeWarning, stacklevel=3)
             run = self._executor(step, inputs, compiled=False)
             out = run(*inputs)
-        self._executors[key], self._shells[key] = run, step.context_shell()
-        self._checked[key] = weakref.ref(step)
+        self._executors[key] = run
+        self._made_with[key] = step.context_shell(), weakref.ref(step)
         return out
 
 
