@@ -144,6 +144,26 @@ __global__ void __launch_bounds__(kQualityThreads) quality_kernel(const FrameSta
   Q[bl] = static_cast<float>(lq.q);
 }
 
+// The Q-weighted mean of one position's scores over a set of layers,
+// sum_r Q s / sum_r Q, or their plain mean where the Qs sum to 0 (the
+// reference's two cases); layer_of(r) is the set's r-th layer. Each sum adds
+// its terms in r order, as the reference does. The weight total runs beside
+// the weighted sum in one loop, in every thread: a block-wide total would
+// cost a serial pass by one thread and a barrier before anyone could divide.
+template <class LayerOf, class Score>
+__device__ __forceinline__ double q_weighted_mean(int n, const double* Qs, LayerOf layer_of, Score at) {
+  double total = 0.0, weighted = 0.0;
+#pragma unroll 4
+  for (int r = 0; r < n; ++r) {
+    const int l = layer_of(r);
+    const double q = Qs[l];
+    total = __dadd_rn(total, q);
+    weighted = __dadd_rn(weighted, __dmul_rn(q, at(l)));
+  }
+  if (total != 0.0) return __ddiv_rn(weighted, total);
+  return __ddiv_rn(ordered_sum(n, [&](int r) { return at(layer_of(r)); }), static_cast<double>(n));
+}
+
 // ---- 2. V and V_all per position ------------------------------------------------------
 // Block (tile of TJ positions, frame f, sample b), TJ = blockDim.x threads, one
 // position each: many small blocks, because the stage is latency-bound (each
@@ -170,7 +190,6 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
   double* Qs = reinterpret_cast<double*>(smem_u64);
   float* tile = reinterpret_cast<float*>(Qs + L);  // layer l of this thread at tile[l * TJ + t]
   int* order = reinterpret_cast<int*>(tile + static_cast<size_t>(L) * TJ);
-  __shared__ double tot_core, tot_all;
 
   const int f = blockIdx.y, b = blockIdx.z;
   const int j = blockIdx.x * TJ + t;
@@ -192,31 +211,12 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
     order[rank] = l;
   }
   __syncthreads();
-  if (t == 0) {
-    tot_core = ordered_sum(k_layers, [&](int r) { return Qs[order[r]]; });
-    tot_all = ordered_sum(L, [&](int l) { return Qs[l]; });
-  }
-  __syncthreads();
   if (!valid) return;
 
-  const double tc = tot_core, ta = tot_all;
   auto at = [&](int l) { return sanitised_score(static_cast<double>(tile[l * TJ + t])); };
   // reference: (q_sel[:, None, None] * s_sel).sum(0) / q_sel.sum(), or s_sel.mean(0)
-  double v, va;
-  if (tc != 0.0) {
-    v = ordered_sum(k_layers, [&](int r) { return __dmul_rn(Qs[order[r]], at(order[r])); });
-    v = __ddiv_rn(v, tc);
-  } else {
-    v = ordered_sum(k_layers, [&](int r) { return at(order[r]); });
-    v = __ddiv_rn(v, static_cast<double>(k_layers));
-  }
-  if (ta != 0.0) {
-    va = ordered_sum(L, [&](int l) { return __dmul_rn(Qs[l], at(l)); });
-    va = __ddiv_rn(va, ta);
-  } else {
-    va = ordered_sum(L, [&](int l) { return at(l); });
-    va = __ddiv_rn(va, static_cast<double>(L));
-  }
+  const double v = q_weighted_mean(k_layers, Qs, [&](int r) { return order[r]; }, at);
+  const double va = q_weighted_mean(L, Qs, [](int l) { return l; }, at);
   const long long idx = ((long long)b * F + f) * Ns + j;
   vkey[idx] = order_key(v);
   vall[idx] = va;
