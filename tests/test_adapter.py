@@ -253,3 +253,169 @@ def test_cuda_graphs_record_the_adapters_prepare_and_match_eager():
             assert rel_err(got.actions, want.actions) < 1e-4
         assert policy.engine.runners["context"].recorded == 1
         assert not any(r.fell_back for r in policy.engine.runners.values()), backend
+
+
+# -- the adapter's declarations checked against the model ------------------------------------
+
+class SpecAdapter(TwinTowerAdapter):
+    """Declares another attention geometry than the model's."""
+
+    def __init__(self, model, **change):
+        super().__init__(model)
+        self.change = change
+
+    def attention_spec(self):
+        import dataclasses
+        return dataclasses.replace(super().attention_spec(), **self.change)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"head_dim": 16}, r"q has 4 heads of dim 12, the adapter's AttentionSpec says num_heads = 4, head_dim = 16"),
+    ({"num_layers": 2}, r"attention site 2: layer index must be in \[0, 2\) \(AttentionSpec.num_layers = 2\)"),
+    ({"num_heads": 2, "num_kv_heads": 2}, r"q has 4 heads of dim 12, the adapter's AttentionSpec says num_heads = 2"),
+    ({"num_kv_heads": 2}, r"k/v have 4/4 heads \(k of dim 12\), the adapter's AttentionSpec says num_kv_heads = 2"),
+])
+def test_an_attention_spec_that_does_not_describe_the_model_is_refused(change, message):
+    model = TwinTowerWAM().eval()
+    c = model.cfg
+    assert (c.heads, c.head_dim, c.depth) == (4, 12, 3)  # the messages above
+    policy = enable(model, SparseConfig(core=4, anchors=2, informative_layers=2),
+                    adapter=SpecAdapter(model, **change), sampler=SamplerConfig(num_steps=2))
+    with pytest.raises(ValueError, match=message):
+        policy.sample_dense(torch.randn(1, c.frame_tokens, c.latent_dim))
+
+
+class MaskingAdapter(TwinTowerAdapter):
+    """Replays the model's forward with the model's own mask for the (possibly
+    packed) lengths, as an adapter that copies a model's forward would;
+    ``declare`` replaces the declared visibility, ``as_float`` passes the mask
+    as an additive float mask."""
+
+    def __init__(self, model, declare=False, as_float=False):
+        super().__init__(model)
+        self.declare, self.as_float = declare, as_float
+
+    def layout(self):
+        import dataclasses
+        layout = super().layout()
+        return layout if self.declare is False else dataclasses.replace(layout, visibility=self.declare)
+
+    def forward(self, context, x_future, x_action, sigma, attention):
+        m = self.model
+        obs = context.extras["obs"]
+        mask = m.joint_mask(x_action.shape[1], obs.shape[1], x_future.shape[1], obs.device)
+        if self.as_float:
+            mask = torch.zeros(mask.shape).masked_fill(~mask, float("-inf"))
+        freqs = torch.view_as_complex(context.tokens["freqs"].data)[:, :, None]
+        clean = context.tokens["clean"].data[..., 0]
+        video = m.video_in(torch.cat([obs, x_future], 1))
+        a = m.action_in(x_action)
+        ev = m.video_time(sigma[:, None] * (1 - clean))
+        ea = m.action_time(sigma)[:, None]
+        with self.router.route(attention):
+            for layer in m.layers:
+                a, video = layer(a, video, ea, ev, freqs, mask)
+        return m.video_out(video[:, obs.shape[1]:]), m.action_out(a)
+
+
+def masking_policy(model, **kw):
+    return enable(model, SparseConfig(core=5, anchors=3, informative_layers=2), adapter=MaskingAdapter(model, **kw),
+                  sampler=SamplerConfig(num_steps=3))
+
+
+def test_the_models_own_mask_is_checked_against_the_declared_visibility():
+    model = TwinTowerWAM().eval()
+    c = model.cfg
+    obs = torch.randn(2, c.frame_tokens, c.latent_dim, generator=torch.Generator().manual_seed(3))
+    plain = enable(model, SparseConfig(core=5, anchors=3, informative_layers=2), adapter=TwinTowerAdapter(model),
+                   sampler=SamplerConfig(num_steps=3))
+    noise = plain.engine.initial_noise(2, torch.Generator().manual_seed(4))
+    # The model's mask agrees with the declared visibility, dense and packed: the same chunk as without it.
+    masked = masking_policy(model)
+    for run in ("sample", "sample_dense"):
+        want, got = getattr(plain, run)(obs, noise=noise), getattr(masked, run)(obs, noise=noise)
+        assert torch.equal(got.actions, want.actions)
+    # Declared: everything sees everything; the model's mask hides the actions from the video tokens.
+    with pytest.raises(ValueError, match=r"the model's attn_mask differs from the adapter's declared visibility "
+                                         rf"in \d+ of \d+ query-key pairs, first at query {c.horizon}, key 0 \(the mask says "
+                                         r"hidden, the layout .* says visible\)"):
+        masking_policy(model, declare=None).sample(obs, noise=noise)
+    with pytest.raises(ValueError, match=r"the model's attn_mask is torch.float32; only a boolean mask"):
+        masking_policy(model, as_float=True).sample(obs, noise=noise)
+
+
+def test_sdpa_router_passes_sdpas_default_scale_and_the_models_mask():
+    seen = []
+
+    def attention(layer, q, k, v, scale=None, **kw):
+        seen.append((scale, kw.get("attn_mask")))
+        return q
+
+    class MaskedSite(torch.nn.Module):
+        def forward(self, q, mask=None, scale=None):
+            return F.scaled_dot_product_attention(q, q, q, attn_mask=mask, scale=scale)
+
+    site = MaskedSite()
+    router = SdpaRouter([site])
+    q = torch.randn(1, 2, 5, 16)
+    mask = torch.ones(5, 5, dtype=torch.bool)
+    with router.route(attention):
+        site(q)
+        site(q, mask, scale=0.5)
+    assert seen[0] == (16 ** -0.5, None)  # what SDPA itself would use, not the adapter's spec
+    assert seen[1][0] == 0.5 and seen[1][1] is mask
+
+
+def test_enable_refuses_a_model_that_is_not_the_adapters():
+    a, b = TwinTowerWAM().eval(), TwinTowerWAM().eval()
+    with pytest.raises(ValueError, match=r"model \(TwinTowerWAM\) is not the model that adapter \(TwinTowerAdapter\) "
+                                         r"wraps \(TwinTowerWAM\)"):
+        enable(a, SparseConfig(core=4, anchors=2, informative_layers=2), adapter=TwinTowerAdapter(b))
+    enable(b, SparseConfig(core=4, anchors=2, informative_layers=2), adapter=TwinTowerAdapter(b))  # the same: fine
+
+
+def test_the_twin_tower_adapter_checks_its_model_and_observation():
+    with pytest.raises(TypeError, match="model must be a sparse_wam_rt.models.twin_tower.TwinTowerWAM, got Linear"):
+        TwinTowerAdapter(torch.nn.Linear(2, 2))
+    policy = twin(4, 2, steps=2)
+    c = policy.model.cfg
+    shape = rf"\(B, {c.frame_tokens}, {c.latent_dim}\)"
+    for obs in (torch.randn(1, c.frame_tokens + 1, c.latent_dim), torch.randn(1, c.frame_tokens, c.latent_dim + 1),
+                torch.randn(c.frame_tokens, c.latent_dim)):
+        with pytest.raises(ValueError, match=rf"obs must have shape {shape}, got \({', '.join(map(str, obs.shape))},?\)"):
+            policy.sample(obs)
+    with pytest.raises(TypeError, match="obs must be floating, got torch.int64"):
+        policy.sample(torch.zeros(1, c.frame_tokens, c.latent_dim, dtype=torch.int64))
+    with pytest.raises(TypeError, match=rf"obs must be a tensor {shape}, got list"):
+        policy.adapter.prepare([1.0], unconditional=False)
+    # float64 observations are the model's dtype inside (its Linear layers would refuse them otherwise)
+    obs, noise = data(policy, batch=1)
+    want = policy.sample(obs, noise=noise).actions
+    assert torch.equal(policy.sample(obs.double(), noise=noise).actions, want)
+
+
+def test_the_default_batch_size_reads_tuples_lists_and_objects():
+    adapter = TwinTowerAdapter(TwinTowerWAM().eval())
+    t = torch.zeros(3, 2)
+    assert adapter.batch_size((None, t)) == 3 and adapter.batch_size([t]) == 3 and adapter.batch_size({"x": t}) == 3
+
+    class Conditions:
+        def __init__(self):
+            self.label, self.x = "a", t
+
+    assert adapter.batch_size(Conditions()) == 3
+    for bad in ((1, 2), 7, "text"):
+        with pytest.raises(TypeError, match=rf"cannot infer the batch size of {type(bad).__name__}: override batch_size\(\)"):
+            adapter.batch_size(bad)
+
+
+def test_a_model_mask_passed_through_the_router_compiles_whole():
+    """The mask check reads the mask only eagerly; traced, it is shape and dtype checks."""
+    model = TwinTowerWAM().eval()
+    policy = masking_policy(model)
+    obs, noise = data(policy)
+    want = policy.sample(obs, noise=noise)
+    policy.engine.config = policy.engine.config.replace(backend="compile")
+    got = policy.sample(obs, noise=noise)
+    assert torch.equal(got.selection, want.selection) and rel_err(got.actions, want.actions) < 1e-5
+    assert {k: r.fell_back for k, r in policy.engine.runners.items()} == {"full": {}, "sparse": {}}

@@ -415,6 +415,11 @@ def test_grouped_scoring_gives_the_per_layer_scores_with_fewer_launches(monkeypa
         profiler.reset(alpha)
         profiler.record(1, *layers[1], scale)
         profiler.record(1, *layers[1], scale)
+    for outside in (-1, L):
+        with pytest.raises(ValueError, match=rf"layer {outside} is outside \[0, {L}\): the adapter's "
+                                             "AttentionSpec.num_layers must count every attention site"):
+            profiler.reset(alpha)
+            profiler.record(outside, *layers[0], scale)
 
 
 @pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(

@@ -193,10 +193,19 @@ class WAMAdapter(abc.ABC):
         raise NotImplementedError(f"{type(self).__name__} must implement latent_shapes()")
 
     def batch_size(self, conditions: Any) -> int:
-        """B of a condition object (default: dim 0 of its first tensor field)."""
+        """B of a condition object (default: dim 0 of the tensor itself, or of
+        the first tensor among a mapping's values, a tuple's or list's
+        elements, or an object's attributes)."""
         if isinstance(conditions, torch.Tensor):
             return conditions.shape[0]
-        values = conditions.values() if isinstance(conditions, Mapping) else vars(conditions).values()
+        if isinstance(conditions, Mapping):
+            values = conditions.values()
+        elif isinstance(conditions, (tuple, list)):
+            values = conditions
+        elif hasattr(conditions, "__dict__"):
+            values = vars(conditions).values()
+        else:
+            values = ()
         for v in values:
             if isinstance(v, torch.Tensor):
                 return v.shape[0]

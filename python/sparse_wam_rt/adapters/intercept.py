@@ -53,9 +53,12 @@ class SdpaRouter(TorchFunctionMode):
             not the owner, so an owner that is dropped does not leave them on
             the model.
 
-    The model's ``attn_mask`` argument at those calls is ignored: the engine
-    applies the visibility the adapter declared in its ``TokenLayout``
-    (tests compare the two). ``is_causal=True`` and dropout are refused.
+    The model's ``attn_mask`` at those calls is not applied: the engine
+    applies the visibility the adapter declared in its ``TokenLayout``. The
+    mask is passed on to the attention function as ``attn_mask``, which the
+    engine's checks against that visibility (a float mask, which may carry a
+    bias, is refused). A call without ``scale`` gets ``q.shape[-1] ** -0.5``,
+    what SDPA itself would use. ``is_causal=True`` and dropout are refused.
     """
 
     def __init__(self, sites: Sequence[torch.nn.Module], owner: object | None = None):
@@ -135,6 +138,12 @@ class SdpaRouter(TorchFunctionMode):
             raise RuntimeError(f"attention site {self.active} called scaled_dot_product_attention more "
                                "than once; list the module that makes exactly one joint call per layer")
         self.calls += 1
-        # The layout's visibility replaces the model's own attn_mask.
-        return self.attention(self.active, bound["query"], bound["key"], bound["value"],
-                              scale=bound.get("scale"))
+        q = bound["query"]
+        scale = bound.get("scale")
+        if scale is None:  # SDPA's own default, not the adapter's AttentionSpec.scale
+            scale = q.shape[-1] ** -0.5
+        mask = bound.get("attn_mask")
+        # The layout's visibility replaces the model's own attn_mask; the engine checks that they agree.
+        if mask is None:
+            return self.attention(self.active, q, bound["key"], bound["value"], scale=scale)
+        return self.attention(self.active, q, bound["key"], bound["value"], scale=scale, attn_mask=mask)

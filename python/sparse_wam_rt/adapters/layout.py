@@ -204,7 +204,9 @@ class TokenLayout:
     def visibility_mask(self, device=None) -> torch.Tensor:
         """Boolean (N, N) mask, ``True`` where query row i may attend key column j.
 
-        For reference and tests only: the engine never builds it.
+        The engine never attends through it (its attention runs per query
+        block); it builds it only to check a model's own mask once per shape
+        (:class:`~sparse_wam_rt.pilot.attention.LayoutAttention`).
         """
         n = self.total
         mask = torch.zeros(n, n, dtype=torch.bool, device=device)

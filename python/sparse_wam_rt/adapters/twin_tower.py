@@ -36,6 +36,8 @@ class TwinTowerAdapter(WAMAdapter):
     supports_guidance = False  # the observation is its only condition
 
     def __init__(self, model: TwinTowerWAM):
+        if not isinstance(model, TwinTowerWAM):
+            raise TypeError(f"model must be a sparse_wam_rt.models.twin_tower.TwinTowerWAM, got {type(model).__name__}")
         self.model = model
         self.cfg = model.cfg
         self._tables: dict = {}  # device -> (rotary factors as real pairs, clean flag)
@@ -71,6 +73,14 @@ class TwinTowerAdapter(WAMAdapter):
     def prepare(self, obs: torch.Tensor, *, unconditional: bool) -> TokenContext:
         if unconditional:
             raise ValueError("TwinTowerWAM has no condition to drop: use guidance_scale=1.0")
+        c = self.cfg
+        if not isinstance(obs, torch.Tensor):
+            raise TypeError(f"obs must be a tensor (B, {c.frame_tokens}, {c.latent_dim}), got {type(obs).__name__}")
+        if obs.dim() != 3 or tuple(obs.shape[1:]) != (c.frame_tokens, c.latent_dim):
+            raise ValueError(f"obs must have shape (B, {c.frame_tokens}, {c.latent_dim}), got {tuple(obs.shape)}")
+        if not obs.is_floating_point():
+            raise TypeError(f"obs must be floating, got {obs.dtype}")
+        obs = obs.to(device=self.device, dtype=self.dtype)  # the model's own forward would need it there
         freqs, clean = self._tables_on(obs.device)
         return TokenContext(
             tokens={"freqs": TokenTensor(freqs, ("act", "obs", "fut")),

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..adapters.base import AttentionSpec
 from ..adapters.layout import TokenLayout
 from .profiling import ScoreProfiler, attention_with_action_lse
 
@@ -99,18 +100,30 @@ class LayoutAttention:
         scale: the model's softmax scale (a site may pass its own).
         profiler: if given, every call also scores the conditional branch's
             action-to-future attention of that layer (full steps only).
+        spec: if given, the adapter's declared geometry, which every call is
+            checked against (q's heads and head dim, k's and v's heads): the
+            engine reads ``num_layers`` and the scale from it, so a spec that
+            does not describe the model would otherwise go unnoticed.
 
     Call arguments: q (B', Nh, N, d), k and v (B', Nkv, N, d) with N =
-    ``layout.total``, tokens in layout order. Returns (B', Nh, N, d) in q's
-    dtype.
+    ``layout.total``, tokens in layout order; optionally ``attn_mask``, the
+    model's own mask at that site (an :class:`~sparse_wam_rt.adapters.SdpaRouter`
+    passes it on), which the layout's visibility replaces: it must be
+    boolean, and where it can be read (eager, not inside a CUDA-graph capture
+    or a compiled step) it must equal ``layout.visibility_mask()``,
+    broadcast over batch and heads; it is read once per shape and device.
+    Returns (B', Nh, N, d) in q's dtype.
     """
 
-    def __init__(self, layout: TokenLayout, scale: float, profiler: ScoreProfiler | None = None):
+    def __init__(self, layout: TokenLayout, scale: float, profiler: ScoreProfiler | None = None, *,
+                 spec: AttentionSpec | None = None):
         self.layout = layout
         self.scale = float(scale)
         self.profiler = profiler
+        self.spec = spec
         self.blocks = plan_query_blocks(layout)
         self.future = layout.bounds(layout.future.name)
+        self._masks_read: set = set()  # (shape, device) of the model masks already compared
 
     def with_profiler(self, profiler: ScoreProfiler | None) -> "LayoutAttention":
         """A copy sharing the plan, reporting to ``profiler`` (call it outside
@@ -119,14 +132,59 @@ class LayoutAttention:
         twin.profiler = profiler
         return twin
 
-    def __call__(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale=None) -> torch.Tensor:
+    def _check_geometry(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> None:
+        s = self.spec
+        if not 0 <= layer < s.num_layers:
+            raise ValueError(f"attention site {layer}: layer index must be in [0, {s.num_layers}) "
+                             f"(AttentionSpec.num_layers = {s.num_layers})")
+        if q.shape[1] != s.num_heads or q.shape[-1] != s.head_dim:
+            raise ValueError(f"attention site {layer}: q has {q.shape[1]} heads of dim {q.shape[-1]}, the "
+                             f"adapter's AttentionSpec says num_heads = {s.num_heads}, head_dim = {s.head_dim}")
+        if k.shape[1] != s.num_kv_heads or v.shape[1] != s.num_kv_heads or k.shape[-1] != s.head_dim:
+            raise ValueError(f"attention site {layer}: k/v have {k.shape[1]}/{v.shape[1]} heads (k of dim "
+                             f"{k.shape[-1]}), the adapter's AttentionSpec says num_kv_heads = "
+                             f"{s.num_kv_heads}, head_dim = {s.head_dim}")
+
+    def _check_model_mask(self, layer: int, mask: torch.Tensor) -> None:
+        n = self.layout.total
+        if mask.dtype != torch.bool:
+            raise ValueError(f"attention site {layer}: the model's attn_mask is {mask.dtype}; only a boolean "
+                             "mask can be replaced by the layout's visibility (a float mask may carry a bias "
+                             "the engine would drop): pass a boolean mask, or none")
+        if mask.dim() < 2 or tuple(mask.shape[-2:]) != (n, n):
+            raise ValueError(f"attention site {layer}: the model's attn_mask must end in ({n}, {n}) (layout "
+                             f"{self.layout.describe()}), got shape {tuple(mask.shape)}")
+        # Reading the mask needs the host: not while tracing or capturing (the
+        # eager warm-up calls of graphs read it), and once per shape and device.
+        if torch.compiler.is_compiling() or (mask.is_cuda and torch.cuda.is_current_stream_capturing()):
+            return
+        key = (tuple(mask.shape), mask.device)
+        if key in self._masks_read:
+            return
+        expected = self.layout.visibility_mask(mask.device)
+        wrong = (mask != expected).flatten(0, -3).any(0) if mask.dim() > 2 else mask != expected
+        if bool(wrong.any()):
+            i, j = (int(x) for x in wrong.nonzero()[0])
+            raise ValueError(f"attention site {layer}: the model's attn_mask differs from the adapter's "
+                             f"declared visibility in {int(wrong.sum())} of {n * n} query-key pairs, first "
+                             f"at query {i}, key {j} (the mask says {'hidden' if expected[i, j] else 'visible'}, "
+                             f"the layout {self.layout.describe()} says {'visible' if expected[i, j] else 'hidden'}"
+                             "): declare the model's visibility in the adapter's TokenLayout")
+        self._masks_read.add(key)
+
+    def __call__(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale=None,
+                 attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         n = self.layout.total
         if q.shape[2] != n or k.shape[2] != n or v.shape[2] != n:
             raise ValueError(f"attention site {layer}: q/k/v must have {n} tokens (layout "
                              f"{self.layout.describe()}), got {q.shape[2]}/{k.shape[2]}/{v.shape[2]}")
+        if self.spec is not None:
+            self._check_geometry(layer, q, k, v)
         if q.shape[1] % k.shape[1]:
             raise ValueError(f"attention site {layer}: query heads {q.shape[1]} must be a multiple of "
                              f"kv heads {k.shape[1]}")
+        if attn_mask is not None:
+            self._check_model_mask(layer, attn_mask)
         scale = self.scale if scale is None else float(scale)
         gqa = k.shape[1] != q.shape[1]
         outs = []

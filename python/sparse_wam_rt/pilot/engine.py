@@ -542,8 +542,8 @@ class PilotEngine:
         self.schedule = StepSchedule(sampler.num_steps, config.full_steps)
         self.packed_layout = self.layout.with_tokens_per_frame(config.kept_per_frame)
         scale = self.spec.softmax_scale
-        self.dense_attention = LayoutAttention(self.layout, scale)
-        self.packed_attention = LayoutAttention(self.packed_layout, scale)
+        self.dense_attention = LayoutAttention(self.layout, scale, spec=self.spec)
+        self.packed_attention = LayoutAttention(self.packed_layout, scale, spec=self.spec)
         f = self.layout.future_frames
         self._alpha_cpu = config.query_weight_matrix(f, self.layout.action_horizon // f)
         self._alpha: dict[torch.device, torch.Tensor] = {}

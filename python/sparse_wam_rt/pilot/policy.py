@@ -85,6 +85,11 @@ def _resolve_adapter(model, adapter) -> WAMAdapter:
     if adapter is not None:
         if not isinstance(adapter, WAMAdapter):
             raise TypeError(f"adapter must be a sparse_wam_rt.adapters.WAMAdapter, got {type(adapter).__name__}")
+        wrapped = getattr(adapter, "model", None)
+        if model is not None and model is not adapter and wrapped is not None and model is not wrapped:
+            raise ValueError(f"model ({type(model).__name__}) is not the model that adapter "
+                             f"({type(adapter).__name__}) wraps ({type(wrapped).__name__}): the policy would "
+                             "run adapter.model; pass the same model to both, or pass the adapter alone")
         return adapter
     if isinstance(model, WAMAdapter):
         return model
@@ -102,7 +107,8 @@ def enable(model, config: SparseConfig | None = None, *, adapter: WAMAdapter | N
 
     Args:
         model: a reference :class:`~sparse_wam_rt.models.JointWAM`, any
-            model together with ``adapter``, or a :class:`WAMAdapter`.
+            model together with ``adapter`` (then it must be the model the
+            adapter wraps, ``adapter.model``), or a :class:`WAMAdapter`.
         config: the :class:`SparseConfig`; default for reference models:
             ``SparseConfig.for_preset(model.config.name)``.
         adapter: the model's :class:`WAMAdapter` (not needed for reference models).

@@ -166,6 +166,9 @@ class ScoreProfiler:
 
     def record(self, layer: int, q_act: torch.Tensor, k_fut: torch.Tensor, lse: torch.Tensor, scale: float):
         """Scores one layer: q_act (B, Nh, H, d), k_fut (B, Nkv, F*Ns, d), lse (B, Nh, H)."""
+        if not 0 <= layer < self.num_layers:
+            raise ValueError(f"layer {layer} is outside [0, {self.num_layers}): the adapter's "
+                             "AttentionSpec.num_layers must count every attention site")
         if layer in self._scores or any(p[0] == layer for p in self._pending):
             raise RuntimeError(f"layer {layer} profiled twice in one forward: attention sites must have "
                                "distinct layer indices")
