@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import math
 import platform
 import sys
 import time
@@ -40,7 +41,8 @@ import torch
 
 import sparse_wam_rt as swr
 from sparse_wam_rt import ops
-from sparse_wam_rt.models import build_model, example_inputs, get_preset
+from sparse_wam_rt.cli import check_writable, parse_device
+from sparse_wam_rt.models import build_model, example_inputs, get_preset, preset_names
 from sparse_wam_rt.models.flops import chunk_flops
 from sparse_wam_rt.pilot import SparseConfig, enable
 from sparse_wam_rt.timing import median_ms
@@ -181,8 +183,9 @@ def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> 
         except Exception as err:  # record and go on: one failing backend must not hide the rest
             log(f"{name}: {label} FAILED: {type(err).__name__}: {err}")
             results[label] = dict(error=f"{type(err).__name__}: {err}")
-        log(f"{name}: {label}: {results[label].get('median_ms', float('nan')):.2f} ms, "
-            f"peak reserved {results[label].get('peak_reserved_gib') or float('nan'):.3f} GiB")
+        reserved = results[label].get("peak_reserved_gib")
+        log(f"{name}: {label}: {results[label].get('median_ms', float('nan')):.2f} ms"
+            + (f", peak reserved {reserved:.3f} GiB" if reserved is not None and not math.isnan(reserved) else ""))
         # Each variant is measured alone: the last one's graphs and caches are gone before the next.
         del policy, run
         _release(device)
@@ -280,16 +283,35 @@ def main(argv=None) -> int:
                              "one scoring launch per layer)")
     parser.add_argument("--json", default=None, help="write the figures here")
     args = parser.parse_args(argv)
-    args.backends = tuple(b.strip() for b in args.backends.split(","))
+    args.backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
+    known = tuple(dict.fromkeys(backend for _, _, backend in VARIANTS))
+    unknown = [b for b in args.backends if b not in known]
+    if unknown or not args.backends:
+        parser.error(f"--backends: expected a comma-separated subset of {','.join(known)}, got {args.backends!r}")
+    args.preset_list = tuple(n.strip() for n in args.presets.split(",") if n.strip())
+    missing = [n for n in args.preset_list if n not in preset_names()]
+    if missing or not args.preset_list:
+        parser.error(f"--presets: {f'unknown {missing}' if missing else 'none given'}; "
+                     f"known: {', '.join(preset_names())}")
+    try:
+        check_writable(args.json, "--json")
+    except ValueError as err:
+        parser.error(str(err))
     if args.scoring_group_bytes < 0:
         parser.error(f"--scoring-group-bytes must be >= 0, got {args.scoring_group_bytes}")
     if args.runs < 1 or args.warmup < 0:
         parser.error(f"--runs must be >= 1 and --warmup >= 0, got {args.runs} and {args.warmup}")
-    device = torch.device(args.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda but no GPU is visible; use --device cpu for a smoke run")
+    try:
+        device = parse_device(args.device)
+    except ValueError as err:
+        parser.error(f"{err}; use --device cpu for a smoke run")
     if device.type != "cuda":
+        dropped = [b for b in args.backends if "graphs" in b]
         args.backends = tuple(b for b in args.backends if "graphs" not in b)
+        if dropped:
+            log(f"--device {device}: leaving out {', '.join(dropped)} (CUDA graphs need a GPU)")
+        if not args.backends:
+            parser.error(f"--backends {','.join(dropped)}: every one needs CUDA graphs, which need a GPU")
     meta = dict(date=time.strftime("%Y-%m-%d"), torch=torch.__version__, sparse_wam_rt=swr.__version__,
                 device=torch.cuda.get_device_name() if device.type == "cuda" else platform.processor() or "cpu",
                 dtype=args.dtype, warmup=args.warmup, runs=args.runs, command=" ".join(sys.argv),
@@ -302,8 +324,8 @@ def main(argv=None) -> int:
             with open(args.json, "w") as fh:
                 json.dump(dict(meta=meta, presets=rows + ([partial] if partial else [])), fh, indent=2)
 
-    for name in args.presets.split(","):
-        rows.append(bench_preset(name.strip(), args, device, DTYPES[args.dtype], on_update=save))
+    for name in args.preset_list:
+        rows.append(bench_preset(name, args, device, DTYPES[args.dtype], on_update=save))
         save()
     print_table(rows)
     if args.json:

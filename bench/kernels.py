@@ -44,6 +44,7 @@ import torch.nn.functional as tnf
 
 import sparse_wam_rt as swr
 from sparse_wam_rt import reference as ref
+from sparse_wam_rt.cli import check_writable
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
 PRESETS = {
@@ -362,6 +363,15 @@ def main(argv=None):
         ap.error(f"--sections: expected a subset of {','.join(SECTIONS)}, got {args.sections!r}")
     if args.scoring_group_bytes < 0:
         ap.error(f"--scoring-group-bytes must be >= 0, got {args.scoring_group_bytes}")
+    try:
+        check_writable(args.json, "--json")
+    except ValueError as err:
+        ap.error(str(err))
+    if args.device != "cuda" and "chunk" in sections:
+        print("# --sections chunk: left out on the CPU (it compares with a CUDA dense forward)", file=sys.stderr)
+        sections.discard("chunk")
+        if not sections:
+            ap.error("--sections chunk needs --device cuda")
     device = torch.device(args.device)
     if device.type == "cuda" and not (torch.cuda.is_available() and swr.cuda_kernels_built()):
         sys.exit("--device cuda needs a GPU and a build with the CUDA kernels")
@@ -508,9 +518,7 @@ def main(argv=None):
     # pack and one merge of the future tokens at D = hidden. Timed as a CUDA graph
     # replay (L2 flushed before each replay, not between layers) and eagerly.
     chunk = []
-    for name, c in PRESETS.items() if "chunk" in sections else ():
-        if device.type != "cuda":  # nothing to compare with on the CPU (no dense forward there)
-            break
+    for name, c in PRESETS.items() if "chunk" in sections else ():  # CUDA only (main() drops it elsewhere)
         B, F, Ns, L, T = c["B"], c["F"], c["Ns"], c["L"], c["T"]
         hidden, N, M = c["Nh"] * c["d"], F * Ns, F * (c["Kc"] + c["Ks"])
         work, profiler, layers = pilot_chunk_work(c, device)

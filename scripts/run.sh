@@ -9,10 +9,15 @@
 # reused from the base interpreter when it has one (the venv then sees system
 # site-packages), else the CPU build torch==2.13.0 is installed; then build
 # tools, test tools, and the extension itself (pip --no-build-isolation).
+# Without a job name it runs the tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 job="${1:-test}"
 shift || true
+case "$job" in  # before the set-up, which takes minutes on a fresh machine
+  test|demo|bench) ;;
+  *) echo "unknown job '$job' (expected test, demo or bench)" >&2; exit 2 ;;
+esac
 
 PY="${PYTHON:-python3}"
 VENV="${SWR_VENV:-.venv}"

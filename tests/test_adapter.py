@@ -419,3 +419,17 @@ def test_a_model_mask_passed_through_the_router_compiles_whole():
     got = policy.sample(obs, noise=noise)
     assert torch.equal(got.selection, want.selection) and rel_err(got.actions, want.actions) < 1e-5
     assert {k: r.fell_back for k, r in policy.engine.runners.items()} == {"full": {}, "sparse": {}}
+
+
+def test_attention_spec_refuses_bad_geometry():
+    from sparse_wam_rt.adapters import AttentionSpec
+
+    assert AttentionSpec(2, 4, 2, 8).softmax_scale == 8 ** -0.5
+    assert AttentionSpec(2, 4, 2, 8, scale=0.5).softmax_scale == 0.5
+    for kw, match in [(dict(num_layers=0), "AttentionSpec.num_layers must be a positive int, got 0"),
+                      (dict(head_dim=True), "AttentionSpec.head_dim must be a positive int, got True"),
+                      (dict(num_kv_heads=3), "num_heads=4 must be a multiple of num_kv_heads=3"),
+                      (dict(scale=-0.1), r"AttentionSpec.scale must be None or a finite float > 0, got -0.1"),
+                      (dict(scale=float("nan")), r"AttentionSpec.scale must be None or a finite float > 0, got nan")]:
+        with pytest.raises(ValueError, match=match):
+            AttentionSpec(**{**dict(num_layers=2, num_heads=4, num_kv_heads=2, head_dim=8), **kw})

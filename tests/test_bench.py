@@ -162,3 +162,27 @@ def test_pilot_chunk_work_scores_grouped_layers_alike(kernels, monkeypatch):
     grouped = work()
     assert batches == [2, 2, 1]
     assert per_layer.shape == (1, 2, 8) and torch.equal(grouped, per_layer)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--backends", "foo"], "--backends: expected a comma-separated subset of"),
+    (["--device", "cpu", "--backends", "graphs,compile+graphs"], "every one needs CUDA graphs, which need a GPU"),
+    (["--presets", "tiny,nope"], "--presets: unknown ['nope']; known:"),
+    (["--presets", ","], "--presets: none given"),
+    (["--device", "foo"], "--device: expected cpu, cuda or cuda:N, got 'foo'"),
+    (["--device", "cpu", "--json", "/nonexistent/e2e.json"], "the folder /nonexistent does not exist"),
+])
+def test_e2e_rejects_bad_arguments_before_running(argv, message, capsys):
+    e2e = _load(ROOT / "bench" / "e2e.py", "bench_e2e")
+    with pytest.raises(SystemExit) as exc:
+        e2e.main(["--presets", "tiny", *argv] if "--presets" not in argv else argv)
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_kernels_rejects_an_unwritable_json_and_a_cpu_only_chunk_section(kernels, capsys):
+    for argv, message in ((["--json", "/nonexistent/k.json"], "the folder /nonexistent does not exist"),
+                          (["--sections", "chunk"], "--sections chunk needs --device cuda")):
+        with pytest.raises(SystemExit) as exc:
+            kernels.main(["--device", "cpu", *argv])
+        assert exc.value.code == 2 and message in capsys.readouterr().err

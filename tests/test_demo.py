@@ -113,3 +113,31 @@ def test_demo_on_cuda_bf16(tmp_path):
     assert rc == 0
     r = json.loads(out_json.read_text())
     assert r["device"] == "cuda" and r["speedup"] > 0 and r["action_rel_err"] < 0.2
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--device", "foo"], "--device: expected cpu, cuda or cuda:N, got 'foo'"),
+    (["--device", "meta"], "--device: expected cpu, cuda or cuda:N, got 'meta'"),
+    (["--json", "/nonexistent/figures.json"], "--json /nonexistent/figures.json: the folder /nonexistent does not exist"),
+    (["--heatmap", "/nonexistent/h.png"], "--heatmap /nonexistent/h.png: the folder /nonexistent does not exist"),
+])
+def test_demo_rejects_a_bad_device_or_output_path_before_running(argv, message, capsys, monkeypatch):
+    monkeypatch.setattr("sparse_wam_rt.models.presets.build_model",
+                        lambda *a, **k: (_ for _ in ()).throw(AssertionError("built a model")))
+    assert cli.main(["demo", "--progress", "off", *argv]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_demo_refuses_a_preset_that_cannot_fit_in_host_memory(capsys, monkeypatch):
+    monkeypatch.setattr(cli, "_physical_memory", lambda: 4 << 30)
+    monkeypatch.setattr("sparse_wam_rt.models.presets.build_model",
+                        lambda *a, **k: (_ for _ in ()).throw(AssertionError("built a model")))
+    assert cli.main(["demo", "--preset", "cosmos3-edge", "--progress", "off"]) == 2
+    err = capsys.readouterr().err
+    assert "--preset cosmos3-edge: its" in err and "this machine has 4.0 GiB: add --scaled" in err
+
+
+def test_demo_rejects_an_empty_full_steps_list(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["demo", "--full-steps", ","])
+    assert "expected at least one step number, got ','" in capsys.readouterr().err

@@ -729,6 +729,11 @@ def test_engine_level_bad_inputs_name_what_is_wrong():
         policy.sample(inputs, noise=(x_f, x_a[:, 1:]))
     with pytest.raises(ValueError, match="mode must be one of"):
         policy.engine.run_chunk(inputs, (x_f, x_a), mode="fast")
+    with pytest.raises(TypeError, match="generator must be a torch.Generator, got int"):
+        policy.sample(inputs, generator=3)
+    empty = WAMInputs(*(t[:0] if isinstance(t, torch.Tensor) else t for t in vars(inputs).values()))
+    with pytest.raises(ValueError, match="conditions have batch 0: a chunk needs at least one sample"):
+        policy.sample(empty)
 
 
 def test_an_adapter_that_breaks_its_contract_is_named(monkeypatch):

@@ -440,6 +440,12 @@ def test_scores_bad_scale_and_empty_queries():
     a = _scores_args()
     with pytest.raises(TypeError, match="scale must be a float or None, got str"):
         swr.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"], scale="0.3")
+    with pytest.raises(TypeError, match="scale must be a float or None, got bool"):
+        swr.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"], scale=True)
+    for bad in (float("nan"), float("inf"), -1.0, 0):
+        with pytest.raises(ValueError, match=rf"scale must be finite and > 0 \(a softmax scale, d \*\* -0.5 by "
+                                             rf"default\), got {bad}"):
+            swr.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"], scale=bad)
     with pytest.raises(TypeError, match=r"alpha must have dtype in \(float32, float16, bfloat16\), got float64"):
         swr.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"].double())
     empty = _scores_args(q_act=torch.randn(2, 4, 8, 0), k_fut=torch.randn(2, 2, 20, 0))
@@ -564,6 +570,8 @@ def test_compiled_ops_check_their_arguments_too():
         torch.ops.sparse_wam_rt.pack_tokens(torch.randn(2, 5, 3), torch.tensor([[0, 7]] * 2))
     with pytest.raises(RuntimeError, match="row 1 repeats 2"):  # rows are copied in parallel: no repeats
         torch.ops.sparse_wam_rt.scatter_merge_(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.tensor([[0, 1], [2, 2]]))
+    with pytest.raises(RuntimeError, match="row 0 repeats 3"):  # the functional merge on the CPU too
+        swr.scatter_merge(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.tensor([[3, 3], [0, 1]]), check_index=False)
     with pytest.raises(RuntimeError, match="core \\+ anchors = 5 \\+ 6 exceeds Ns = 10"):
         torch.ops.sparse_wam_rt.select_tokens(torch.rand(1, 2, 3, 10), 5, 6, 6, 1.0)
     with pytest.raises(RuntimeError, match="exceeds Ns = 10"):  # a sum past int64's range is refused too

@@ -1,7 +1,7 @@
 // CPU kernels of pack_tokens and scatter_merge (functional and in place): row
 // gathers and scatters of (B, N, D) tensors, any float dtype, int32 or int64
-// indices. Indices are range-checked (and, for the in-place scatter, checked
-// distinct) before any row is touched.
+// indices. Indices are range-checked (and, for the scatters, checked distinct
+// per row) before any row is touched.
 #include <ATen/core/Tensor.h>
 #include <ATen/Dispatch.h>
 #include <ATen/ops/empty.h>
@@ -23,6 +23,26 @@ void check_rows_in_range(const at::Tensor& index, int64_t rows) {
   for (int64_t i = 0; i < index.numel(); ++i)
     TORCH_CHECK(ip[i] >= 0 && ip[i] < rows, "index[", i / index.size(1), ", ", i % index.size(1),
                 "] = ", static_cast<int64_t>(ip[i]), " is outside [0, ", rows, ")");
+}
+
+// A repeated target row would race in the parallel copies of the in-place
+// merge and leave the functional merge's row to the order of its writes; the
+// CPU checks for it always (one pass over the index), the GPU where the
+// wrapper's check_index asks.
+template <typename index_t>
+void check_rows_distinct(const at::Tensor& index, int64_t rows) {
+  const index_t* ip = index.data_ptr<index_t>();
+  const int64_t B = index.size(0), M = index.size(1);
+  std::vector<char> hit(rows);
+  for (int64_t b = 0; b < B; ++b) {
+    std::fill(hit.begin(), hit.end(), 0);
+    for (int64_t m = 0; m < M; ++m) {
+      char& h = hit[ip[b * M + m]];
+      TORCH_CHECK(!h, "index must hold distinct values in each row; row ", b, " repeats ",
+                  static_cast<int64_t>(ip[b * M + m]));
+      h = 1;
+    }
+  }
 }
 
 // Copies rows src[b, from(b, m)] -> dst[b, to(b, m)] for every (b, m); src and
@@ -73,6 +93,7 @@ at::Tensor scatter_merge_cpu(const at::Tensor& packed, const at::Tensor& cached,
   std::vector<int64_t> source(B * N, -1);
   AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_merge_cpu", [&] {
     check_rows_in_range<index_t>(idx, N);
+    check_rows_distinct<index_t>(idx, N);
     const index_t* ip = idx.data_ptr<index_t>();
     for (int64_t b = 0; b < B; ++b)
       for (int64_t m = 0; m < M; ++m) source[b * N + ip[b * M + m]] = m;
@@ -104,18 +125,8 @@ void scatter_merge_inplace_cpu(const at::Tensor& packed, const at::Tensor& cache
   const int64_t row_bytes = cached.size(2) * cached.element_size();
   AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_merge_inplace_cpu", [&] {
     check_rows_in_range<index_t>(idx, N);
+    check_rows_distinct<index_t>(idx, N);
     const index_t* ip = idx.data_ptr<index_t>();
-    // Distinct per row: rows are copied in parallel, so a repeated target would race.
-    std::vector<char> hit(N);
-    for (int64_t b = 0; b < B; ++b) {
-      std::fill(hit.begin(), hit.end(), 0);
-      for (int64_t m = 0; m < M; ++m) {
-        char& h = hit[ip[b * M + m]];
-        TORCH_CHECK(!h, "index must hold distinct values in each row; row ", b, " repeats ",
-                    static_cast<int64_t>(ip[b * M + m]));
-        h = 1;
-      }
-    }
     if (!contiguous) return;
     copy_rows<index_t>(
         static_cast<const char*>(src.data_ptr()), M, static_cast<char*>(cached.data_ptr()), N, B, M,

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import sys
 import time
@@ -56,9 +57,58 @@ class Progress:
 
 def _int_list(text: str) -> tuple[int, ...]:
     try:
-        return tuple(int(x) for x in text.split(",") if x.strip())
+        steps = tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated step numbers, got {text!r}") from None
+    if not steps:
+        raise argparse.ArgumentTypeError(f"expected at least one step number, got {text!r}")
+    return steps
+
+
+def parse_device(text: str, flag: str = "--device") -> torch.device:
+    """A CPU or CUDA device from a command-line value; ``ValueError`` naming ``flag`` otherwise."""
+    try:
+        device = torch.device(text)
+    except RuntimeError:
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
+        raise ValueError(f"{flag}: expected cpu, cuda or cuda:N, got {text!r}")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{flag} {text}: no CUDA device is available")
+    return device
+
+
+def check_writable(path: str | None, flag: str) -> None:
+    """Refuses, before a long run, an output path whose folder is missing or read-only."""
+    if not path:
+        return
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"{flag} {path}: the folder {folder} does not exist")
+    if not os.access(folder, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
+        raise ValueError(f"{flag} {path}: not writable")
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _check_fits_in_host_memory(cfg, flag: str) -> None:
+    """On the CPU, refuses a preset whose weights alone would not fit in memory
+    (build_model draws them in float32, then casts them one at a time)."""
+    from .models.wam import JointWAM
+
+    with torch.device("meta"):
+        params = sum(p.numel() for p in JointWAM(cfg).parameters())
+    need = params * 4
+    have = _physical_memory()
+    if have is not None and need > 0.8 * have:
+        raise ValueError(f"{flag} {cfg.name}: its {params / 1e9:.2f} B weights take {need / 2**30:.1f} GiB to build "
+                         f"(drawn in float32), this machine has {have / 2**30:.1f} GiB: add --scaled (the same "
+                         "layout, narrower and shallower) or use --device cuda")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -154,9 +204,9 @@ def run_demo(args) -> dict:
     from .pilot.policy import enable
     from .pilot.schedule import SamplerConfig
 
-    device, dtype = torch.device(args.device), _DTYPES[args.dtype]
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"--device {args.device}: no CUDA device is available")
+    device, dtype = parse_device(args.device), _DTYPES[args.dtype]
+    check_writable(args.json, "--json")
+    check_writable(args.heatmap, "--heatmap")
     on_gpu = device.type == "cuda"
     args.chunks = args.chunks if args.chunks is not None else (30 if on_gpu else 5)
     args.warmup = args.warmup if args.warmup is not None else (5 if on_gpu else 1)
@@ -168,11 +218,13 @@ def run_demo(args) -> dict:
     cfg = get_preset(args.preset)
     if args.scaled:
         cfg = scaled_down(cfg)
+    if device.type == "cpu":
+        _check_fits_in_host_memory(cfg, "--preset")
     sampler = SamplerConfig(num_steps=cfg.num_steps if args.steps is None else args.steps, shift=cfg.shift,
                             guidance_scale=cfg.guidance_scale)
     sparse = _sparse_config(args, cfg, args.preset)
     model = build_model(cfg, seed=args.seed, device=device, dtype=dtype)
-    policy = enable(model, sparse, sampler=sampler)  # validates everything before any compute
+    policy = enable(model, sparse, sampler=sampler)  # validates the settings before any compute
 
     chunks = []
     for i in range(args.chunks):

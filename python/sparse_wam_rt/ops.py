@@ -10,13 +10,16 @@ The same checks run inside the fake (meta) kernels registered at the end of
 this module, so that ``torch.compile(fullgraph=True)`` traces through the
 ops and reports bad shapes at trace time.
 
-Shapes follow ``ALGORITHM.md``: B batch, Nh/Nkv query/kv heads, H action
+Shapes follow ``ALGORITHM.md`` (the team's contract; its formulas are
+written out in :mod:`sparse_wam_rt.reference`): B batch, Nh/Nkv query/kv heads, H action
 tokens, d head dim, F future frames, Ns tokens per frame, G = H / F queries
 per frame, L layers. Floating inputs may be float32, float16 or bfloat16;
 arithmetic is float32 (float64 inside selection).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -101,8 +104,10 @@ def _check_scores_args(q_act, k_fut, lse, alpha, scale, visible) -> tuple[int, i
         raise ValueError(f"k_fut dim 2 (F*Ns) = {FNs} must be a positive multiple of F={F}")
     if visible is not None and tuple(visible.shape) != (H, FNs):
         raise ValueError(f"visible must have shape (H, F*Ns) = {(H, FNs)}, got {tuple(visible.shape)}")
-    if scale is not None and not isinstance(scale, (int, float)):
+    if scale is not None and (isinstance(scale, bool) or not isinstance(scale, (int, float))):
         raise TypeError(f"scale must be a float or None, got {type(scale).__name__}")
+    if scale is not None and not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be finite and > 0 (a softmax scale, d ** -0.5 by default), got {scale}")
     if min(B, Nh, H, d) < 1:
         raise ValueError(f"q_act must have no empty dimension, got shape {tuple(q_act.shape)}")
     return B, F, FNs // F
@@ -303,7 +308,10 @@ def scatter_merge(packed, cached, index, *, check_index: bool = True) -> torch.T
     Args:
         packed: (B, M, D) float32/float16/bfloat16.
         cached: (B, N, D), same dtype; not modified.
-        index: (B, M) int64 or int32, distinct values in [0, N) per row.
+        index: (B, M) int64 or int32, distinct values in [0, N) per row. The
+            CPU kernel always checks both; on the GPU, ``check_index`` does,
+            and without it an out-of-range value is ignored and a row that a
+            repeated value targets takes the packed row of the largest m.
         check_index: verify range and distinctness in eager mode (one device
             read on the GPU); see ``pack_tokens``.
 
@@ -327,7 +335,9 @@ def scatter_merge_(packed, cached, index, *, check_index: bool = True) -> torch.
     the functional merge writes all N rows of a new tensor.
 
     Args:
-        packed: (B, M, D) float32/float16/bfloat16; must not overlap cached.
+        packed: (B, M, D) float32/float16/bfloat16. It may share memory
+            with cached (say, a view of it): it is then copied first, so the
+            merge reads it as it was before the call.
         cached: (B, N, D), same dtype; modified in place (any strides).
         index: (B, M) int64 or int32, distinct values in [0, N) per row. The
             CPU kernel always checks both; on the GPU, ``check_index`` does

@@ -36,6 +36,7 @@ order, actions (B, H, A).
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
@@ -73,6 +74,9 @@ class AttentionSpec:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"AttentionSpec.{name} must be a positive int, got {v!r}")
+        if self.scale is not None and (isinstance(self.scale, bool) or not isinstance(self.scale, (int, float))
+                                       or not (math.isfinite(self.scale) and self.scale > 0)):
+            raise ValueError(f"AttentionSpec.scale must be None or a finite float > 0, got {self.scale!r}")
         if self.num_heads % self.num_kv_heads:
             raise ValueError(f"AttentionSpec: num_heads={self.num_heads} must be a multiple of "
                              f"num_kv_heads={self.num_kv_heads}")

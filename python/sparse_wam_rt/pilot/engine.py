@@ -683,7 +683,11 @@ class PilotEngine:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         resolve_backend(self.config.backend, self.adapter.device)  # fail before any compute
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
         batch = self.adapter.batch_size(conditions)
+        if batch < 1:
+            raise ValueError(f"conditions have batch {batch}: a chunk needs at least one sample")
         x_f, x_a = self._check_noise(noise if noise is not None else self.initial_noise(batch, generator), batch)
         branches = self.sampler.branches
         self.static_buffers.new_epoch()  # a new chunk: its context is copied in once

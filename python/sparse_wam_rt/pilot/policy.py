@@ -58,7 +58,9 @@ class SparseWAMPolicy:
             conditions: the model's conditions (``WAMInputs`` for the
                 reference models), batch B.
             noise: optional initial ``(x_future (B, F*Ns, C), x_action (B, H, A))``.
-            generator: CPU generator for the initial noise when ``noise`` is None.
+            generator: CPU generator for the initial noise when ``noise`` is
+                None; with neither, torch's global generator draws it, so
+                two calls start from different noise.
             sparse: ``False`` runs the dense baseline on the same inputs.
             trace: keep per-step records in ``output.chunk.records``.
         """
@@ -117,7 +119,9 @@ def enable(model, config: SparseConfig | None = None, *, adapter: WAMAdapter | N
 
     Every setting is validated against the model's layout here, before any
     compute: an invalid one raises ``ValueError`` naming the argument with
-    the expected and the actual value.
+    the expected and the actual value. The backend is checked against the
+    model's device at each chunk, before its compute (the model may be
+    moved after ``enable``).
     """
     adapter = _resolve_adapter(model, adapter)
     if config is None:
