@@ -325,6 +325,8 @@ def main(argv=None) -> int:
     try:
         args.handler(args)
     except (ValueError, TypeError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        if os.environ.get("SPARSE_WAM_RT_DEBUG"):
+            raise  # the traceback, for an error that is not about the arguments
+        print(f"error: {err}\n(SPARSE_WAM_RT_DEBUG=1 shows where it was raised)", file=sys.stderr)
         return 2
     return 0
