@@ -1,13 +1,18 @@
 // Argument checks shared by the CPU and CUDA entry points. The Python wrappers
 // (ops.py) give the friendlier messages; these guard direct torch.ops calls so
 // that no kernel ever reads or writes out of bounds. Metadata only: no check
-// here touches tensor data.
+// here touches tensor data. So index *values* (in range, distinct) are checked
+// by the CPU kernels and by the wrappers' check_index, not here: a direct
+// torch.ops call on the GPU gets the kernels' documented out-of-range and
+// repeated-index behaviour (packing.cuh), never an out-of-bounds access.
 #pragma once
 
 #include <ATen/MemoryOverlap.h>
 #include <ATen/core/Tensor.h>
 #include <c10/util/Exception.h>
 #include <c10/util/Optional.h>
+
+#include <cmath>
 
 namespace sparse_wam_rt {
 
@@ -34,8 +39,9 @@ struct ScoreDims {
 };
 
 inline ScoreDims check_scores_args(const at::Tensor& q_act, const at::Tensor& k_fut,
-                                   const at::Tensor& lse, const at::Tensor& alpha,
+                                   const at::Tensor& lse, const at::Tensor& alpha, double scale,
                                    const std::optional<at::Tensor>& visible) {
+  TORCH_CHECK(std::isfinite(scale) && scale > 0, "scale must be finite and > 0, got ", scale);
   check_float_tensor("q_act", q_act, 4);
   check_float_tensor("k_fut", k_fut, 4);
   TORCH_CHECK(lse.dim() == 3, "lse must have 3 dims, got shape ", lse.sizes());

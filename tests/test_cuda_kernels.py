@@ -74,6 +74,20 @@ def test_scores_vs_float64_attention(g, dtype, d, Nh, Nkv):
 
 
 @pytest.mark.parametrize("dtype", FLOATS)
+def test_scores_an_infinite_key_scores_zero_as_on_the_cpu(g, dtype):
+    # 4 query rows per kv head: the tensor-core tile's 12 padding rows meet the
+    # -inf key too (0 * -inf), and must add nothing to its column.
+    inp = scoring_inputs(g, B=1, Nh=2, Nkv=2, H=8, d=64, F=2, Ns=33, obs=5, dtype=dtype)
+    q, k = inp["q_act"].clone(), inp["k_fut"].clone()
+    q[:, 0, :, 0] = q[:, 0, :, 0].abs() + 0.25  # every query of kv head 0 gives that key a -inf logit
+    k[0, 0, 7, 0] = float("-inf")
+    inp = {**inp, "q_act": q, "k_fut": k}
+    expected = swr.action_future_scores(q, k, inp["lse"], inp["alpha"])  # the CPU kernel
+    assert torch.isfinite(expected).all()
+    torch.testing.assert_close(scores_cuda(inp), expected, rtol=2e-5, atol=1e-8)
+
+
+@pytest.mark.parametrize("dtype", FLOATS)
 @pytest.mark.parametrize("H,F", [(32, 8), (32, 2), (32, 32), (12, 3)])
 @pytest.mark.parametrize("with_visible", [False, True])
 def test_scores_group_shapes(g, dtype, H, F, with_visible):

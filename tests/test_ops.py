@@ -579,6 +579,9 @@ def test_compiled_ops_check_their_arguments_too():
     with pytest.raises(RuntimeError, match="H=8 must be divisible by F=3"):
         torch.ops.sparse_wam_rt.action_future_scores(torch.randn(1, 2, 8, 4), torch.randn(1, 2, 9, 4),
                                                      torch.randn(1, 2, 8), torch.ones(3, 2), 0.5, None)
+    with pytest.raises(RuntimeError, match="scale must be finite and > 0, got nan"):
+        torch.ops.sparse_wam_rt.action_future_scores(torch.randn(1, 2, 8, 4), torch.randn(1, 2, 8, 4),
+                                                     torch.randn(1, 2, 8), torch.ones(2, 4), float("nan"), None)
     with pytest.raises(RuntimeError, match="lse must be float32, got Half"):
         torch.ops.sparse_wam_rt.action_future_scores(torch.randn(1, 2, 8, 4), torch.randn(1, 2, 8, 4),
                                                      torch.randn(1, 2, 8).half(), torch.ones(2, 4) / 4, 0.5, None)

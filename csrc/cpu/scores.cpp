@@ -183,7 +183,7 @@ void score_items(const ScoreDims& s, const TileTask& common, const T* k, int64_t
 at::Tensor action_future_scores_cpu(const at::Tensor& q_act, const at::Tensor& k_fut,
                                     const at::Tensor& lse, const at::Tensor& alpha,
                                     double scale, const std::optional<at::Tensor>& visible) {
-  const ScoreDims s = check_scores_args(q_act, k_fut, lse, alpha, visible);
+  const ScoreDims s = check_scores_args(q_act, k_fut, lse, alpha, scale, visible);
   // The queries are few (B*Nh*H rows): one float32 copy. The keys are read in
   // place, tile by tile; only a unit stride along d is needed.
   const at::Tensor q = q_act.to(at::kFloat).contiguous();

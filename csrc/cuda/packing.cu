@@ -94,6 +94,8 @@ void launch_row_copy(const char* op, const at::Tensor& x, const at::Tensor& inde
   const int64_t B = x.size(0), N = x.size(1), D = x.size(2), M = index.size(1);
   TORCH_CHECK(N <= std::numeric_limits<int>::max() && M <= std::numeric_limits<int>::max(), op,
               " (CUDA): too many rows");
+  TORCH_CHECK(B <= std::numeric_limits<int>::max(), op, " (CUDA): batch B = ", B,
+              " exceeds 2^31 - 1 (the kernel's sample index is an int)");
   const at::Tensor idx = index.contiguous();
   const int64_t elem = x.element_size();
   const int unit = copy_unit(D * elem, {&x, &rows});
@@ -158,8 +160,10 @@ at::Tensor scatter_merge_cuda(const at::Tensor& packed, const at::Tensor& cached
   const int64_t B = cached.size(0), N = cached.size(1), D = cached.size(2), M = index.size(1);
   // The index scan steps m by kThreads * kScanUnroll in int arithmetic: keep M below that margin.
   TORCH_CHECK(N <= std::numeric_limits<int>::max() &&
-                  M <= std::numeric_limits<int>::max() - 2 * kThreads * cuda::kScanUnroll && B <= 65535,
+                  M <= std::numeric_limits<int>::max() - 2 * kThreads * cuda::kScanUnroll,
               "scatter_merge (CUDA): too many rows");
+  TORCH_CHECK(B <= 65535, "scatter_merge (CUDA): batch B = ", B,
+              " exceeds 65535 (one grid row per sample); scatter_merge_ or a split batch has no such limit");
   at::Tensor out = at::empty({B, N, D}, cached.options().memory_format(at::MemoryFormat::Contiguous));
   if (out.numel() == 0) return out;
   const at::Tensor ps = packed.stride(2) == 1 ? packed : packed.contiguous();

@@ -78,7 +78,7 @@ bool strides_multiple_of(const at::Tensor& t, int64_t m) {
 at::Tensor action_future_scores_cuda(const at::Tensor& q_act, const at::Tensor& k_fut,
                                      const at::Tensor& lse, const at::Tensor& alpha,
                                      double scale, const std::optional<at::Tensor>& visible) {
-  const ScoreDims s = check_scores_args(q_act, k_fut, lse, alpha, visible);
+  const ScoreDims s = check_scores_args(q_act, k_fut, lse, alpha, scale, visible);
   cuda::check_cuda_tensor("q_act", q_act);
   TORCH_CHECK(s.d <= 256, "action_future_scores (CUDA): head dim d = ", s.d,
               " is not supported (at most 256)");

@@ -133,11 +133,13 @@ __global__ void __launch_bounds__(MAXT, 1) scores_mma_kernel(const ScoreParams p
         // A fragments and per-row epilogue constants for rows gid and gid+8.
         uint4 qa[2][NCHUNK];
         float lse2[2], w[2];
+        bool live[2];  // rows past p.rows pad the tile: their zero queries meet an inf key as NaN
         const uint8_t* vrow[2];
 #pragma unroll
         for (int hf = 0; hf < 2; ++hf) {
           const int r = mt * 16 + gid + 8 * hf;
           const bool valid = r < p.rows;
+          live[hf] = valid;
           int h = 0, qi = 0;
           if (valid) row_to_query(p, kv, r, f, h, qi);
           const uint16_t* qrow = qg + h * p.q_sh + qi * p.q_sl;
@@ -185,8 +187,10 @@ __global__ void __launch_bounds__(MAXT, 1) scores_mma_kernel(const ScoreParams p
 #pragma unroll
             for (int e = 0; e < 2; ++e) {
               const int jc = jr + nt * 8 + 2 * tig + e;
-              float v0 = w[0] * exp2f(fmaf(acc[nt][e], p.scale_log2e, -lse2[0]));
-              float v1 = w[1] * exp2f(fmaf(acc[nt][2 + e], p.scale_log2e, -lse2[1]));
+              // A padding row adds nothing, whatever its accumulator holds (0 * inf
+              // keys is NaN): selected away, not multiplied by its zero weight.
+              float v0 = live[0] ? w[0] * exp2f(fmaf(acc[nt][e], p.scale_log2e, -lse2[0])) : 0.f;
+              float v1 = live[1] ? w[1] * exp2f(fmaf(acc[nt][2 + e], p.scale_log2e, -lse2[1])) : 0.f;
               if (p.vis) {
                 const bool in = jc < p.Ns;
                 v0 = (vrow[0] && in && vrow[0][jc]) ? v0 : 0.f;
