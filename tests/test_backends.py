@@ -454,3 +454,69 @@ def test_graph_runners_fill_shared_buffers_once_per_chunk():
                                             step.inputs(x_f, x_a, sigmas[1], cached)[4:]) if a is not b)
         assert 0 < new_objects < len(step2.context_tensors()) + 1
         assert bank.copies - before == step.per_step_inputs + new_objects
+
+
+# -- what the recorded steps depend on -------------------------------------------------------
+
+def test_weight_addresses_see_replaced_moved_and_cast_weights_only():
+    from sparse_wam_rt.pilot.graphs import WeightAddresses
+
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.LayerNorm(4))
+    watch = WeightAddresses(model)
+    assert not watch.moved()  # the first call records
+    with torch.no_grad():
+        model[0].weight.copy_(torch.randn(4, 3))  # in place: the recorded graphs read the new values
+    model.load_state_dict({k: v.clone() for k, v in model.state_dict().items()})
+    torch.nn.Linear(2, 2)  # another module's registrations do not concern this one
+    assert not watch.moved()
+    model[0].weight = torch.nn.Parameter(torch.randn(4, 3))
+    assert watch.moved() and not watch.moved()
+    model.double()  # new storage under the same Parameter objects
+    assert watch.moved()
+    model[1] = torch.nn.Identity()  # a submodule swapped
+    assert watch.moved() and not watch.moved()
+
+
+def test_replaced_weights_are_recorded_again_on_the_graphs_path(monkeypatch):
+    # A CUDA graph would replay the old weights' addresses: the engine notices
+    # and records its steps again, with a warning, and the chunk is the new
+    # weights' (against an eager policy over a copy of the changed model).
+    take_the_graphs_path_on_the_cpu(monkeypatch)
+    policy = make_policy("tiny", seed=3)
+    inputs, noise = inputs_and_noise(policy, batch=1)
+    policy.sample(inputs, noise=noise)
+    runners = dict(policy.engine.runners)
+    assert runners
+    policy.sample(inputs, noise=noise)  # nothing changed: the same runners, no warning
+    assert policy.engine.runners == runners
+    layer = next(m for m in policy.model.modules() if isinstance(m, torch.nn.Linear))
+    layer.weight = torch.nn.Parameter(layer.weight.detach() * 1.5)
+    with pytest.warns(RuntimeWarning, match="parameters or buffers were replaced, moved or cast since this policy "
+                                            "recorded its CUDA graphs; recording them again"):
+        got = policy.sample(inputs, noise=noise)
+    assert all(policy.engine.runners[k] is not r for k, r in runners.items() if k in policy.engine.runners)
+    monkeypatch.undo()
+    import copy
+    fresh = make_policy("tiny", seed=3)
+    fresh.engine.adapter.model.load_state_dict(copy.deepcopy(policy.model.state_dict()))
+    want = fresh.sample(inputs, noise=noise)
+    assert torch.equal(got.selection, want.selection) and rel_err(got.actions, want.actions) < 1e-6
+
+
+def test_settings_that_shape_the_engine_cannot_change_after_enable():
+    policy = make_policy("tiny")
+    engine = policy.engine
+    for change in (dict(cv_penalty=5.0), dict(informative_layers=1), dict(full_steps=(0, 1)), dict(keep_scores=True)):
+        name, value = next(iter(change.items()))
+        with pytest.raises(ValueError, match=rf"SparseConfig.{name} cannot change after enable\(\) .* call enable\(\) "
+                                             r"again with the new config \(only backend may change\)"):
+            policy.config = policy.config.replace(**change)
+    assert engine.config.cv_penalty == 1.0
+    policy.config = policy.config.replace(backend="eager")  # how steps run: fine
+    assert engine.config.backend == "eager" and policy.config is engine.config
+    with pytest.raises(AttributeError, match="the sampler cannot change after enable"):
+        engine.sampler = engine.sampler
+    with pytest.raises(AttributeError):
+        policy.sampler = engine.sampler
+    with pytest.raises(TypeError, match="config must be a SparseConfig, got dict"):
+        engine.config = {}

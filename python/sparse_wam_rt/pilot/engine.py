@@ -29,6 +29,7 @@ size of its largest step, as the dense baseline does.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import warnings
 import weakref
 from dataclasses import dataclass, field
@@ -40,7 +41,7 @@ from .. import ops
 from ..adapters.base import TokenContext, WAMAdapter
 from .attention import LayoutAttention
 from .config import SparseConfig
-from .graphs import StaticBuffers, StaticStep, TensorTree, compile_step, resolve_backend
+from .graphs import StaticBuffers, StaticStep, TensorTree, WeightAddresses, compile_step, resolve_backend
 from .packing import PackPlan, check_context, pack_context
 from .profiling import ScoreProfiler
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
@@ -520,8 +521,14 @@ class PilotEngine:
         sampler: the :class:`SamplerConfig` (steps, shift, guidance).
 
     Every setting is checked against the adapter's layout here, before any
-    compute.
+    compute. The settings are fixed from then on (the schedule, the packed
+    layout and the recorded steps are built from them): assigning ``config``
+    may change its ``backend`` only, and ``sampler`` not at all; anything
+    else needs a new engine (``enable`` again).
     """
+
+    #: SparseConfig fields that may change after the engine is built: how steps run, not what they compute.
+    MUTABLE_CONFIG_FIELDS = ("backend",)
 
     def __init__(self, adapter: WAMAdapter, config: SparseConfig, sampler: SamplerConfig):
         if not isinstance(config, SparseConfig):
@@ -533,8 +540,8 @@ class PilotEngine:
                              f"{type(adapter).__name__} has no condition to drop for the unconditional "
                              "branch: use guidance_scale=1.0")
         self.adapter = adapter
-        self.config = config
-        self.sampler = sampler
+        self._config = config
+        self._sampler = sampler
         self.layout = adapter.layout()
         self.spec = adapter.attention_spec()
         config.validate(self.layout, self.spec.num_layers, sampler.num_steps)
@@ -552,10 +559,49 @@ class PilotEngine:
         # compiled step is recorded once per policy and shape, then replayed.
         # Built for the model's device at the first chunk (a model may move
         # to the GPU after enable()).
+        self._weights = WeightAddresses(adapter.model)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forgets every recorded step (CUDA graphs, compiled executors) and
+        the static buffers they read: the next chunk records them again. The
+        engine does it itself when the model's weights moved (see
+        :class:`~sparse_wam_rt.pilot.graphs.WeightAddresses`); call it to free
+        their memory, e.g. before moving the model off the GPU."""
         self.runners: dict[str, StepRunner] = {}
         self._graph_pool = None
         self.static_buffers = StaticBuffers()
-        self._context_step = ContextStep(adapter, unconditional=sampler.branches == 2)
+        self._context_step = ContextStep(self.adapter, unconditional=self._sampler.branches == 2)
+
+    @property
+    def config(self) -> SparseConfig:
+        """The :class:`SparseConfig`; assigning a new one may change ``backend`` only."""
+        return self._config
+
+    @config.setter
+    def config(self, new: SparseConfig) -> None:
+        if not isinstance(new, SparseConfig):
+            raise TypeError(f"config must be a SparseConfig, got {type(new).__name__}")
+        old = self._config
+        for f in dataclasses.fields(SparseConfig):
+            a, b = getattr(old, f.name), getattr(new, f.name)
+            same = a is b or (torch.equal(a, b) if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor)
+                              else not isinstance(a, torch.Tensor) and not isinstance(b, torch.Tensor) and a == b)
+            if f.name not in self.MUTABLE_CONFIG_FIELDS and not same:
+                raise ValueError(f"SparseConfig.{f.name} cannot change after enable() ({a!r} -> {b!r}): the "
+                                 "engine's schedule, layouts and recorded steps are built from it; call enable() "
+                                 f"again with the new config (only {', '.join(self.MUTABLE_CONFIG_FIELDS)} may change)")
+        self._config = new
+
+    @property
+    def sampler(self) -> SamplerConfig:
+        """The :class:`SamplerConfig` (fixed: call ``enable`` again for another)."""
+        return self._sampler
+
+    @sampler.setter
+    def sampler(self, new) -> None:
+        raise AttributeError("the sampler cannot change after enable(): the steps' noise levels and guidance are "
+                             "built from it; call enable() again with the new SamplerConfig")
 
     @property
     def backend(self) -> str:
@@ -690,6 +736,13 @@ class PilotEngine:
             raise ValueError(f"conditions have batch {batch}: a chunk needs at least one sample")
         x_f, x_a = self._check_noise(noise if noise is not None else self.initial_noise(batch, generator), batch)
         branches = self.sampler.branches
+        if "graphs" in self.backend:  # CUDA graphs read the weights where they were recorded
+            if self._weights.moved() and self.runners:
+                warnings.warn(f"{type(self.adapter.model).__name__}: parameters or buffers were replaced, moved "
+                              "or cast since this policy recorded its CUDA graphs; recording them again (weights "
+                              "copied in place, e.g. load_state_dict, keep the recorded graphs)",
+                              RuntimeWarning, stacklevel=3)
+                self.reset()
         self.static_buffers.new_epoch()  # a new chunk: its context is copied in once
         ctx = self.prepare(conditions)
         check_context(ctx, self.layout, f"{type(self.adapter).__name__}.prepare()")

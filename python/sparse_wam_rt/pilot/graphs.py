@@ -36,7 +36,8 @@ from typing import Any, Callable, Mapping, Sequence
 import torch
 from torch.utils import _pytree as pytree
 
-__all__ = ["BACKENDS", "resolve_backend", "StaticBuffers", "StaticStep", "TensorTree", "compile_step"]
+__all__ = ["BACKENDS", "resolve_backend", "StaticBuffers", "StaticStep", "TensorTree", "compile_step",
+           "WeightAddresses"]
 
 #: Execution backends a user can ask for. ``"auto"`` picks the fastest that
 #: works on the device: compile+graphs on a GPU (the engine falls back to
@@ -63,6 +64,55 @@ def resolve_backend(backend: str, device: torch.device | str) -> str:
     if "graphs" in backend and device.type != "cuda":
         raise ValueError(f"backend {backend!r} needs a CUDA device, got {device}")
     return backend
+
+
+# A CUDA graph reads the model's weights at the addresses it was recorded with.
+# Weights copied in place (load_state_dict, copy_) keep them; a parameter or
+# submodule assigned anew, or a model moved or cast (new storage under the
+# same Parameter objects), does not. Registrations are counted process-wide
+# (three hooks, installed at the first WeightAddresses), so the per-chunk
+# check reads only the addresses of a cached tensor list.
+_registrations = [0]
+_registration_hooks: list = []
+
+
+def _count_registration(*args) -> None:
+    _registrations[0] += 1
+
+
+class WeightAddresses:
+    """The storage addresses of a model's parameters and buffers, as recorded
+    CUDA graphs read them.
+
+    ``moved()`` says whether any changed since its previous call (a tensor
+    replaced, moved, cast or re-registered). One check costs one
+    ``data_ptr()`` per tensor; the tensor list is re-read only after some
+    module registration in the process.
+    """
+
+    def __init__(self, model: torch.nn.Module):
+        if not _registration_hooks:
+            from torch.nn.modules import module as nn_module
+            _registration_hooks.extend(hook(_count_registration) for hook in (
+                nn_module.register_module_parameter_registration_hook,
+                nn_module.register_module_buffer_registration_hook,
+                nn_module.register_module_module_registration_hook))
+        self.model = model
+        self._seen = None  # _registrations[0] when the tensor list was read
+        self._recorded = None
+
+    def _current(self):
+        if self._seen != _registrations[0]:
+            self._tensors = [*self.model.parameters(), *self.model.buffers()]
+            self._ids = tuple(map(id, self._tensors))
+            self._seen = _registrations[0]
+        return self._ids, tuple(t.data_ptr() for t in self._tensors)
+
+    def moved(self) -> bool:
+        """Whether any address changed since the previous call (False at the first)."""
+        now = self._current()
+        moved, self._recorded = self._recorded is not None and now != self._recorded, now
+        return moved
 
 
 def compile_step(fn: Callable) -> Callable:

@@ -42,8 +42,22 @@ class SparseWAMPolicy:
 
     def __init__(self, adapter: WAMAdapter, config: SparseConfig, sampler: SamplerConfig):
         self.engine = PilotEngine(adapter, config, sampler)
-        self.adapter, self.config, self.sampler = adapter, config, sampler
+        self.adapter = adapter
         self.layout, self.packed_layout = self.engine.layout, self.engine.packed_layout
+
+    @property
+    def config(self) -> SparseConfig:
+        """The engine's :class:`SparseConfig`; assigning one may change ``backend`` only."""
+        return self.engine.config
+
+    @config.setter
+    def config(self, new: SparseConfig) -> None:
+        self.engine.config = new
+
+    @property
+    def sampler(self) -> SamplerConfig:
+        """The engine's :class:`SamplerConfig` (fixed)."""
+        return self.engine.sampler
 
     @property
     def model(self) -> torch.nn.Module:
