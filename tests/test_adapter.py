@@ -209,10 +209,13 @@ def test_the_adapters_prepare_is_recorded_on_the_graphs_path(monkeypatch):
     assert len(policy.adapter._tables) == 1
 
 
-def test_the_twin_tower_steps_compile_whole_and_match_eager():
+@pytest.mark.parametrize("masked", [False, True])
+def test_the_twin_tower_steps_compile_whole_and_match_eager(masked):
     """The router's hooks are registered once, with the adapter, so the model's
-    own forward traces under torch.compile(fullgraph=True): no fallback."""
-    policy = twin(5, 3)
+    own forward traces under torch.compile(fullgraph=True): no fallback. With
+    the model's own mask passed to the layers (masked), its check reads the
+    mask only eagerly; traced, it is shape and dtype checks."""
+    policy = masking_policy(TwinTowerWAM().eval()) if masked else twin(5, 3)
     obs, noise = data(policy)
     want = policy.sample(obs, noise=noise)
     policy.engine.config = policy.engine.config.replace(backend="compile")
@@ -286,8 +289,8 @@ def test_an_attention_spec_that_does_not_describe_the_model_is_refused(change, m
 
 
 class MaskingAdapter(TwinTowerAdapter):
-    """Replays the model's forward with the model's own mask for the (possibly
-    packed) lengths, as an adapter that copies a model's forward would;
+    """Hands the model's layers the model's own mask for the (possibly packed)
+    lengths, as an adapter that copies a model's forward would;
     ``declare`` replaces the declared visibility, ``as_float`` passes the mask
     as an additive float mask."""
 
@@ -300,22 +303,9 @@ class MaskingAdapter(TwinTowerAdapter):
         layout = super().layout()
         return layout if self.declare is False else dataclasses.replace(layout, visibility=self.declare)
 
-    def forward(self, context, x_future, x_action, sigma, attention):
-        m = self.model
-        obs = context.extras["obs"]
-        mask = m.joint_mask(x_action.shape[1], obs.shape[1], x_future.shape[1], obs.device)
-        if self.as_float:
-            mask = torch.zeros(mask.shape).masked_fill(~mask, float("-inf"))
-        freqs = torch.view_as_complex(context.tokens["freqs"].data)[:, :, None]
-        clean = context.tokens["clean"].data[..., 0]
-        video = m.video_in(torch.cat([obs, x_future], 1))
-        a = m.action_in(x_action)
-        ev = m.video_time(sigma[:, None] * (1 - clean))
-        ea = m.action_time(sigma)[:, None]
-        with self.router.route(attention):
-            for layer in m.layers:
-                a, video = layer(a, video, ea, ev, freqs, mask)
-        return m.video_out(video[:, obs.shape[1]:]), m.action_out(a)
+    def layer_mask(self, n_action, n_obs, n_future, device):
+        mask = self.model.joint_mask(n_action, n_obs, n_future, device)
+        return torch.zeros(mask.shape).masked_fill(~mask, float("-inf")) if self.as_float else mask
 
 
 def masking_policy(model, **kw):
@@ -408,17 +398,6 @@ def test_the_default_batch_size_reads_tuples_lists_and_objects():
         with pytest.raises(TypeError, match=rf"cannot infer the batch size of {type(bad).__name__}: override batch_size\(\)"):
             adapter.batch_size(bad)
 
-
-def test_a_model_mask_passed_through_the_router_compiles_whole():
-    """The mask check reads the mask only eagerly; traced, it is shape and dtype checks."""
-    model = TwinTowerWAM().eval()
-    policy = masking_policy(model)
-    obs, noise = data(policy)
-    want = policy.sample(obs, noise=noise)
-    policy.engine.config = policy.engine.config.replace(backend="compile")
-    got = policy.sample(obs, noise=noise)
-    assert torch.equal(got.selection, want.selection) and rel_err(got.actions, want.actions) < 1e-5
-    assert {k: r.fell_back for k, r in policy.engine.runners.items()} == {"full": {}, "sparse": {}}
 
 
 def test_attention_spec_refuses_bad_geometry():

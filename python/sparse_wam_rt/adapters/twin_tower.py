@@ -87,9 +87,17 @@ class TwinTowerAdapter(WAMAdapter):
                     "clean": TokenTensor(clean, ("obs", "fut"))},
             extras={"obs": obs}, batch=obs.shape[0])
 
+    def layer_mask(self, n_action: int, n_obs: int, n_future: int, device) -> torch.Tensor | None:
+        """The mask handed to the model's layers: ``None``, since the engine
+        applies the layout's visibility itself. An adapter that replays a
+        model's own masking may return it (say, ``model.joint_mask``); the
+        engine then checks it against the declared visibility."""
+        return None
+
     def forward(self, context, x_future, x_action, sigma, attention):
         m = self.model
         obs = context.extras["obs"]
+        mask = self.layer_mask(x_action.shape[1], obs.shape[1], x_future.shape[1], obs.device)
         freqs = torch.view_as_complex(context.tokens["freqs"].data)[:, :, None]   # (1|B, N, 1, d/2)
         clean = context.tokens["clean"].data[..., 0]                               # (1|B, Nv)
         video = m.video_in(torch.cat([obs, x_future], 1))
@@ -98,5 +106,5 @@ class TwinTowerAdapter(WAMAdapter):
         ea = m.action_time(sigma)[:, None]
         with self.router.route(attention):
             for layer in m.layers:
-                a, video = layer(a, video, ea, ev, freqs, None)
+                a, video = layer(a, video, ea, ev, freqs, mask)
         return m.video_out(video[:, obs.shape[1]:]), m.action_out(a)
