@@ -256,6 +256,11 @@ def test_cuda_graphs_record_the_adapters_prepare_and_match_eager():
             assert rel_err(got.actions, want.actions) < 1e-4
         assert policy.engine.runners["context"].recorded == 1
         assert not any(r.fell_back for r in policy.engine.runners.values()), backend
+    # Conditions of another dtype: the context is recorded again (its key holds
+    # the dtype), and the steps that read it in place get recordings of their own.
+    got = policy.sample(obs.double(), noise=noise)
+    assert torch.equal(got.selection, want.selection) and rel_err(got.actions, want.actions) < 1e-4
+    assert policy.engine.runners["context"].recorded == 2
 
 
 # -- the adapter's declarations checked against the model ------------------------------------

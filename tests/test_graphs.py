@@ -189,3 +189,23 @@ def test_cuda_graph_replay_matches_eager():
         out, total = step(x2, i2)
         ref_out, ref_total = affine(x2, i2)
         assert torch.equal(out, ref_out) and torch.allclose(total, ref_total)
+
+
+def test_a_step_reading_a_recorded_output_in_place_is_keyed_by_that_tensor():
+    # A step recorded against one upstream output must not be replayed with
+    # another (its graph reads the first in place): the runner keys it apart.
+    from sparse_wam_rt.pilot.engine import StepRunner
+
+    class Step:
+        def structure(self):
+            return ()
+
+    runner, step = StepRunner("eager"), Step()
+    first, second = torch.zeros(3), torch.zeros(3)
+    assert runner._signature(step, [first]) == runner._signature(step, [second])
+    runner.buffers.share_outputs([first])
+    runner.buffers.share_outputs([second])
+    assert runner._signature(step, [first]) != runner._signature(step, [second])
+    assert runner._signature(step, [first]) == runner._signature(step, [first])
+    plain = torch.zeros(3)
+    assert runner._signature(step, [plain]) == runner._signature(step, [torch.zeros(3)])

@@ -441,10 +441,14 @@ class StepRunner:
         # signature -> (the executor's context shell, the last step object found to match it)
         self._made_with: dict[tuple, tuple[TensorTree | None, weakref.ref]] = {}
 
-    @staticmethod
-    def _signature(step: StepFunction, inputs: list[torch.Tensor]) -> tuple:
+    def _signature(self, step: StepFunction, inputs: list[torch.Tensor]) -> tuple:
+        # An input that is another recorded step's output is read in place, so
+        # the executor is recorded against that very tensor: another upstream
+        # recording (say, a context recorded again for conditions of another
+        # dtype) gets executors of its own.
         return (type(step), step.structure(),
-                tuple((tuple(t.shape), t.dtype, t.device) for t in inputs))
+                tuple((tuple(t.shape), t.dtype, t.device, id(t) if self.buffers.is_output(t) else None)
+                      for t in inputs))
 
     def has_executor(self, step, inputs: list[torch.Tensor]) -> bool:
         """Whether a call with this step and these inputs replays an executor

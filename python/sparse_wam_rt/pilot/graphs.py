@@ -279,7 +279,7 @@ class StaticBuffers:
         self._seeded: list[tuple[weakref.ref, torch.Tensor]] = []
         self._holds: dict[int, tuple[weakref.ref, int]] = {}  # id(buffer) -> (source, epoch)
         self._per_call_buffers: dict[tuple, torch.Tensor] = {}  # (position, shape, dtype, device) -> buffer
-        self._outputs: list[weakref.ref] = []  # recorded steps' outputs, read in place
+        self._outputs: dict[int, weakref.ref] = {}  # id -> a recorded step's output, read in place
         self.epoch = 0
         self.copies = 0  # tensors copied into buffers so far
 
@@ -291,7 +291,12 @@ class StaticBuffers:
         """Registers a recorded step's output tensors. They stay at their
         addresses (each replay rewrites them), so a later step of the bank that
         takes one as input reads it in place (:meth:`adopt` returns it)."""
-        self._outputs.extend(weakref.ref(t) for t in outputs)
+        self._outputs.update((id(t), weakref.ref(t)) for t in outputs)
+
+    def is_output(self, t: torch.Tensor) -> bool:
+        """Whether ``t`` is a recorded step's output (:meth:`share_outputs`)."""
+        ref = self._outputs.get(id(t))
+        return ref is not None and ref() is t
 
     def adopt(self, t: torch.Tensor, *, private: bool = False, per_call_position: int | None = None) -> torch.Tensor:
         """The static buffer for example input ``t``.
@@ -304,7 +309,7 @@ class StaticBuffers:
         shared with nobody.
         """
         if not private:
-            if any(ref() is t for ref in self._outputs):
+            if self.is_output(t):
                 return t
             if per_call_position is not None:
                 key = (per_call_position, tuple(t.shape), t.dtype, t.device)
