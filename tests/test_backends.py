@@ -520,3 +520,15 @@ def test_settings_that_shape_the_engine_cannot_change_after_enable():
         policy.sampler = engine.sampler
     with pytest.raises(TypeError, match="config must be a SparseConfig, got dict"):
         engine.config = {}
+
+
+def test_a_chunk_after_the_model_moved_drops_the_old_devices_recordings():
+    policy = make_policy("tiny")
+    inputs, noise = inputs_and_noise(policy, batch=1)
+    policy.sample(inputs, noise=noise)
+    old = dict(policy.engine.runners)
+    policy.sample(inputs, noise=noise)
+    assert policy.engine.runners == old  # the same device: kept
+    policy.engine._recorded_on = torch.device("meta")  # as if they had been made while the model was elsewhere
+    policy.sample(inputs, noise=noise)
+    assert old and all(policy.engine.runners[k] is not r for k, r in old.items())

@@ -573,6 +573,7 @@ class PilotEngine:
         :class:`~sparse_wam_rt.pilot.graphs.WeightAddresses`); call it to free
         their memory, e.g. before moving the model off the GPU."""
         self.runners: dict[str, StepRunner] = {}
+        self._recorded_on = None  # the model's device when the runners were made
         self._graph_pool = None
         self.static_buffers = StaticBuffers()
         self._context_step = ContextStep(self.adapter, unconditional=self._sampler.branches == 2)
@@ -740,6 +741,9 @@ class PilotEngine:
             raise ValueError(f"conditions have batch {batch}: a chunk needs at least one sample")
         x_f, x_a = self._check_noise(noise if noise is not None else self.initial_noise(batch, generator), batch)
         branches = self.sampler.branches
+        if self.runners and self._recorded_on != self.adapter.device:
+            self.reset()  # the model moved: steps recorded for the old device would only hold its memory
+        self._recorded_on = self.adapter.device
         if "graphs" in self.backend:  # CUDA graphs read the weights where they were recorded
             if self._weights.moved() and self.runners:
                 warnings.warn(f"{type(self.adapter.model).__name__}: parameters or buffers were replaced, moved "
