@@ -281,7 +281,6 @@ class SpecAdapter(TwinTowerAdapter):
     ({"head_dim": 16}, r"q has 4 heads of dim 12, the adapter's AttentionSpec says num_heads = 4, head_dim = 16"),
     ({"num_layers": 2}, r"attention site 2: layer index must be in \[0, 2\) \(AttentionSpec.num_layers = 2\)"),
     ({"num_heads": 2, "num_kv_heads": 2}, r"q has 4 heads of dim 12, the adapter's AttentionSpec says num_heads = 2"),
-    ({"num_kv_heads": 2}, r"k/v have 4/4 heads \(k of dim 12\), the adapter's AttentionSpec says num_kv_heads = 2"),
 ])
 def test_an_attention_spec_that_does_not_describe_the_model_is_refused(change, message):
     model = TwinTowerWAM().eval()
@@ -417,3 +416,38 @@ def test_attention_spec_refuses_bad_geometry():
                       (dict(scale=float("nan")), r"AttentionSpec.scale must be None or a finite float > 0, got nan")]:
         with pytest.raises(ValueError, match=match):
             AttentionSpec(**{**dict(num_layers=2, num_heads=4, num_kv_heads=2, head_dim=8), **kw})
+
+
+def test_the_spec_may_declare_the_models_own_kv_heads_when_it_repeats_them():
+    model = TwinTowerWAM().eval()
+    c = model.cfg
+    assert c.kv_heads < c.heads  # the model repeats its kv heads before SDPA
+    obs = torch.randn(1, c.frame_tokens, c.latent_dim)
+    sampler = SamplerConfig(num_steps=2)
+    config = SparseConfig(core=4, anchors=2, informative_layers=2)
+    noise = enable(model, config, adapter=TwinTowerAdapter(model), sampler=sampler).engine.initial_noise(
+        1, torch.Generator().manual_seed(0))
+    want = enable(model, config, adapter=TwinTowerAdapter(model), sampler=sampler).sample(obs, noise=noise)
+    got = enable(model, config, adapter=SpecAdapter(model, num_kv_heads=c.kv_heads), sampler=sampler).sample(
+        obs, noise=noise)
+    assert torch.equal(got.actions, want.actions)
+    # k/v with neither the declared nor the query head count are refused
+    attention = enable(model, config, adapter=TwinTowerAdapter(model), sampler=sampler).engine.dense_attention
+    n = attention.layout.total
+    q, kv = torch.randn(1, c.heads, n, c.head_dim), torch.randn(1, 2, n, c.head_dim)
+    with pytest.raises(ValueError, match=rf"k/v have 2/2 heads \(k of dim {c.head_dim}\), the adapter's "
+                                         rf"AttentionSpec says num_kv_heads = {c.heads} \(or num_heads = {c.heads}"):
+        attention(0, q, kv, kv)
+    with pytest.raises(ValueError, match=rf"attn_mask must broadcast to \(\.\.\., {n}, {n}\)"):
+        attention(0, q, q, q, attn_mask=torch.ones(3, n, dtype=torch.bool))
+
+
+def test_attention_spec_takes_any_real_scale():
+    import numpy as np
+    from sparse_wam_rt.adapters import AttentionSpec
+
+    for scale in (np.float32(0.25), torch.tensor(0.25), 1):
+        assert AttentionSpec(2, 4, 2, 8, scale=scale).softmax_scale == pytest.approx(float(scale))
+    for bad in (True, "0.1", torch.ones(2)):
+        with pytest.raises(ValueError, match="AttentionSpec.scale must be None or a finite float > 0"):
+            AttentionSpec(2, 4, 2, 8, scale=bad)

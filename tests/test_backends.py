@@ -475,6 +475,8 @@ def test_weight_addresses_see_replaced_moved_and_cast_weights_only():
     assert watch.moved()
     model[1] = torch.nn.Identity()  # a submodule swapped
     assert watch.moved() and not watch.moved()
+    model[0]._parameters["weight"] = torch.nn.Parameter(torch.randn(4, 3))  # past the hooks (as accelerate does)
+    assert watch.moved() and not watch.moved()
 
 
 def test_replaced_weights_are_recorded_again_on_the_graphs_path(monkeypatch):
@@ -506,14 +508,18 @@ def test_replaced_weights_are_recorded_again_on_the_graphs_path(monkeypatch):
 def test_settings_that_shape_the_engine_cannot_change_after_enable():
     policy = make_policy("tiny")
     engine = policy.engine
-    for change in (dict(cv_penalty=5.0), dict(informative_layers=1), dict(full_steps=(0, 1)), dict(keep_scores=True)):
+    for change in (dict(cv_penalty=5.0), dict(informative_layers=1), dict(full_steps=(0, 1)),
+                   dict(scoring_group_bytes=1 << 20)):
         name, value = next(iter(change.items()))
         with pytest.raises(ValueError, match=rf"SparseConfig.{name} cannot change after enable\(\) .* call enable\(\) "
-                                             r"again with the new config \(only backend may change\)"):
+                                             r"again with the new config \(only backend, keep_scores may change\)"):
             policy.config = policy.config.replace(**change)
     assert engine.config.cv_penalty == 1.0
-    policy.config = policy.config.replace(backend="eager")  # how steps run: fine
+    inputs, noise = inputs_and_noise(policy, batch=1)
+    assert policy.sample(inputs, noise=noise).chunk.scores is not None  # eager keeps them by default
+    policy.config = policy.config.replace(backend="eager", keep_scores=False)  # how steps run, what a chunk keeps
     assert engine.config.backend == "eager" and policy.config is engine.config
+    assert policy.sample(inputs, noise=noise).chunk.scores is None
     with pytest.raises(AttributeError, match="the sampler cannot change after enable"):
         engine.sampler = engine.sampler
     with pytest.raises(AttributeError):

@@ -18,8 +18,11 @@ A WAM becomes a Sparse-WAM policy through a small adapter that says
    (B, Nh, N, d) and ``k, v`` are (B, Nkv or Nh, N, d), after the model's
    q/k normalisation and rotary embedding, with tokens in layout order. The
    engine returns the attention output (B, Nh, N, d) computed under the
-   layout's visibility (any mask the model would have passed is replaced)
-   and, on profiled steps, records the log-sum-exp it produced.
+   layout's visibility (a boolean mask the model passes, say through an
+   :class:`~sparse_wam_rt.adapters.SdpaRouter`, is checked against it and
+   replaced; a float mask is refused) and, on profiled steps, records the
+   log-sum-exp it produced. The sites' heads and head dim must be the
+   :class:`AttentionSpec`'s (checked at every call).
 
 The forward must be token-wise except for attention (true of DiT blocks:
 norms, projections, modulation, FFNs and heads act per token), and must take
@@ -37,6 +40,7 @@ from __future__ import annotations
 
 import abc
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
@@ -74,9 +78,14 @@ class AttentionSpec:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"AttentionSpec.{name} must be a positive int, got {v!r}")
-        if self.scale is not None and (isinstance(self.scale, bool) or not isinstance(self.scale, (int, float))
-                                       or not (math.isfinite(self.scale) and self.scale > 0)):
-            raise ValueError(f"AttentionSpec.scale must be None or a finite float > 0, got {self.scale!r}")
+        if self.scale is not None:
+            s = self.scale
+            if isinstance(s, torch.Tensor):
+                value = float(s) if s.dim() == 0 and s.is_floating_point() else None
+            else:  # any real number (numpy scalars too), not a bool or a string
+                value = float(s) if isinstance(s, numbers.Real) and not isinstance(s, bool) else None
+            if value is None or not (math.isfinite(value) and value > 0):
+                raise ValueError(f"AttentionSpec.scale must be None or a finite float > 0, got {self.scale!r}")
         if self.num_heads % self.num_kv_heads:
             raise ValueError(f"AttentionSpec: num_heads={self.num_heads} must be a multiple of "
                              f"num_kv_heads={self.num_kv_heads}")

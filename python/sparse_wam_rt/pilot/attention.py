@@ -140,10 +140,11 @@ class LayoutAttention:
         if q.shape[1] != s.num_heads or q.shape[-1] != s.head_dim:
             raise ValueError(f"attention site {layer}: q has {q.shape[1]} heads of dim {q.shape[-1]}, the "
                              f"adapter's AttentionSpec says num_heads = {s.num_heads}, head_dim = {s.head_dim}")
-        if k.shape[1] != s.num_kv_heads or v.shape[1] != s.num_kv_heads or k.shape[-1] != s.head_dim:
+        kv_heads = (s.num_kv_heads, s.num_heads)  # a model may repeat its kv heads before the call
+        if k.shape[1] not in kv_heads or v.shape[1] != k.shape[1] or k.shape[-1] != s.head_dim:
             raise ValueError(f"attention site {layer}: k/v have {k.shape[1]}/{v.shape[1]} heads (k of dim "
                              f"{k.shape[-1]}), the adapter's AttentionSpec says num_kv_heads = "
-                             f"{s.num_kv_heads}, head_dim = {s.head_dim}")
+                             f"{s.num_kv_heads} (or num_heads = {s.num_heads}, repeated), head_dim = {s.head_dim}")
 
     def _check_model_mask(self, layer: int, mask: torch.Tensor) -> None:
         n = self.layout.total
@@ -151,9 +152,13 @@ class LayoutAttention:
             raise ValueError(f"attention site {layer}: the model's attn_mask is {mask.dtype}; only a boolean "
                              "mask can be replaced by the layout's visibility (a float mask may carry a bias "
                              "the engine would drop): pass a boolean mask, or none")
-        if mask.dim() < 2 or tuple(mask.shape[-2:]) != (n, n):
-            raise ValueError(f"attention site {layer}: the model's attn_mask must end in ({n}, {n}) (layout "
-                             f"{self.layout.describe()}), got shape {tuple(mask.shape)}")
+        try:
+            fits = tuple(torch.broadcast_shapes(mask.shape, (n, n))[-2:]) == (n, n)
+        except RuntimeError:
+            fits = False
+        if not fits:
+            raise ValueError(f"attention site {layer}: the model's attn_mask must broadcast to (..., {n}, {n}) "
+                             f"(layout {self.layout.describe()}), got shape {tuple(mask.shape)}")
         # Reading the mask needs the host: not while tracing or capturing (the
         # eager warm-up calls of graphs read it), and once per shape and device.
         if torch.compiler.is_compiling() or (mask.is_cuda and torch.cuda.is_current_stream_capturing()):
@@ -162,7 +167,9 @@ class LayoutAttention:
         if key in self._masks_read:
             return
         expected = self.layout.visibility_mask(mask.device)
-        wrong = (mask != expected).flatten(0, -3).any(0) if mask.dim() > 2 else mask != expected
+        wrong = mask != expected  # (..., n, n): the mask broadcast against the visibility
+        if wrong.dim() > 2:
+            wrong = wrong.flatten(0, -3).any(0)
         if bool(wrong.any()):
             i, j = (int(x) for x in wrong.nonzero()[0])
             raise ValueError(f"attention site {layer}: the model's attn_mask differs from the adapter's "

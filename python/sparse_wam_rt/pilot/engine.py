@@ -527,12 +527,13 @@ class PilotEngine:
     Every setting is checked against the adapter's layout here, before any
     compute. The settings are fixed from then on (the schedule, the packed
     layout and the recorded steps are built from them): assigning ``config``
-    may change its ``backend`` only, and ``sampler`` not at all; anything
-    else needs a new engine (``enable`` again).
+    may change its ``backend`` and ``keep_scores`` only, and ``sampler`` not
+    at all; anything else needs a new engine (``enable`` again).
     """
 
-    #: SparseConfig fields that may change after the engine is built: how steps run, not what they compute.
-    MUTABLE_CONFIG_FIELDS = ("backend",)
+    #: SparseConfig fields that may change after the engine is built: how steps run and what a chunk
+    #: keeps, not what they compute (keep_scores is part of the full step's recorded structure).
+    MUTABLE_CONFIG_FIELDS = ("backend", "keep_scores")
 
     def __init__(self, adapter: WAMAdapter, config: SparseConfig, sampler: SamplerConfig):
         if not isinstance(config, SparseConfig):
@@ -580,7 +581,7 @@ class PilotEngine:
 
     @property
     def config(self) -> SparseConfig:
-        """The :class:`SparseConfig`; assigning a new one may change ``backend`` only."""
+        """The :class:`SparseConfig`; assigning a new one may change ``backend`` and ``keep_scores`` only."""
         return self._config
 
     @config.setter

@@ -85,9 +85,10 @@ class WeightAddresses:
     CUDA graphs read them.
 
     ``moved()`` says whether any changed since its previous call (a tensor
-    replaced, moved, cast or re-registered). One check costs one
-    ``data_ptr()`` per tensor; the tensor list is re-read only after some
-    module registration in the process.
+    replaced, moved, cast or re-registered, or swapped straight into a
+    module's ``_parameters``/``_buffers``, as accelerate does). One check
+    reads each slot and one ``data_ptr()`` per tensor; the slots are listed
+    again only after some module registration in the process.
     """
 
     def __init__(self, model: torch.nn.Module):
@@ -98,15 +99,18 @@ class WeightAddresses:
                 nn_module.register_module_buffer_registration_hook,
                 nn_module.register_module_module_registration_hook))
         self.model = model
-        self._seen = None  # _registrations[0] when the tensor list was read
+        self._seen = None  # _registrations[0] when the slots were listed
         self._recorded = None
 
     def _current(self):
         if self._seen != _registrations[0]:
-            self._tensors = [*self.model.parameters(), *self.model.buffers()]
-            self._ids = tuple(map(id, self._tensors))
+            # (owner dict, name) of every tensor; not the tensors themselves, so
+            # that a tensor swapped into its slot is seen and the old one freed.
+            self._slots = [(slots, name) for m in self.model.modules()
+                           for slots in (m._parameters, m._buffers) for name, t in slots.items() if t is not None]
             self._seen = _registrations[0]
-        return self._ids, tuple(t.data_ptr() for t in self._tensors)
+        tensors = [slots.get(name) for slots, name in self._slots]
+        return tuple(map(id, tensors)), tuple(None if t is None else (t.data_ptr(), t.dtype) for t in tensors)
 
     def moved(self) -> bool:
         """Whether any address changed since the previous call (False at the first)."""

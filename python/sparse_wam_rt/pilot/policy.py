@@ -47,7 +47,7 @@ class SparseWAMPolicy:
 
     @property
     def config(self) -> SparseConfig:
-        """The engine's :class:`SparseConfig`; assigning one may change ``backend`` only."""
+        """The engine's :class:`SparseConfig`; assigning one may change ``backend`` and ``keep_scores`` only."""
         return self.engine.config
 
     @config.setter
