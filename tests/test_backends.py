@@ -538,3 +538,14 @@ def test_a_chunk_after_the_model_moved_drops_the_old_devices_recordings():
     policy.engine._recorded_on = torch.device("meta")  # as if they had been made while the model was elsewhere
     policy.sample(inputs, noise=noise)
     assert old and all(policy.engine.runners[k] is not r for k, r in old.items())
+
+
+def test_run_chunk_after_sample_on_the_graphs_path(monkeypatch):
+    # sample() runs in inference mode, so the runners' static buffers are
+    # inference tensors: a direct run_chunk must be able to refill them.
+    take_the_graphs_path_on_the_cpu(monkeypatch)
+    policy = make_policy("tiny")
+    inputs, noise = inputs_and_noise(policy, batch=1)
+    want = policy.sample(inputs, noise=noise)
+    got = policy.engine.run_chunk(inputs, noise)
+    assert torch.equal(got.actions, want.actions) and torch.equal(got.selection, want.selection)

@@ -715,7 +715,11 @@ class PilotEngine:
 
     # -- the chunk loop --------------------------------------------------------
 
-    @torch.no_grad()  # a sampler: no step is differentiated (the model updates activations in place)
+    # A sampler: no step is differentiated (the model updates activations in
+    # place). Inference mode, as the policy's calls use: the static buffers a
+    # graphs runner makes are inference tensors, which a later call outside
+    # inference mode could not refill.
+    @torch.inference_mode()
     def run_chunk(self, conditions: Any, noise=None, *, mode: str = "sparse",
                   generator: torch.Generator | None = None, trace: bool = False,
                   capture: bool = False) -> ChunkResult:
