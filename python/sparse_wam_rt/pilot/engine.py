@@ -564,7 +564,7 @@ class PilotEngine:
         # compiled step is recorded once per policy and shape, then replayed.
         # Built for the model's device at the first chunk (a model may move
         # to the GPU after enable()).
-        self._weights = WeightAddresses(adapter.model)
+        self._weights: WeightAddresses | None = None  # made at the first graphs chunk (it hooks nn.Module)
         self.reset()
 
     def reset(self) -> None:
@@ -750,6 +750,8 @@ class PilotEngine:
             self.reset()  # the model moved: steps recorded for the old device would only hold its memory
         self._recorded_on = self.adapter.device
         if "graphs" in self.backend:  # CUDA graphs read the weights where they were recorded
+            if self._weights is None:
+                self._weights = WeightAddresses(self.adapter.model)
             if self._weights.moved() and self.runners:
                 warnings.warn(f"{type(self.adapter.model).__name__}: parameters or buffers were replaced, moved "
                               "or cast since this policy recorded its CUDA graphs; recording them again (weights "
