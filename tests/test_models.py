@@ -267,3 +267,60 @@ def test_compact_moves_weights_into_one_aligned_allocation_per_dtype():
         storages[t.dtype].add(t.untyped_storage().data_ptr())
     assert {d: len(s) for d, s in storages.items()} == {torch.bfloat16: 1, torch.int64: 1}
     assert isinstance(model.blocks[0].experts()[0].qkv.weight, torch.nn.Parameter)
+
+
+def _matmul_attention(q, k, v, attn_mask=None, dropout_p=0.0, is_causal=False, scale=None, enable_gqa=False):
+    """SDPA written as matmuls, which FlopCounterMode counts (its CPU SDPA counts 0)."""
+    if k.shape[1] != q.shape[1]:
+        k, v = (t.repeat_interleave(q.shape[1] // k.shape[1], 1) for t in (k, v))
+    a = q @ k.transpose(-1, -2) * (q.shape[-1] ** -0.5 if scale is None else scale)
+    if attn_mask is not None:
+        a = a.masked_fill(~attn_mask, float("-inf"))
+    return a.softmax(-1) @ v
+
+
+@pytest.mark.parametrize("name, batch, full_steps", [
+    ("tiny", 1, (0,)), ("tiny", 2, (0, 2)), ("cosmos3-edge", 1, (0,)), ("fastwam-joint", 1, (0,))])
+def test_chunk_flops_count_what_a_whole_chunk_runs(monkeypatch, name, batch, full_steps):
+    """chunk_flops against torch's counter over whole dense and sparse chunks
+    through the engine (every matmul: attention over the visible pairs,
+    projections, FFN, heads, text K/V once a chunk, guidance rows, scoring).
+    The CPU's separate LSE pass is left out, as on a GPU the flash kernel
+    returns it; the scoring op, a C++ kernel the counter cannot see, is
+    credited with its own frame's dot products."""
+    import torch.nn.functional as F
+    from sparse_wam_rt import ops
+    from sparse_wam_rt.models import scaled_down
+    from sparse_wam_rt.pilot import SamplerConfig, profiling
+
+    cfg = get_preset(name) if name == "tiny" else scaled_down(name)
+    monkeypatch.setattr(F, "scaled_dot_product_attention", _matmul_attention)
+    extra = {"lse": 0, "scores": 0}
+    lse_pass, score_op = profiling.action_logsumexp, ops.action_future_scores
+
+    def counted_lse(q_act, keys, scale):
+        extra["lse"] += 2 * q_act.shape[0] * q_act.shape[1] * q_act.shape[2] * keys.shape[2] * q_act.shape[3]
+        return lse_pass(q_act, keys, scale)
+
+    def counted_scores(q_act, k_fut, lse, alpha, **kw):
+        B, Nh, H, d = q_act.shape
+        extra["scores"] += 2 * B * Nh * H * (k_fut.shape[2] // alpha.shape[0]) * d
+        return score_op(q_act, k_fut, lse, alpha, **kw)
+
+    monkeypatch.setattr(profiling, "action_logsumexp", counted_lse)
+    monkeypatch.setattr(ops, "action_future_scores", counted_scores)
+    ns = cfg.tokens_per_frame
+    core, anchors = max(1, ns // 4), max(1, ns // 6)
+    policy = enable(build_model(cfg), SparseConfig(core=core, anchors=anchors, informative_layers=2,
+                                                   full_steps=full_steps, backend="eager"),
+                    sampler=SamplerConfig(num_steps=cfg.num_steps, shift=cfg.shift, guidance_scale=cfg.guidance_scale))
+    g = torch.Generator().manual_seed(1)
+    inputs, noise = example_inputs(cfg, batch, generator=g), policy.engine.initial_noise(batch, g)
+    counted = {}
+    for sparse in (False, True):
+        extra.update(lse=0, scores=0)
+        with FlopCounterMode(display=False) as counter, torch.inference_mode():
+            policy.sample(inputs, noise=noise, sparse=sparse)
+        counted[sparse] = counter.get_total_flops() - extra["lse"] + extra["scores"]
+    assert counted[False] == chunk_flops(cfg, batch=batch)["total"]
+    assert counted[True] == chunk_flops(cfg, kept_per_frame=core + anchors, full_steps=full_steps, batch=batch)["total"]
