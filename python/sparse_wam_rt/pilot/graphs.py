@@ -110,7 +110,12 @@ class WeightAddresses:
                            for slots in (m._parameters, m._buffers) for name, t in slots.items() if t is not None]
             self._seen = _registrations[0]
         tensors = [slots.get(name) for slots, name in self._slots]
-        return tuple(map(id, tensors)), tuple(None if t is None else (t.data_ptr(), t.dtype) for t in tensors)
+        try:  # map over the C method: a third of the cost of a per-tensor Python loop
+            addresses = list(map(torch.Tensor.data_ptr, tensors))
+        except TypeError:  # a slot emptied (None)
+            addresses = None
+        # A cast or a move allocates new storage while the old is alive, so its address differs too.
+        return list(map(id, tensors)), addresses
 
     def moved(self) -> bool:
         """Whether any address changed since the previous call (False at the first)."""
