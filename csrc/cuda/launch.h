@@ -81,13 +81,16 @@ void launch_dependent(bool overlap, void (*kernel)(Params...), dim3 grid, dim3 b
   C10_CUDA_CHECK(cudaLaunchKernelEx(&config, kernel, std::forward<Args>(args)...));
 }
 
-// Lets `kernel` use `smem` bytes of dynamic shared memory where that is more
-// than the default 48 KiB (a host-side attribute: no stream work).
+// Lets `kernel` use `smem` bytes of dynamic shared memory on `device` where
+// that is more than the default 48 KiB (a host-side attribute: no stream
+// work). The cap is raised to the device's maximum, not to this call's size:
+// it is a per-function setting, and two host threads launching the kernel
+// with different sizes must not lower it between the other's set and launch.
 template <typename Kernel>
-void allow_dynamic_smem(Kernel kernel, size_t smem) {
+void allow_dynamic_smem(Kernel kernel, size_t smem, int device) {
   if (smem > 48 * 1024)
     C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                        static_cast<int>(smem)));
+                                        static_cast<int>(max_dynamic_smem(device))));
 }
 
 inline bool aligned16(const void* p) { return (reinterpret_cast<uintptr_t>(p) & 15u) == 0; }

@@ -123,7 +123,7 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
   launch_frame_stats(s, st, stream);
   dispatch_scores(s, [&](auto* sp) {
     auto* values = cuda::values_kernel<std::remove_const_t<std::remove_pointer_t<decltype(sp)>>>;
-    cuda::allow_dynamic_smem(values, values_smem);
+    cuda::allow_dynamic_smem(values, values_smem, scores.get_device());
     cuda::launch_dependent(overlap_values, values,
                            dim3(cuda::ceil_div(Ns, TJ), static_cast<unsigned>(F), static_cast<unsigned>(B)),
                            dim3(TJ), values_smem, stream, sp, static_cast<const cuda::FrameStats*>(st), iL,
@@ -131,7 +131,7 @@ at::Tensor select_tokens_cuda(const at::Tensor& scores, int64_t core, int64_t an
   });
   // One rank_kernel instance per (keys per lane, all staged or not).
   auto launch_rank = [&](auto kernel) {
-    cuda::allow_dynamic_smem(kernel, rank_smem);
+    cuda::allow_dynamic_smem(kernel, rank_smem, scores.get_device());
     cuda::launch_dependent(overlap_rank, kernel, dim3(static_cast<unsigned>(B)), dim3(cuda::kRankThreads),
                            rank_smem, stream, vkey, vall, iF, iNs, static_cast<int>(core),
                            static_cast<int>(anchors), static_cast<int>(kept), cv_penalty, staged,
