@@ -27,8 +27,10 @@ void check_rows_in_range(const at::Tensor& index, int64_t rows) {
 
 // A repeated target row would race in the parallel copies of the in-place
 // merge and leave the functional merge's row to the order of its writes; the
-// CPU checks for it always (one pass over the index), the GPU where the
-// wrapper's check_index asks.
+// CPU checks for it always (one pass over the index; the functional merge in
+// its source map), the GPU where the wrapper's check_index asks.
+constexpr const char* kRepeatedIndex = "index must hold distinct values in each row; row ";
+
 template <typename index_t>
 void check_rows_distinct(const at::Tensor& index, int64_t rows) {
   const index_t* ip = index.data_ptr<index_t>();
@@ -38,8 +40,7 @@ void check_rows_distinct(const at::Tensor& index, int64_t rows) {
     std::fill(hit.begin(), hit.end(), 0);
     for (int64_t m = 0; m < M; ++m) {
       char& h = hit[ip[b * M + m]];
-      TORCH_CHECK(!h, "index must hold distinct values in each row; row ", b, " repeats ",
-                  static_cast<int64_t>(ip[b * M + m]));
+      TORCH_CHECK(!h, kRepeatedIndex, b, " repeats ", static_cast<int64_t>(ip[b * M + m]));
       h = 1;
     }
   }
@@ -93,10 +94,14 @@ at::Tensor scatter_merge_cpu(const at::Tensor& packed, const at::Tensor& cached,
   std::vector<int64_t> source(B * N, -1);
   AT_DISPATCH_INDEX_TYPES(idx.scalar_type(), "scatter_merge_cpu", [&] {
     check_rows_in_range<index_t>(idx, N);
-    check_rows_distinct<index_t>(idx, N);
     const index_t* ip = idx.data_ptr<index_t>();
+    // The source map is the distinctness check too: a second source for a row is a repeat.
     for (int64_t b = 0; b < B; ++b)
-      for (int64_t m = 0; m < M; ++m) source[b * N + ip[b * M + m]] = m;
+      for (int64_t m = 0; m < M; ++m) {
+        int64_t& from = source[b * N + ip[b * M + m]];
+        TORCH_CHECK(from < 0, kRepeatedIndex, b, " repeats ", static_cast<int64_t>(ip[b * M + m]));
+        from = m;
+      }
   });
   const char* packed_rows = static_cast<const char*>(src.data_ptr());
   const char* cached_rows = static_cast<const char*>(old.data_ptr());

@@ -144,6 +144,5 @@ class SdpaRouter(TorchFunctionMode):
             scale = q.shape[-1] ** -0.5
         mask = bound.get("attn_mask")
         # The layout's visibility replaces the model's own attn_mask; the engine checks that they agree.
-        if mask is None:
-            return self.attention(self.active, q, bound["key"], bound["value"], scale=scale)
-        return self.attention(self.active, q, bound["key"], bound["value"], scale=scale, attn_mask=mask)
+        extra = {} if mask is None else {"attn_mask": mask}
+        return self.attention(self.active, q, bound["key"], bound["value"], scale=scale, **extra)

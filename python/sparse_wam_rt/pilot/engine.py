@@ -400,6 +400,13 @@ class ContextStep:
         return self._contexts[self._key].rebuild(tensors)
 
 
+def _same_setting(a, b) -> bool:
+    """Whether two values of a SparseConfig field are the same setting (tensors by value)."""
+    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
+        return isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and torch.equal(a, b)
+    return a == b
+
+
 class StepRunner:
     """Runs steps with an execution backend, recording each step shape once.
 
@@ -560,10 +567,6 @@ class PilotEngine:
         self._alpha_cpu = config.query_weight_matrix(f, self.layout.action_horizon // f)
         self._alpha: dict[torch.device, torch.Tensor] = {}
         self._sigmas: dict[torch.device, torch.Tensor] = {}
-        # One runner per step kind, kept across chunks: a CUDA graph or a
-        # compiled step is recorded once per policy and shape, then replayed.
-        # Built for the model's device at the first chunk (a model may move
-        # to the GPU after enable()).
         self._weights: WeightAddresses | None = None  # made at the first graphs chunk (it hooks nn.Module)
         self.reset()
 
@@ -573,6 +576,10 @@ class PilotEngine:
         engine does it itself when the model's weights moved (see
         :class:`~sparse_wam_rt.pilot.graphs.WeightAddresses`); call it to free
         their memory, e.g. before moving the model off the GPU."""
+        # One runner per step kind, kept across chunks: a CUDA graph or a
+        # compiled step is recorded once per policy and shape, then replayed.
+        # Built for the model's device at the first chunk (a model may move
+        # to the GPU after enable()).
         self.runners: dict[str, StepRunner] = {}
         self._recorded_on = None  # the model's device when the runners were made
         self._graph_pool = None
@@ -588,12 +595,9 @@ class PilotEngine:
     def config(self, new: SparseConfig) -> None:
         if not isinstance(new, SparseConfig):
             raise TypeError(f"config must be a SparseConfig, got {type(new).__name__}")
-        old = self._config
         for f in dataclasses.fields(SparseConfig):
-            a, b = getattr(old, f.name), getattr(new, f.name)
-            same = a is b or (torch.equal(a, b) if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor)
-                              else not isinstance(a, torch.Tensor) and not isinstance(b, torch.Tensor) and a == b)
-            if f.name not in self.MUTABLE_CONFIG_FIELDS and not same:
+            a, b = getattr(self._config, f.name), getattr(new, f.name)
+            if f.name not in self.MUTABLE_CONFIG_FIELDS and not _same_setting(a, b):
                 raise ValueError(f"SparseConfig.{f.name} cannot change after enable() ({a!r} -> {b!r}): the "
                                  "engine's schedule, layouts and recorded steps are built from it; call enable() "
                                  f"again with the new config (only {', '.join(self.MUTABLE_CONFIG_FIELDS)} may change)")
@@ -713,6 +717,25 @@ class PilotEngine:
         plan = PackPlan(self.layout, selection, self.sampler.branches)
         return SparseStep(self.adapter, plan, ctx, self.packed_attention, self.sampler)
 
+    def _drop_stale_recordings(self, device: torch.device, backend: str) -> None:
+        """Resets the recorded steps that no longer fit the model: made for
+        another device (they would only hold its memory), or, with CUDA
+        graphs, for weights since replaced, moved or cast (the graphs read
+        them where they were recorded)."""
+        if self.runners and self._recorded_on != device:
+            self.reset()
+        self._recorded_on = device
+        if "graphs" not in backend:
+            return
+        if self._weights is None:
+            self._weights = WeightAddresses(self.adapter.model)
+        if self._weights.moved() and self.runners:
+            warnings.warn(f"{type(self.adapter.model).__name__}: parameters or buffers were replaced, moved "
+                          "or cast since this policy recorded its CUDA graphs; recording them again (weights "
+                          "copied in place, e.g. load_state_dict, keep the recorded graphs)",
+                          RuntimeWarning, stacklevel=4)
+            self.reset()
+
     # -- the chunk loop --------------------------------------------------------
 
     # A sampler: no step is differentiated (the model updates activations in
@@ -738,7 +761,7 @@ class PilotEngine:
         """
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        resolve_backend(self.config.backend, self.adapter.device)  # fail before any compute
+        device, backend = self.adapter.device, self.backend  # the backend resolved: fails before any compute
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator, got {type(generator).__name__}")
         batch = self.adapter.batch_size(conditions)
@@ -746,18 +769,7 @@ class PilotEngine:
             raise ValueError(f"conditions have batch {batch}: a chunk needs at least one sample")
         x_f, x_a = self._check_noise(noise if noise is not None else self.initial_noise(batch, generator), batch)
         branches = self.sampler.branches
-        if self.runners and self._recorded_on != self.adapter.device:
-            self.reset()  # the model moved: steps recorded for the old device would only hold its memory
-        self._recorded_on = self.adapter.device
-        if "graphs" in self.backend:  # CUDA graphs read the weights where they were recorded
-            if self._weights is None:
-                self._weights = WeightAddresses(self.adapter.model)
-            if self._weights.moved() and self.runners:
-                warnings.warn(f"{type(self.adapter.model).__name__}: parameters or buffers were replaced, moved "
-                              "or cast since this policy recorded its CUDA graphs; recording them again (weights "
-                              "copied in place, e.g. load_state_dict, keep the recorded graphs)",
-                              RuntimeWarning, stacklevel=3)
-                self.reset()
+        self._drop_stale_recordings(device, backend)
         self.static_buffers.new_epoch()  # a new chunk: its context is copied in once
         ctx = self.prepare(conditions)
         check_context(ctx, self.layout, f"{type(self.adapter).__name__}.prepare()")

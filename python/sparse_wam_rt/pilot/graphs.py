@@ -71,7 +71,7 @@ def resolve_backend(backend: str, device: torch.device | str) -> str:
 # submodule assigned anew, or a model moved or cast (new storage under the
 # same Parameter objects), does not. Registrations are counted process-wide
 # (three hooks, installed at the first WeightAddresses), so the per-chunk
-# check reads only the addresses of a cached tensor list.
+# check walks a cached list of tensor slots, not the module tree.
 _registrations = [0]
 _registration_hooks: list = []
 
