@@ -109,7 +109,8 @@ def summarise(name, cfg, base, results, parts=None) -> dict:
     flops_dense = chunk_flops(cfg, batch=1)["total"]
     flops_sparse = chunk_flops(cfg, kept_per_frame=kept, full_steps=base.full_steps, batch=1)["total"]
     ideal = flops_dense / flops_sparse
-    row = dict(preset=name, layers=cfg.num_layers, tokens_per_frame=cfg.tokens_per_frame, kept_per_frame=kept,
+    row = dict(preset=name, layers=cfg.num_layers, cache_clean_kv=cfg.cache_clean_kv,
+               tokens_per_frame=cfg.tokens_per_frame, kept_per_frame=kept,
                steps=cfg.num_steps, guidance_scale=cfg.guidance_scale, flops_pct=100.0 * flops_sparse / flops_dense,
                ideal_speedup=ideal, variants={})
     dense_eager = results.get("dense eager", {}).get("median_ms")
@@ -150,7 +151,10 @@ def summarise(name, cfg, base, results, parts=None) -> dict:
 
 def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> dict:
     cfg = get_preset(name)
-    log(f"{name}: building the model ({cfg.num_layers} layers) on {device} in {args.dtype}")
+    if args.no_clean_kv_cache:
+        cfg = cfg.replace(cache_clean_kv=False)
+    log(f"{name}: building the model ({cfg.num_layers} layers) on {device} in {args.dtype}"
+        + (", clean tokens' K/V cached per chunk" if cfg.cache_clean_kv else ""))
     model = build_model(cfg, seed=args.seed, device=device, dtype=dtype).eval()
     g = torch.Generator().manual_seed(args.seed + 1)
     inputs = example_inputs(cfg, 1, generator=g, device=device)
@@ -281,6 +285,9 @@ def main(argv=None) -> int:
     parser.add_argument("--scoring-group-bytes", type=int, default=0, metavar="N",
                         help="SparseConfig.scoring_group_bytes of the Sparse-WAM variants (default 0: "
                              "one scoring launch per layer)")
+    parser.add_argument("--no-clean-kv-cache", action="store_true",
+                        help="run every step over the clean tokens too, in both policies (WAMConfig."
+                             "cache_clean_kv=False; fastwam-joint caches their keys and values per chunk)")
     parser.add_argument("--json", default=None, help="write the figures here")
     args = parser.parse_args(argv)
     args.backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())

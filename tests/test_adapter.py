@@ -174,6 +174,30 @@ def test_layout_that_does_not_add_up_is_refused():
         TokenLayout((seg("fut", 6, "future"), seg("act", 2, "action")), 2, 3, frame_grid=((2, 2),))
 
 
+def test_key_only_segments_are_context_that_sees_only_key_only_segments():
+    with pytest.raises(ValueError, match=r"only a 'context' segment can be key_only .* got role 'future'"):
+        Segment("fut", 6, "future", key_only=True)
+    with pytest.raises(ValueError, match="key_only must be a bool, got 1"):
+        Segment("obs", 6, key_only=1)
+    obs, fut, act = Segment("obs", 3, key_only=True), seg("fut", 6, "future"), seg("act", 2, "action")
+    with pytest.raises(ValueError, match=r"key-only segment 'obs' sees \['fut'\], which are not key-only"):
+        TokenLayout((obs, fut, act), 2, 3, {"obs": ("obs", "fut"), "fut": ("obs", "fut"), "act": ("fut",)})
+    with pytest.raises(ValueError, match=r"key-only segments \['obs'\] need a visibility"):
+        TokenLayout((obs, fut, act), 2, 3)
+    layout = TokenLayout((fut, obs, act), 2, 3, {"obs": ("obs",), "fut": ("obs", "fut"), "act": ("fut", "act")})
+    assert (layout.total, layout.query_total, layout.key_only_names) == (11, 8, ("obs",))
+    assert layout.bounds("act") == (9, 11) and layout.query_bounds("act") == (6, 8)
+    with pytest.raises(KeyError, match="'obs' is key-only"):
+        layout.query_bounds("obs")
+    assert layout.describe() == "fut 2x3 | obs 3 (keys only) | act 2"
+    packed = layout.with_tokens_per_frame(2)
+    assert packed.segment("obs").key_only and (packed.total, packed.query_total) == (9, 6)
+    want = torch.zeros(8, 11, dtype=torch.bool)
+    want[:6, :9] = True  # fut sees fut and obs
+    want[6:, :6] = want[6:, 9:] = True  # act sees fut and act
+    assert torch.equal(layout.visibility_mask(), want)
+
+
 class BadContextAdapter(TwinTowerAdapter):
     """Returns a per-token tensor one token short."""
 

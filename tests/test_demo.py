@@ -13,7 +13,8 @@ from sparse_wam_rt import cli
 
 KEYS = {"preset", "device", "dtype", "batch", "chunks", "num_steps", "guidance_scale", "full_steps", "core",
         "anchors", "tokens_per_frame", "tokens_per_frame_dense", "pruning_ratio", "sequence_length_dense",
-        "sequence_length_sparse", "dense_ms", "sparse_ms", "speedup", "flops_dense", "flops_sparse", "flops_pct",
+        "sequence_length_sparse", "queries_per_step_dense", "queries_per_step_sparse", "dense_ms", "sparse_ms",
+        "speedup", "flops_dense", "flops_sparse", "flops_pct",
         "action_rel_err", "latent_rel_err", "cross_step_overlap", "cross_frame_overlap"}
 
 
@@ -49,6 +50,7 @@ def test_demo_on_tiny_writes_json_and_heatmap(tmp_path, capsys):
     assert KEYS <= set(r)
     assert r["preset"] == "tiny" and r["tokens_per_frame"] == r["core"] + r["anchors"] == 32
     assert r["tokens_per_frame_dense"] == 96 and r["sequence_length_sparse"] == 96 + 2 * 32 + 16
+    assert r["queries_per_step_sparse"] == r["sequence_length_sparse"]  # tiny caches no clean keys
     assert 0 < r["flops_pct"] < 100 and r["speedup"] > 0 and 0 < r["action_rel_err"] < 1
     assert 0 < r["cross_step_overlap"] <= 1 and 0 < r["cross_frame_overlap"] <= 1
     w, h, _ = read_png(out_png)

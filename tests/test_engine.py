@@ -76,6 +76,28 @@ def test_a_partial_sparse_step_is_the_dense_forward_with_the_omitted_keys_hidden
     assert torch.equal(v_f[~kept], torch.zeros_like(v_f[~kept]))  # omitted rows: the cache's
 
 
+def test_cached_clean_keys_and_values_change_no_chunk():
+    """The engine on a model with cache_clean_kv (tiny: guidance 2, so both
+    branches' clean rows are cached): its sparse and dense chunks equal those
+    of the same weights without the cache, selection included, while its
+    layouts mark the observation key-only."""
+    results = {}
+    for cache in (False, True):
+        cfg = get_preset("tiny").replace(cache_clean_kv=cache)
+        policy = enable(build_model(cfg, seed=2), SparseConfig(core=24, anchors=12, informative_layers=2),
+                        sampler=SamplerConfig(num_steps=4, shift=cfg.shift, guidance_scale=cfg.guidance_scale))
+        inputs, noise = inputs_and_noise(policy)
+        results[cache] = policy.sample(inputs, noise=noise), policy.sample_dense(inputs, noise=noise)
+    assert policy.layout.key_only_names == policy.packed_layout.key_only_names == ("obs",)
+    assert policy.packed_layout.query_total == policy.packed_layout.total - cfg.tokens_per_frame
+    (sparse, dense), (sparse_cached, dense_cached) = results[False], results[True]
+    assert torch.equal(sparse_cached.selection, sparse.selection)
+    for got, want in ((sparse_cached, sparse), (dense_cached, dense)):
+        torch.testing.assert_close(got.actions, want.actions, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(got.future_latents, want.future_latents, rtol=1e-5, atol=1e-6)
+    assert rel_err(sparse.actions, dense.actions) > 1e-4  # a partial selection: sparse is not dense
+
+
 def test_a_dense_chunk_is_the_euler_loop_of_section_4():
     # Independent of euler_update: the loop written out from ALGORITHM.md.
     policy = make_policy("tiny", num_steps=3)
@@ -540,6 +562,15 @@ LAYOUTS = {
                            Segment("action", 8, "action")), 2, 6,
                           {"obs": ("obs", "state"), "future": ("obs", "future"), "state": ("state",),
                            "action": ("obs", "future", "action")}),
+    # Key-only segments: queries in query coordinates, keys of every segment.
+    "fastwam-cached": TokenLayout((Segment("obs", 6, key_only=True), Segment("future", 12, "future"),
+                                   Segment("action", 8, "action")), 2, 6,
+                                  {"obs": ("obs",), "future": ("obs", "future"),
+                                   "action": ("obs", "future", "action")}),
+    "cached-between": TokenLayout((Segment("act", 8, "action"), Segment("text", 3, key_only=True),
+                                   Segment("obs", 6, key_only=True), Segment("fut", 12, "future")), 2, 6,
+                                  {"act": ("act", "obs", "fut"), "text": ("text",), "obs": ("text", "obs"),
+                                   "fut": ("text", "obs", "fut")}),
 }
 
 
@@ -548,15 +579,15 @@ def test_block_attention_and_lse_match_materialised_attention(name):
     layout = LAYOUTS[name]
     g = torch.Generator().manual_seed(3)
     B, nb, Nh, Nkv, d = 2, 2, 4, 2, 8
-    q = torch.randn(B * nb, Nh, layout.total, d, generator=g)
+    q = torch.randn(B * nb, Nh, layout.query_total, d, generator=g)
     k, v = (torch.randn(B * nb, Nkv, layout.total, d, generator=g) for _ in range(2))
     scale = d ** -0.5
     alpha = ops.query_weights(4).expand(2, 4).contiguous()
     profiler = ScoreProfiler(alpha, 1, B, capture=True)
     out = LayoutAttention(layout, scale, profiler)(0, q, k, v)
     want_out, want_lse = _materialised(layout, q, k, v, scale)
-    assert torch.allclose(out.double(), want_out, atol=1e-5)
-    a0, a1 = layout.bounds(layout.action.name)
+    assert out.shape == q.shape and torch.allclose(out.double(), want_out, atol=1e-5)
+    a0, a1 = layout.query_bounds(layout.action.name)
     got_lse = profiler.captured[0]["lse"]
     assert got_lse.shape == (B, Nh, 8)
     assert torch.allclose(got_lse.double(), want_lse[:B, :, a0:a1], atol=1e-5)
@@ -575,6 +606,23 @@ def test_query_blocks_are_unmasked_calls_over_contiguous_keys():
         ((0, 6), ((0, 6),), None), ((6, 18), ((0, 18),), None), ((18, 26), ((0, 26),), (0, 8))]
     gapped = plan_query_blocks(LAYOUTS["gapped"])
     assert gapped[0].keys == ((0, 6), (18, 20))  # gathered into one unmasked call
+    # Key-only segments run no queries: rows in query coordinates, keys in the sequence's.
+    assert [(b.rows, b.keys, b.action_rows) for b in plan_query_blocks(LAYOUTS["fastwam-cached"])] == [
+        ((0, 12), ((0, 18),), None), ((12, 20), ((0, 26),), (0, 8))]
+    assert [(b.rows, b.keys, b.action_rows) for b in plan_query_blocks(LAYOUTS["cached-between"])] == [
+        ((0, 8), ((0, 8), (11, 29)), (0, 8)), ((8, 20), ((8, 29),), None)]
+
+
+def test_layout_attention_takes_queries_of_the_computed_segments_only():
+    layout = LAYOUTS["fastwam-cached"]
+    attend = LayoutAttention(layout, 0.5)
+    k = v = torch.randn(1, 2, layout.total, 8)
+    with pytest.raises(ValueError, match=r"q/k/v must have 20/26/26 tokens .*obs 6 \(keys only\).*got 26/26/26"):
+        attend(0, torch.randn(1, 2, layout.total, 8), k, v)
+    with pytest.raises(ValueError, match=r"got 20/20/20"):
+        attend(0, *(torch.randn(1, 2, 20, 8) for _ in range(3)))
+    mask = layout.visibility_mask()
+    assert mask.shape == (20, 26) and not mask[:12, 18:].any() and mask[12:].all()
 
 
 # -- batches and guidance ----------------------------------------------------------------

@@ -165,6 +165,49 @@ def test_time_terms_of_clean_tokens_do_not_depend_on_sigma():
     assert not torch.allclose(k03[:, :, t + ns:], k08[:, :, t + ns:])  # future + actions: noisy
 
 
+@pytest.mark.parametrize("text_mode, mot", [("cross", True), ("cross", False), ("prefix", True), ("prefix", False)])
+def test_cached_clean_keys_and_values_give_the_full_forward(text_mode, mot):
+    """cache_clean_kv is exact, not an approximation (float64, same weights,
+    both text modes, with and without MoT): prepare holds the clean tokens'
+    keys and values of every layer and the rotary rows of the other tokens,
+    and a step's attention runs the other tokens' queries only."""
+    base = get_preset("tiny")
+    cfg = base.replace(text_mode=text_mode, mixture_of_transformers=mot,
+                       action_hidden=base.action_hidden if mot else base.video_hidden)
+    full = build_model(cfg, seed=4, dtype=torch.float64)
+    cached = build_model(cfg.replace(cache_clean_kv=True), seed=4, dtype=torch.float64)
+    g = torch.Generator().manual_seed(7)
+    inputs = example_inputs(cfg, 2, generator=g)
+    x_f = torch.randn(2, cfg.future_frames * cfg.tokens_per_frame, cfg.latent_channels, generator=g)
+    x_a = torch.randn(2, cfg.action_horizon, cfg.action_dim, generator=g)
+    sigma = torch.rand(2, generator=g)
+    queries = []
+
+    def attend(layer, q, k, v):
+        queries.append((q.shape[2], k.shape[2]))
+        return own(layer, q, k, v)
+    with torch.inference_mode():
+        want = full(inputs, x_f, x_a, sigma)
+        ctx = cached.prepare(inputs)
+        own = cached._own_attention(x_f.shape[1], x_f.device, cached=True)
+        got = cached.forward_tokens(ctx, x_f, x_a, sigma, attend=attend)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    n_clean = cfg.prefix_tokens + cfg.tokens_per_frame
+    n_step = cfg.future_frames * cfg.tokens_per_frame + cfg.action_horizon
+    assert cfg.cached_segments == () and cached.config.cached_segments == (
+        ("text", "obs") if text_mode == "prefix" else ("obs",))
+    assert len(ctx.clean_kv) == cfg.num_layers
+    assert all(t.shape == (2, n_clean, cfg.num_kv_heads, cfg.head_dim) for kv in ctx.clean_kv for t in kv)
+    assert ctx.rope.shape[1] == n_step and queries == [(n_step, n_clean + n_step)] * cfg.num_layers
+    # and the clean tokens' keys are not a constant: they depend on the observation
+    with torch.inference_mode():
+        other = cached.prepare(example_inputs(cfg, 2, generator=g))
+    assert not torch.allclose(other.clean_kv[-1][0], ctx.clean_kv[-1][0])
+    with pytest.raises(RuntimeError, match="JointWAM is an inference model"):
+        cached.prepare(inputs)  # the clean tokens' forward updates activations in place
+
+
 def test_rope_is_relative_and_norm_preserving():
     d = 16
     q, k = torch.randn(2, 1, 1, 1, d)  # (B, N, heads, d) each
@@ -204,6 +247,10 @@ def test_invalid_model_configs_raise_clear_errors():
         base.replace(num_kv_heads=3)
     with pytest.raises(ValueError, match="guidance_scale=2.0 needs text"):
         base.replace(text_mode="none", text_tokens=0, text_dim=0)
+    with pytest.raises(ValueError, match="cache_clean_kv=True needs attention_mask='fastwam'"):
+        get_preset("cosmos3-edge").replace(cache_clean_kv=True)
+    with pytest.raises(ValueError, match="cache_clean_kv must be a bool"):
+        base.replace(cache_clean_kv="yes")
     model = build_model(base)
     with pytest.raises(ValueError, match=r"observation must have shape \(B, Ns, C\) = \(B, 96, 16\)"):
         model.prepare(WAMInputs(torch.zeros(1, 95, 16), torch.zeros(1, 8, 32)))
@@ -214,7 +261,8 @@ def test_invalid_model_configs_raise_clear_errors():
 @pytest.mark.parametrize("name", ["tiny", "fastwam-joint", "cosmos3-edge"])
 def test_flop_counter_matches_torch_counting_of_every_matmul(name):
     """torch's counter sees every linear layer (its CPU SDPA count is 0), so
-    analytic total minus attention cores must equal it exactly."""
+    analytic total minus attention cores must equal it exactly (prepare's
+    too: with cache_clean_kv it runs the clean tokens through the layers)."""
     cfg = small_config(name)
     model = build_model(cfg)
     inputs = example_inputs(cfg, 2, generator=torch.Generator().manual_seed(0))
@@ -223,8 +271,8 @@ def test_flop_counter_matches_torch_counting_of_every_matmul(name):
     with FlopCounterMode(display=False) as counter, torch.inference_mode():
         model(inputs, x_f, x_a, torch.full((2,), 0.5))
     fwd, prep = forward_flops(cfg, batch=2), prepare_flops(cfg, batch=2)
-    expected = fwd.total + prep.total - fwd.parts["attention"] - fwd.parts.get("cross_attention", 0)
-    assert counter.get_total_flops() == expected
+    cores = sum(c.parts.get(part, 0) for c in (fwd, prep) for part in ("attention", "cross_attention"))
+    assert counter.get_total_flops() == fwd.total + prep.total - cores
 
 
 @pytest.mark.parametrize("name", PRESET_CASES)

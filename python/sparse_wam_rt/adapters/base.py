@@ -15,9 +15,11 @@ A WAM becomes a Sparse-WAM policy through a small adapter that says
 4. **how to run one forward** (``forward()``) on a full *or* packed context
    with the step's noisy latents and sigma, calling the engine's
    ``attention(layer, q, k, v)`` at every joint-attention site. ``q`` is
-   (B, Nh, N, d) and ``k, v`` are (B, Nkv or Nh, N, d), after the model's
-   q/k normalisation and rotary embedding, with tokens in layout order. The
-   engine returns the attention output (B, Nh, N, d) computed under the
+   (B, Nh, Nq, d) and ``k, v`` are (B, Nkv or Nh, N, d), after the model's
+   q/k normalisation and rotary embedding, with tokens in layout order; Nq
+   = N but for key-only segments, whose keys and values ``prepare()``
+   computed and whose queries a step skips (``TokenLayout.query_total``). The
+   engine returns the attention output (B, Nh, Nq, d) computed under the
    layout's visibility (a boolean mask the model passes, say through an
    :class:`~sparse_wam_rt.adapters.SdpaRouter`, is checked against it and
    replaced; a float mask is refused) and, on profiled steps, records the

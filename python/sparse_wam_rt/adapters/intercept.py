@@ -98,7 +98,7 @@ class SdpaRouter(TorchFunctionMode):
 
         Args:
             attention: the engine's attention function,
-                ``attention(layer, q, k, v, scale=None) -> (B, Nh, N, d)``.
+                ``attention(layer, q, k, v, scale=None) -> (B, Nh, Nq, d)``.
         """
         if self.attention is not None:
             raise RuntimeError("SdpaRouter.route is already active: routes do not nest")

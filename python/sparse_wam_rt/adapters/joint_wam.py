@@ -5,7 +5,9 @@ The model already splits its forward into ``prepare`` (once per chunk) and
 ``attend(layer, q, k, v)`` argument), so the adapter only translates between
 its :class:`~sparse_wam_rt.models.WAMContext` and the engine's
 :class:`TokenContext`: the rotary table is the per-token tensor the engine
-packs; everything else passes through.
+packs; everything else passes through. With ``cache_clean_kv`` the clean
+segments are key-only in the layout (their keys and values are computed by
+``prepare``), and the rotary table covers the other segments.
 """
 
 from __future__ import annotations
@@ -36,7 +38,8 @@ class JointWAMAdapter(WAMAdapter):
 
     def layout(self) -> TokenLayout:
         cfg = self.config
-        segments = tuple(Segment(name, n, _ROLES[name]) for name, n in cfg.segments())
+        segments = tuple(Segment(name, n, _ROLES[name], key_only=name in cfg.cached_segments)
+                         for name, n in cfg.segments())
         return TokenLayout(segments, cfg.future_frames, cfg.tokens_per_frame, cfg.visibility(), cfg.frame_grid)
 
     def attention_spec(self) -> AttentionSpec:
@@ -57,14 +60,17 @@ class JointWAMAdapter(WAMAdapter):
 
     def prepare(self, conditions: WAMInputs, *, unconditional: bool) -> TokenContext:
         ctx = self.model.prepare(conditions, unconditional=unconditional)
-        everything = tuple(name for name, _ in self.config.segments())
+        cfg = self.config
+        computed = tuple(name for name, _ in cfg.segments() if name not in cfg.cached_segments)
         return TokenContext(
-            tokens={"rope": TokenTensor(ctx.rope, everything)},
-            extras={"observation": ctx.observation, "text_prefix": ctx.text_prefix, "text_kv": ctx.text_kv},
+            tokens={"rope": TokenTensor(ctx.rope, computed)},
+            extras={"observation": ctx.observation, "text_prefix": ctx.text_prefix, "text_kv": ctx.text_kv,
+                    "clean_kv": ctx.clean_kv},
             batch=ctx.batch)
 
     def forward(self, context, x_future, x_action, sigma, attention):
         e = context.extras
-        ctx = WAMContext(rope=context.tokens["rope"].data, observation=e["observation"], text_prefix=e["text_prefix"], text_kv=e["text_kv"],
-                         batch=context.batch)
+        ctx = WAMContext(rope=context.tokens["rope"].data, observation=e["observation"],
+                         text_prefix=e["text_prefix"], text_kv=e["text_kv"], batch=context.batch,
+                         clean_kv=e["clean_kv"])
         return self.model.forward_tokens(ctx, x_future, x_action, sigma, attend=attention)

@@ -6,8 +6,9 @@ engine's per-block attention), ``2*d`` FLOPs per pair and head for the
 logits and ``2*d`` for the value product. Elementwise work (norms, RoPE,
 modulation, softmax) is not counted.
 
-A chunk is: ``prepare`` once (observation embedding, text prefix, text K/V),
-then per step one forward per guidance branch, dense on full steps and over
+A chunk is: ``prepare`` once (observation embedding, text prefix, text K/V,
+and with ``cache_clean_kv`` the clean tokens' forward through the layers),
+then per step one forward per guidance branch (of the tokens a step runs), dense on full steps and over
 the packed sequence on sparse steps, plus, on profiled steps, the scorer's
 action-to-future products (``2*d`` per action query, own-frame key and head,
 conditional branch only). The CPU path's extra log-sum-exp of the action rows
@@ -43,15 +44,20 @@ class FlopCount:
         return FlopCount({k: v * factor for k, v in self.parts.items()})
 
 
-def attention_pairs(cfg: WAMConfig, tokens_per_frame: int | None = None) -> int:
-    """Query-key pairs per head of one joint attention."""
+def attention_pairs(cfg: WAMConfig, tokens_per_frame: int | None = None, *,
+                    queries: tuple[str, ...] | None = None) -> int:
+    """Query-key pairs per head of one joint attention of a step (the cached
+    segments run no queries), or of the query segments ``queries``."""
     lengths = dict(cfg.segments(tokens_per_frame))
-    return sum(lengths[q] * sum(lengths[k] for k in keys) for q, keys in cfg.visibility().items())
+    if queries is None:
+        queries = tuple(n for n in lengths if n not in cfg.cached_segments)
+    vis = cfg.visibility()
+    return sum(lengths[q] * sum(lengths[k] for k in vis[q]) for q in queries)
 
 
 def _streams(cfg: WAMConfig, tokens_per_frame: int):
-    """(tokens, hidden, ffn) per expert stream."""
-    total = sum(n for _, n in cfg.segments(tokens_per_frame))
+    """(tokens, hidden, ffn) per expert stream of a step."""
+    total = sum(n for name, n in cfg.segments(tokens_per_frame) if name not in cfg.cached_segments)
     if not cfg.mixture_of_transformers:
         return [(total, cfg.video_hidden, cfg.video_ffn)]
     return [(total - cfg.action_horizon, cfg.video_hidden, cfg.video_ffn),
@@ -96,6 +102,22 @@ def prepare_flops(cfg: WAMConfig, *, batch: int = 1) -> FlopCount:
     if cfg.text_mode == "cross":
         experts = 2 if cfg.mixture_of_transformers else 1
         c.add("cross_proj", cfg.num_layers * experts * 2 * (2 * cfg.text_tokens * cfg.text_dim * cfg.num_heads * cfg.head_dim))
+    if cfg.cached_segments:
+        # The clean tokens' forward (video expert, sigma 0): keys and values in
+        # every layer; attention output, text cross-attention and FFN in all
+        # but the last, whose outputs would feed nothing.
+        lengths = dict(cfg.segments())
+        n = sum(lengths[name] for name in cfg.cached_segments)
+        dv, nh, nkv, d = cfg.video_hidden, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+        L, ffn_mats = cfg.num_layers, (3 if cfg.ffn_activation == "swiglu" else 2)
+        c.add("time", 2 * 256 * dv + 2 * dv * dv + 2 * dv * 8 * dv)
+        c.add("qkv", L * 2 * n * dv * (nh + 2 * nkv) * d)
+        c.add("out_proj", (L - 1) * 2 * n * nh * d * dv)
+        c.add("ffn", (L - 1) * ffn_mats * 2 * n * dv * cfg.video_ffn)
+        if cfg.text_mode == "cross":
+            c.add("cross_proj", (L - 1) * 2 * (2 * n * dv * nh * d))
+            c.add("cross_attention", (L - 1) * 4 * n * cfg.text_tokens * nh * d)
+        c.add("attention", (L - 1) * 4 * attention_pairs(cfg, queries=cfg.cached_segments) * nh * d)
     return c.scaled(batch)
 
 

@@ -21,14 +21,15 @@ PRESETS: dict[str, WAMConfig] = {
         video_ffn=14336, action_ffn=4096, ffn_activation="gelu", mixture_of_transformers=True,
         frame_grid=((7, 7), (7, 7)), future_frames=2, action_horizon=32, action_dim=7,
         latent_channels=192, text_mode="cross", text_tokens=512, text_dim=4096,
-        attention_mask="fastwam", num_steps=10, shift=5.0, guidance_scale=1.0,
+        attention_mask="fastwam", cache_clean_kv=True, num_steps=10, shift=5.0, guidance_scale=1.0,
         notes=("Public: 30 layers; Wan2.2-TI2V-5B video expert (hidden 3072, 24x128 heads, FFN 14336); "
                "action expert hidden 1024 attending in the same 24x128 head space; joint attention over "
                "[first latent frame clean, future frames | actions] with the FastWAM block mask; 3D/1D "
                "RoPE; text by per-expert cross-attention (umT5: 512 tokens x 4096); 2 views, Ns = 98, "
                "F = 2, H = 32; flow matching, shift 5, 10 steps, guidance 1. Assumed: 7x7 tokens per "
                "view, action FFN 4096, action dim 7, 192 channels per latent token (48-channel Wan2.2 "
-               "latent, 2x2 patches), no GQA.")),
+               "latent, 2x2 patches), no GQA. The clean first frame's keys and values are computed once "
+               "per chunk (cache_clean_kv: exact under the block mask; both policies).")),
     "cosmos3-edge": WAMConfig(
         name="cosmos3-edge", num_layers=28,
         video_hidden=2048, action_hidden=2048, num_heads=16, num_kv_heads=8, head_dim=128,
@@ -138,8 +139,8 @@ def scaled_down(preset: str | WAMConfig, *, num_layers: int = 2, hidden: int = 6
                 grid_factor: int = 4, text_tokens: int = 6) -> WAMConfig:
     """A CPU-sized copy with the same structure.
 
-    Kept: MoT or not, GQA ratio Nh/Nkv, attention mask, text mode, guidance,
-    F, H (hence G), camera views, FFN activation, sampler. Reduced: layers,
+    Kept: MoT or not, GQA ratio Nh/Nkv, attention mask, clean K/V caching,
+    text mode, guidance, F, H (hence G), camera views, FFN activation, sampler. Reduced: layers,
     hidden sizes (the action expert keeps its ratio to the video expert),
     head dim, tokens per view (each side divided by ``grid_factor``, at
     least 2), text length and width.

@@ -26,7 +26,13 @@ with, depending on the configuration:
 * RMS q/k normalisation per head;
 * optional text conditioning, by per-expert cross-attention (``"cross"``;
   text K/V computed once per chunk) or as a prefix of the joint sequence
-  (``"prefix"``).
+  (``"prefix"``);
+* optionally (``cache_clean_kv=True``, FastWAM's block mask only) the clean
+  tokens' per-layer keys and values computed once per chunk: under that mask
+  the observation (and a text prefix) see only clean tokens, their
+  modulation is sigma 0's and their text K/V is the chunk's, so their hidden
+  states are the same at every step; a step then runs the noisy tokens only
+  and attends them to the cached clean keys (exact, not an approximation).
 
 Weights are seeded random (no pretrained weights are available);
 ``load_state_dict`` takes a checkpoint of the same configuration.
@@ -40,6 +46,7 @@ model's own masked SDPA). ``forward`` chains the two.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -73,6 +80,10 @@ class WAMConfig:
         text_mode: ``"none"``, ``"cross"`` or ``"prefix"``.
         text_tokens, text_dim: text length T and embedding width.
         attention_mask: ``"fastwam"`` (block visibility) or ``"full"``.
+        cache_clean_kv: compute the clean tokens' (observation, text prefix)
+            keys and values of every layer once per chunk in ``prepare``,
+            instead of their whole forward at every step (see the module
+            docstring); needs ``attention_mask="fastwam"``.
         rope_theta: rotary base.
         num_steps, shift, guidance_scale: the backbone's sampler defaults.
         notes: free text (which dimensions are assumed rather than public).
@@ -98,6 +109,7 @@ class WAMConfig:
     text_tokens: int = 0
     text_dim: int = 0
     attention_mask: str = "fastwam"
+    cache_clean_kv: bool = False
     rope_theta: float = 10000.0
     num_steps: int = 10
     shift: float = 5.0
@@ -133,6 +145,12 @@ class WAMConfig:
                              f"got {self.text_tokens} and {self.text_dim}")
         if self.attention_mask not in ("fastwam", "full"):
             raise ValueError(f"WAMConfig.attention_mask must be 'fastwam' or 'full', got {self.attention_mask!r}")
+        if not isinstance(self.cache_clean_kv, bool):
+            raise ValueError(f"WAMConfig.cache_clean_kv must be a bool, got {self.cache_clean_kv!r}")
+        if self.cache_clean_kv and self.attention_mask != "fastwam":
+            raise ValueError(f"WAMConfig: cache_clean_kv=True needs attention_mask='fastwam' (with "
+                             f"{self.attention_mask!r} the observation sees the noisy tokens, so its keys and "
+                             "values change from step to step)")
         if self.guidance_scale != 1.0 and self.text_mode == "none":
             raise ValueError(f"WAMConfig: guidance_scale={self.guidance_scale} needs text conditioning to drop "
                              "(text_mode 'cross' or 'prefix')")
@@ -155,6 +173,16 @@ class WAMConfig:
         segs = [("text", self.text_tokens)] if self.text_mode == "prefix" else []
         return segs + [("obs", self.tokens_per_frame), ("future", self.future_frames * ns),
                        ("action", self.action_horizon)]
+
+    @property
+    def clean_segments(self) -> tuple[str, ...]:
+        """Names of the clean segments (sigma 0, leading the sequence): text prefix, observation."""
+        return ("text", "obs") if self.text_mode == "prefix" else ("obs",)
+
+    @property
+    def cached_segments(self) -> tuple[str, ...]:
+        """The segments whose keys and values ``prepare`` computes (none unless cache_clean_kv)."""
+        return self.clean_segments if self.cache_clean_kv else ()
 
     def visibility(self) -> dict[str, tuple[str, ...]]:
         """Key segments each query segment sees (see the module docstring)."""
@@ -193,12 +221,17 @@ class WAMContext:
 
     Attributes:
         rope: (1 or B', N, 2, d) rotary table (see :func:`~.rope.rope_table`)
-            per token of the joint sequence, in the model dtype.
+            per token a step computes (the joint sequence less the cached
+            segments), in the model dtype.
         observation: (B', Ns, Dv) embedded observation tokens.
         text_prefix: (B', T, Dv) embedded text prefix, or ``None``.
         text_kv: per layer, per stream ``(k, v)`` (B', Nh, T, d) of the text
             cross-attention, or ``None``.
         batch: B'.
+        clean_kv: with ``cache_clean_kv``, per layer ``(k, v)`` (B', n_clean,
+            Nkv, d) of the clean tokens (after q/k norm and RoPE, tokens on
+            dim 1), which every step's joint attention prepends to its own;
+            else ``None``.
     """
 
     rope: torch.Tensor
@@ -206,6 +239,7 @@ class WAMContext:
     text_prefix: torch.Tensor | None
     text_kv: list | None
     batch: int
+    clean_kv: list | None = None
 
 
 def _sinusoid(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -361,13 +395,15 @@ class JointBlock(nn.Module):
         """The experts of the model's streams: [video, action] with MoT, else [shared]."""
         return [self.video] if self.action is None else [self.video, self.action]
 
-    def forward(self, streams, stream_terms, clean_tokens, rope, text_kv, attend, layer: int):
+    def forward(self, streams, stream_terms, clean_tokens, rope, text_kv, attend, layer: int, clean_kv=None):
         """One layer over the streams (updated in place and returned).
 
         ``stream_terms[s]`` is (B', 2, 6, D_s) time terms (clean, noisy) with
         the scales' ``1 +``; the layer adds its own offset. ``clean_tokens[s]``:
         clean tokens leading stream s. ``rope``: the forward's
-        :func:`~.rope.rope_factors` ``(cos, sin)``.
+        :func:`~.rope.rope_factors` ``(cos, sin)``. ``clean_kv``: the cached
+        clean ``(k, v)`` of this layer, prepended to the keys and values (the
+        streams then hold no clean token), or ``None``.
         """
         experts = self.experts()
         mods = [Modulation(t + expert.modulation, c, x.shape[1])
@@ -376,6 +412,8 @@ class JointBlock(nn.Module):
         # Joint sequence in layout order, tokens on dim 1; one stream needs no copy.
         q, k, v = (t[0] if len(t) == 1 else torch.cat(t, dim=1) for t in zip(*parts))
         q, k = rotate(q, *rope), rotate(k, *rope)
+        if clean_kv is not None:
+            k, v = torch.cat([clean_kv[0], k], dim=1), torch.cat([clean_kv[1], v], dim=1)
         out = attend(layer, q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
         out = out.transpose(1, 2).flatten(2)  # (B, N, Nh*d)
         outs = out.split([x.shape[1] for x in streams], dim=1)
@@ -416,7 +454,8 @@ class JointWAM(nn.Module):
     # -- once per chunk ------------------------------------------------------
 
     def rope_table(self, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-        """(1, N, 2, d) rotary table of the full joint sequence in ``dtype``, layout order (CPU)."""
+        """(1, N, 2, d) rotary table of the full joint sequence in ``dtype``, layout order
+        (CPU; cached segments included)."""
         cfg = self.config
         parts = []
         if cfg.text_mode == "prefix":
@@ -455,12 +494,54 @@ class JointWAM(nn.Module):
         text_kv = None
         if cfg.text_mode == "cross":
             text_kv = [[expert.cross.text_kv(text) for expert in block.experts()] for block in self.blocks]
-        return WAMContext(
-            rope=self._rope_on(device, dtype),
-            observation=self.patch_embed(obs.to(device, dtype)),
-            text_prefix=self.text_embed(text) if cfg.text_mode == "prefix" else None,
-            text_kv=text_kv,
-            batch=obs.shape[0])
+        rope = self._rope_on(device, dtype)
+        observation = self.patch_embed(obs.to(device, dtype))
+        text_prefix = self.text_embed(text) if cfg.text_mode == "prefix" else None
+        clean_kv = None
+        if cfg.cache_clean_kv:  # the clean tokens' forward through the layers
+            self._check_inference()
+            clean = [observation] if text_prefix is None else [text_prefix, observation]
+            n_clean = sum(t.shape[1] for t in clean)
+            clean_kv = self._clean_kv(torch.cat(clean, dim=1), rope[:, :n_clean], text_kv)
+            rope = rope[:, n_clean:]
+        return WAMContext(rope=rope, observation=observation, text_prefix=text_prefix, text_kv=text_kv,
+                          batch=obs.shape[0], clean_kv=clean_kv)
+
+    def _clean_kv(self, x: torch.Tensor, rope: torch.Tensor, text_kv) -> list:
+        """Per layer ``(k, v)`` (B', n, Nkv, d) of the clean tokens x (B', n, Dv).
+
+        The clean tokens' forward alone, as every step would run it: sigma-0
+        modulation, attention among themselves under the layout's mask (text
+        sees text; the observation sees text and itself), the video expert
+        (the clean tokens lead the video stream). The last layer needs only
+        its keys and values: its attention output and FFN would feed nothing.
+        """
+        cfg = self.config
+        B = x.shape[0]
+        t = self.time_embed(_sinusoid(torch.zeros(B, device=x.device), self.time_freq_dim).to(x.dtype))
+        terms = (self.time_proj[0](t).unflatten(-1, (8, x.shape[-1])) + self.scale_ones)[:, None, :6]  # (B', 1, 6, Dv)
+        rope = rope_factors(rope)
+        clean = self.config.clean_segments
+        mask = self._mask(clean, clean, x.device)
+        gqa = cfg.num_kv_heads != cfg.num_heads
+        cache = []
+        for i, block in enumerate(self.blocks):
+            expert = block.video
+            mod = Modulation(terms + expert.modulation, x.shape[1], x.shape[1])
+            q, k, v = expert.qkv_heads(x, mod)
+            q, k = rotate(q, *rope), rotate(k, *rope)
+            cache.append((k, v))
+            if i + 1 < len(self.blocks):
+                o = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
+                                                   attn_mask=mask, enable_gqa=gqa)
+                x = expert.finish(x, o.transpose(1, 2).flatten(2), mod, text_kv[i][0] if text_kv else None)
+        return cache
+
+    def _check_inference(self) -> None:
+        if torch.is_grad_enabled() and self.patch_embed.weight.requires_grad:
+            raise RuntimeError("JointWAM is an inference model (it updates activations in place, which "
+                               "autograd cannot differentiate): call it under torch.no_grad() or "
+                               "torch.inference_mode(), or freeze it with requires_grad_(False)")
 
     def _check_inputs(self, obs, text):
         cfg = self.config
@@ -497,22 +578,23 @@ class JointWAM(nn.Module):
         """
         cfg = self.config
         B, dtype = ctx.batch, self.patch_embed.weight.dtype
-        if torch.is_grad_enabled() and self.patch_embed.weight.requires_grad:
-            raise RuntimeError("JointWAM is an inference model (it updates activations in place, which "
-                               "autograd cannot differentiate): call it under torch.no_grad() or "
-                               "torch.inference_mode(), or freeze it with requires_grad_(False)")
-        clean = [ctx.text_prefix] if ctx.text_prefix is not None else []
-        clean.append(ctx.observation)
+        self._check_inference()
+        if ctx.clean_kv is not None:
+            clean = []  # their keys and values are cached; their queries do not run
+        else:
+            clean = [ctx.text_prefix] if ctx.text_prefix is not None else []
+            clean.append(ctx.observation)
         n_clean = sum(t.shape[1] for t in clean)
         future = self.patch_embed(x_future.to(dtype))
         action = self.action_embed(x_action.to(dtype))
         n_future, n_video = x_future.shape[1], n_clean + x_future.shape[1]
         if cfg.mixture_of_transformers:
-            streams, clean_tokens = [torch.cat(clean + [future], dim=1), action], [n_clean, 0]
+            video = torch.cat(clean + [future], dim=1) if clean else future
+            streams, clean_tokens = [video, action], [n_clean, 0]
         else:
             streams, clean_tokens = [torch.cat(clean + [future, action], dim=1)], [n_clean]
         if attend is None:
-            attend = self._own_attention(ctx, n_future)
+            attend = self._own_attention(n_future, future.device, cached=ctx.clean_kv is not None)
 
         # Time terms per stream, (B', 2, 8, D): clean (sigma 0) and this step's sigma.
         sigma = torch.as_tensor(sigma, device=future.device, dtype=torch.float32).reshape(-1).expand(B)
@@ -527,7 +609,8 @@ class JointWAM(nn.Module):
         rope = rope_factors(ctx.rope)
         for i, block in enumerate(self.blocks):
             kv = ctx.text_kv[i] if ctx.text_kv is not None else None
-            streams = block(streams, stream_terms, clean_tokens, rope, kv, attend, i)
+            cached = ctx.clean_kv[i] if ctx.clean_kv is not None else None
+            streams = block(streams, stream_terms, clean_tokens, rope, kv, attend, i, cached)
 
         outs = [m.affine(norm(x), 1, 0) for norm, x, m in zip(self.head_norms, streams, head_mods)]
         if cfg.mixture_of_transformers:
@@ -541,18 +624,35 @@ class JointWAM(nn.Module):
         """Dense forward (conditional branch) with the model's own attention."""
         return self.forward_tokens(self.prepare(inputs), x_future, x_action, sigma)
 
-    def _own_attention(self, ctx: WAMContext, n_future: int):
-        """SDPA with a boolean mask built from the visibility rule and the lengths."""
+    def _mask(self, queries, keys, device, tokens_per_frame: int | None = None) -> torch.Tensor:
+        """Boolean (n_q, n_k) visibility mask of one attention call whose query
+        rows are the tokens of the segments ``queries`` and whose key columns
+        are those of the segments ``keys`` (each in sequence order)."""
+        cfg = self.config
+        lengths = dict(cfg.segments(tokens_per_frame))
+
+        def offsets(names):
+            starts = itertools.accumulate((lengths[n] for n in names), initial=0)
+            return {n: (a, a + lengths[n]) for n, a in zip(names, starts)}
+        rows, cols = offsets(queries), offsets(keys)
+        mask = torch.zeros(sum(lengths[n] for n in queries), sum(lengths[n] for n in keys),
+                           dtype=torch.bool, device=device)
+        for query in queries:
+            q0, q1 = rows[query]
+            for key in cfg.visibility()[query]:
+                k0, k1 = cols[key]
+                mask[q0:q1, k0:k1] = True
+        return mask
+
+    def _own_attention(self, n_future: int, device, *, cached: bool):
+        """SDPA with a boolean mask built from the visibility rule and the lengths:
+        query rows of the segments a step runs (all but the cached ones), key
+        columns of every segment."""
         cfg = self.config
         ns = n_future // cfg.future_frames
-        lengths = dict(cfg.segments(ns))
         names = [name for name, _ in cfg.segments(ns)]
-        starts = dict(zip(names, [sum(lengths[m] for m in names[:i]) for i in range(len(names))]))
-        total = sum(lengths.values())
-        mask = torch.zeros(total, total, dtype=torch.bool, device=ctx.rope.device)
-        for query, keys in cfg.visibility().items():
-            for key in keys:
-                mask[starts[query]:starts[query] + lengths[query], starts[key]:starts[key] + lengths[key]] = True
+        queries = [n for n in names if not (cached and n in cfg.cached_segments)]
+        mask = self._mask(queries, names, device, ns)
         gqa = cfg.num_kv_heads != cfg.num_heads
 
         def attend(layer, q, k, v):

@@ -7,7 +7,9 @@ Each block runs as one **unmasked** ``scaled_dot_product_attention`` call
 over the keys it sees: flash-capable on CUDA, no boolean mask anywhere, and
 attention counted over the pairs actually computed. The same code runs the
 dense sequence and the packed one (the packed layout only has a shorter
-future segment).
+future segment). Key-only segments (see :mod:`~sparse_wam_rt.adapters.layout`)
+form no query block: their queries are not run, their keys join the blocks
+that see them.
 
 The plan depends only on the layout's lengths, so it is built once per
 policy and reused across layers, steps and chunks; a call has no
@@ -34,8 +36,10 @@ class QueryBlock:
     """Consecutive query rows that see the same keys.
 
     Attributes:
-        rows: ``(start, stop)`` query rows in the sequence.
-        keys: merged ``(start, stop)`` key ranges they see, ascending.
+        rows: ``(start, stop)`` query rows, in query coordinates (the
+            sequence without its key-only segments).
+        keys: merged ``(start, stop)`` key ranges they see, ascending, in
+            sequence coordinates.
         action_rows: ``(start, stop)`` of the action queries *within* the
             block, or ``None`` if the block holds no action token.
     """
@@ -61,18 +65,21 @@ def _merge(ranges):
 
 
 def plan_query_blocks(layout: TokenLayout) -> tuple[QueryBlock, ...]:
-    """Groups adjacent segments with equal visibility into query blocks."""
+    """Groups adjacent query segments with equal visibility into query blocks
+    (key-only segments have none)."""
     groups: list[list] = []
     for seg in layout.segments:
+        if seg.key_only:
+            continue
         seen = layout.visible(seg.name)
         if groups and groups[-1][1] == seen:
             groups[-1][0].append(seg.name)
         else:
             groups.append([[seg.name], seen])
-    a0, a1 = layout.bounds(layout.action.name)
+    a0, a1 = layout.query_bounds(layout.action.name)
     blocks = []
     for names, seen in groups:
-        start, stop = layout.bounds(names[0])[0], layout.bounds(names[-1])[1]
+        start, stop = layout.query_bounds(names[0])[0], layout.query_bounds(names[-1])[1]
         keys = _merge(layout.bounds(n) for n in seen)
         action = (a0 - start, a1 - start) if start <= a0 < stop else None
         blocks.append(QueryBlock((start, stop), keys, action))
@@ -105,14 +112,16 @@ class LayoutAttention:
             engine reads ``num_layers`` and the scale from it, so a spec that
             does not describe the model would otherwise go unnoticed.
 
-    Call arguments: q (B', Nh, N, d), k and v (B', Nkv, N, d) with N =
-    ``layout.total``, tokens in layout order; optionally ``attn_mask``, the
+    Call arguments: q (B', Nh, Nq, d) with Nq = ``layout.query_total`` (the
+    tokens of the segments that are not key-only), k and v (B', Nkv, N, d)
+    with N = ``layout.total`` (every segment's, key-only ones included),
+    tokens in layout order; Nq = N without key-only segments. Optionally ``attn_mask``, the
     model's own mask at that site (an :class:`~sparse_wam_rt.adapters.SdpaRouter`
     passes it on), which the layout's visibility replaces: it must be
     boolean, and where it can be read (eager, not inside a CUDA-graph capture
-    or a compiled step) it must equal ``layout.visibility_mask()``,
+    or a compiled step) it must equal ``layout.visibility_mask()`` (Nq, N),
     broadcast over batch and heads; it is read once per shape and device.
-    Returns (B', Nh, N, d) in q's dtype.
+    Returns (B', Nh, Nq, d) in q's dtype.
     """
 
     def __init__(self, layout: TokenLayout, scale: float, profiler: ScoreProfiler | None = None, *,
@@ -147,17 +156,17 @@ class LayoutAttention:
                              f"{s.num_kv_heads} (or num_heads = {s.num_heads}, repeated), head_dim = {s.head_dim}")
 
     def _check_model_mask(self, layer: int, mask: torch.Tensor) -> None:
-        n = self.layout.total
+        nq, n = self.layout.query_total, self.layout.total
         if mask.dtype != torch.bool:
             raise ValueError(f"attention site {layer}: the model's attn_mask is {mask.dtype}; only a boolean "
                              "mask can be replaced by the layout's visibility (a float mask may carry a bias "
                              "the engine would drop): pass a boolean mask, or none")
         try:
-            fits = tuple(torch.broadcast_shapes(mask.shape, (n, n))[-2:]) == (n, n)
+            fits = tuple(torch.broadcast_shapes(mask.shape, (nq, n))[-2:]) == (nq, n)
         except RuntimeError:
             fits = False
         if not fits:
-            raise ValueError(f"attention site {layer}: the model's attn_mask must broadcast to (..., {n}, {n}) "
+            raise ValueError(f"attention site {layer}: the model's attn_mask must broadcast to (..., {nq}, {n}) "
                              f"(layout {self.layout.describe()}), got shape {tuple(mask.shape)}")
         # Reading the mask needs the host: not while tracing or capturing (the
         # eager warm-up calls of graphs read it), and once per shape and device.
@@ -167,13 +176,13 @@ class LayoutAttention:
         if key in self._masks_read:
             return
         expected = self.layout.visibility_mask(mask.device)
-        wrong = mask != expected  # (..., n, n): the mask broadcast against the visibility
+        wrong = mask != expected  # (..., nq, n): the mask broadcast against the visibility
         if wrong.dim() > 2:
             wrong = wrong.flatten(0, -3).any(0)
         if bool(wrong.any()):
             i, j = (int(x) for x in wrong.nonzero()[0])
             raise ValueError(f"attention site {layer}: the model's attn_mask differs from the adapter's "
-                             f"declared visibility in {int(wrong.sum())} of {n * n} query-key pairs, first "
+                             f"declared visibility in {int(wrong.sum())} of {nq * n} query-key pairs, first "
                              f"at query {i}, key {j} (the mask says {'hidden' if expected[i, j] else 'visible'}, "
                              f"the layout {self.layout.describe()} says {'visible' if expected[i, j] else 'hidden'}"
                              "): declare the model's visibility in the adapter's TokenLayout")
@@ -181,9 +190,9 @@ class LayoutAttention:
 
     def __call__(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale=None,
                  attn_mask: torch.Tensor | None = None) -> torch.Tensor:
-        n = self.layout.total
-        if q.shape[2] != n or k.shape[2] != n or v.shape[2] != n:
-            raise ValueError(f"attention site {layer}: q/k/v must have {n} tokens (layout "
+        nq, n = self.layout.query_total, self.layout.total
+        if q.shape[2] != nq or k.shape[2] != n or v.shape[2] != n:
+            raise ValueError(f"attention site {layer}: q/k/v must have {nq}/{n}/{n} tokens (layout "
                              f"{self.layout.describe()}), got {q.shape[2]}/{k.shape[2]}/{v.shape[2]}")
         if self.spec is not None:
             self._check_geometry(layer, q, k, v)
@@ -197,7 +206,7 @@ class LayoutAttention:
         outs = []
         for block in self.blocks:
             r0, r1 = block.rows
-            qb = q if (r0, r1) == (0, n) else q[:, :, r0:r1]
+            qb = q if (r0, r1) == (0, nq) else q[:, :, r0:r1]
             kb, vb = _take(k, block.keys), _take(v, block.keys)
             if self.profiler is not None and block.action_rows is not None:
                 p = self.profiler
