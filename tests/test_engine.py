@@ -933,7 +933,7 @@ cuda = pytest.mark.skipif(not (torch.cuda.is_available() and ops.cuda_kernels_bu
 
 
 @cuda
-@pytest.mark.parametrize("name", ["fastwam", "prefix+full"])
+@pytest.mark.parametrize("name", ["fastwam", "prefix+full", "fastwam-cached", "cached-between"])
 def test_cuda_flash_lse_matches_materialised_attention(monkeypatch, name):
     """bf16 on CUDA takes the flash op's own log-sum-exp (no separate LSE pass)."""
     from sparse_wam_rt.pilot import profiling
@@ -946,13 +946,13 @@ def test_cuda_flash_lse_matches_materialised_attention(monkeypatch, name):
     layout = LAYOUTS[name]
     g = torch.Generator().manual_seed(5)
     B, Nh, Nkv, d = 2, 4, 2, 64
-    q = torch.randn(B, Nh, layout.total, d, generator=g).bfloat16()
+    q = torch.randn(B, Nh, layout.query_total, d, generator=g).bfloat16()
     k, v = (torch.randn(B, Nkv, layout.total, d, generator=g).bfloat16() for _ in range(2))
     alpha = ops.query_weights(4).expand(2, 4).contiguous()
     profiler = ScoreProfiler(alpha.cuda(), 1, B, capture=True)
     out = LayoutAttention(layout, d ** -0.5, profiler)(0, q.cuda(), k.cuda(), v.cuda())
     want_out, want_lse = _materialised(layout, q.float(), k.float(), v.float(), d ** -0.5)
-    a0, a1 = layout.bounds(layout.action.name)
+    a0, a1 = layout.query_bounds(layout.action.name)
     assert torch.allclose(profiler.captured[0]["lse"].cpu().double(), want_lse[:, :, a0:a1], atol=2e-3)
     assert torch.allclose(out.cpu().double(), want_out, atol=3e-2)
 
