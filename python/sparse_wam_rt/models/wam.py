@@ -410,10 +410,15 @@ class JointBlock(nn.Module):
                 for expert, t, c, x in zip(experts, stream_terms, clean_tokens, streams)]
         parts = [expert.qkv_heads(x, m) for expert, x, m in zip(experts, streams, mods)]
         # Joint sequence in layout order, tokens on dim 1; one stream needs no copy.
-        q, k, v = (t[0] if len(t) == 1 else torch.cat(t, dim=1) for t in zip(*parts))
+        # The cached clean values lead the step's in one concatenation; the
+        # cached keys are already rotated, so they join after the rotation.
+        qs, ks, vs = zip(*parts)
+        if clean_kv is not None:
+            vs = (clean_kv[1], *vs)
+        q, k, v = (t[0] if len(t) == 1 else torch.cat(t, dim=1) for t in (qs, ks, vs))
         q, k = rotate(q, *rope), rotate(k, *rope)
         if clean_kv is not None:
-            k, v = torch.cat([clean_kv[0], k], dim=1), torch.cat([clean_kv[1], v], dim=1)
+            k = torch.cat([clean_kv[0], k], dim=1)
         out = attend(layer, q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
         out = out.transpose(1, 2).flatten(2)  # (B, N, Nh*d)
         outs = out.split([x.shape[1] for x in streams], dim=1)
