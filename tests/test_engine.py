@@ -76,20 +76,25 @@ def test_a_partial_sparse_step_is_the_dense_forward_with_the_omitted_keys_hidden
     assert torch.equal(v_f[~kept], torch.zeros_like(v_f[~kept]))  # omitted rows: the cache's
 
 
-def test_cached_clean_keys_and_values_change_no_chunk():
+@pytest.mark.parametrize("text_mode, mot", [("cross", True), ("prefix", True), ("prefix", False)])
+def test_cached_clean_keys_and_values_change_no_chunk(text_mode, mot):
     """The engine on a model with cache_clean_kv (tiny: guidance 2, so both
-    branches' clean rows are cached): its sparse and dense chunks equal those
-    of the same weights without the cache, selection included, while its
-    layouts mark the observation key-only."""
+    branches' clean rows are cached; with a text prefix, two key-only
+    segments): its sparse and dense chunks equal those of the same weights
+    without the cache, selection included, while its layouts mark the clean
+    segments key-only."""
+    base = get_preset("tiny")
+    base = base.replace(text_mode=text_mode, mixture_of_transformers=mot,
+                        action_hidden=base.action_hidden if mot else base.video_hidden)
     results = {}
     for cache in (False, True):
-        cfg = get_preset("tiny").replace(cache_clean_kv=cache)
+        cfg = base.replace(cache_clean_kv=cache)
         policy = enable(build_model(cfg, seed=2), SparseConfig(core=24, anchors=12, informative_layers=2),
                         sampler=SamplerConfig(num_steps=4, shift=cfg.shift, guidance_scale=cfg.guidance_scale))
         inputs, noise = inputs_and_noise(policy)
         results[cache] = policy.sample(inputs, noise=noise), policy.sample_dense(inputs, noise=noise)
-    assert policy.layout.key_only_names == policy.packed_layout.key_only_names == ("obs",)
-    assert policy.packed_layout.query_total == policy.packed_layout.total - cfg.tokens_per_frame
+    assert policy.layout.key_only_names == policy.packed_layout.key_only_names == cfg.cached_segments
+    assert policy.packed_layout.query_total == policy.packed_layout.total - cfg.tokens_per_frame - cfg.prefix_tokens
     (sparse, dense), (sparse_cached, dense_cached) = results[False], results[True]
     assert torch.equal(sparse_cached.selection, sparse.selection)
     for got, want in ((sparse_cached, sparse), (dense_cached, dense)):

@@ -166,11 +166,13 @@ def test_time_terms_of_clean_tokens_do_not_depend_on_sigma():
 
 
 @pytest.mark.parametrize("text_mode, mot", [("cross", True), ("cross", False), ("prefix", True), ("prefix", False)])
-def test_cached_clean_keys_and_values_give_the_full_forward(text_mode, mot):
+@pytest.mark.parametrize("unconditional", [False, True])
+def test_cached_clean_keys_and_values_give_the_full_forward(text_mode, mot, unconditional):
     """cache_clean_kv is exact, not an approximation (float64, same weights,
-    both text modes, with and without MoT): prepare holds the clean tokens'
-    keys and values of every layer and the rotary rows of the other tokens,
-    and a step's attention runs the other tokens' queries only."""
+    both text modes, with and without MoT, with the guidance branch's
+    zero-text rows): prepare holds the clean tokens' keys and values of
+    every layer, each in an allocation of its own, and the rotary rows of
+    the other tokens; a step's attention runs the other tokens' queries only."""
     base = get_preset("tiny")
     cfg = base.replace(text_mode=text_mode, mixture_of_transformers=mot,
                        action_hidden=base.action_hidden if mot else base.video_hidden)
@@ -178,31 +180,34 @@ def test_cached_clean_keys_and_values_give_the_full_forward(text_mode, mot):
     cached = build_model(cfg.replace(cache_clean_kv=True), seed=4, dtype=torch.float64)
     g = torch.Generator().manual_seed(7)
     inputs = example_inputs(cfg, 2, generator=g)
-    x_f = torch.randn(2, cfg.future_frames * cfg.tokens_per_frame, cfg.latent_channels, generator=g)
-    x_a = torch.randn(2, cfg.action_horizon, cfg.action_dim, generator=g)
-    sigma = torch.rand(2, generator=g)
+    rows = 4 if unconditional else 2
+    x_f = torch.randn(rows, cfg.future_frames * cfg.tokens_per_frame, cfg.latent_channels, generator=g)
+    x_a = torch.randn(rows, cfg.action_horizon, cfg.action_dim, generator=g)
+    sigma = torch.rand(rows, generator=g)
     queries = []
 
     def attend(layer, q, k, v):
         queries.append((q.shape[2], k.shape[2]))
         return own(layer, q, k, v)
     with torch.inference_mode():
-        want = full(inputs, x_f, x_a, sigma)
-        ctx = cached.prepare(inputs)
+        want = full.forward_tokens(full.prepare(inputs, unconditional=unconditional), x_f, x_a, sigma)
+        ctx = cached.prepare(inputs, unconditional=unconditional)
         own = cached._own_attention(x_f.shape[1], x_f.device, cached=True)
         got = cached.forward_tokens(ctx, x_f, x_a, sigma, attend=attend)
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
     n_clean = cfg.prefix_tokens + cfg.tokens_per_frame
     n_step = cfg.future_frames * cfg.tokens_per_frame + cfg.action_horizon
-    assert cfg.cached_segments == () and cached.config.cached_segments == (
-        ("text", "obs") if text_mode == "prefix" else ("obs",))
-    assert len(ctx.clean_kv) == cfg.num_layers
-    assert all(t.shape == (2, n_clean, cfg.num_kv_heads, cfg.head_dim) for kv in ctx.clean_kv for t in kv)
+    assert cached.config.cached_segments == (("text", "obs") if text_mode == "prefix" else ("obs",))
+    assert len(ctx.clean_kv) == cfg.num_layers and ctx.observation is None and ctx.text_prefix is None
+    for kv in ctx.clean_kv:
+        for t in kv:  # not views of the fused QKV output, which would stay alive with them
+            assert t.shape == (rows, n_clean, cfg.num_kv_heads, cfg.head_dim)
+            assert t.is_contiguous() and t.untyped_storage().nbytes() == t.numel() * t.element_size()
     assert ctx.rope.shape[1] == n_step and queries == [(n_step, n_clean + n_step)] * cfg.num_layers
     # and the clean tokens' keys are not a constant: they depend on the observation
     with torch.inference_mode():
-        other = cached.prepare(example_inputs(cfg, 2, generator=g))
+        other = cached.prepare(example_inputs(cfg, 2, generator=g), unconditional=unconditional)
     assert not torch.allclose(other.clean_kv[-1][0], ctx.clean_kv[-1][0])
     with pytest.raises(RuntimeError, match="JointWAM is an inference model"):
         cached.prepare(inputs)  # the clean tokens' forward updates activations in place
@@ -327,9 +332,11 @@ def _matmul_attention(q, k, v, attn_mask=None, dropout_p=0.0, is_causal=False, s
     return a.softmax(-1) @ v
 
 
-@pytest.mark.parametrize("name, batch, full_steps", [
-    ("tiny", 1, (0,)), ("tiny", 2, (0, 2)), ("cosmos3-edge", 1, (0,)), ("fastwam-joint", 1, (0,))])
-def test_chunk_flops_count_what_a_whole_chunk_runs(monkeypatch, name, batch, full_steps):
+@pytest.mark.parametrize("name, batch, full_steps, changes", [
+    ("tiny", 1, (0,), {}), ("tiny", 2, (0, 2), {}), ("cosmos3-edge", 1, (0,), {}), ("fastwam-joint", 1, (0,), {}),
+    # two key-only segments, attended per segment in prepare, and guidance rows
+    ("tiny", 1, (0,), {"text_mode": "prefix", "cache_clean_kv": True})])
+def test_chunk_flops_count_what_a_whole_chunk_runs(monkeypatch, name, batch, full_steps, changes):
     """chunk_flops against torch's counter over whole dense and sparse chunks
     through the engine (every matmul: attention over the visible pairs,
     projections, FFN, heads, text K/V once a chunk, guidance rows, scoring).
@@ -341,7 +348,7 @@ def test_chunk_flops_count_what_a_whole_chunk_runs(monkeypatch, name, batch, ful
     from sparse_wam_rt.models import scaled_down
     from sparse_wam_rt.pilot import SamplerConfig, profiling
 
-    cfg = get_preset(name) if name == "tiny" else scaled_down(name)
+    cfg = (get_preset(name) if name == "tiny" else scaled_down(name)).replace(**changes)
     monkeypatch.setattr(F, "scaled_dot_product_attention", _matmul_attention)
     extra = {"lse": 0, "scores": 0}
     lse_pass, score_op = profiling.action_logsumexp, ops.action_future_scores

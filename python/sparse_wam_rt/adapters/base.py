@@ -111,6 +111,8 @@ class TokenTensor:
             must accept a per-row table of the same rank. Encode masks as
             0/1 floats.
         span: names of the segments covered, consecutive, in sequence order.
+            It may cover key-only segments (their rows are kept whole, like
+            any context segment's); the model must not run their queries.
     """
 
     data: torch.Tensor

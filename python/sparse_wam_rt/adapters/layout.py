@@ -22,7 +22,11 @@ hidden states cannot change within a chunk: it sees only key-only segments
 frame is such a segment. Attention calls then take queries of the other
 segments only, in *query coordinates* (the layout order with the key-only
 segments left out: :meth:`TokenLayout.query_bounds`), and keys and values of
-every segment, in layout order.
+every segment, in layout order: the model puts the cached keys and values
+where their segments are (JointWAM's clean segments lead the sequence, so
+ahead of the step's). Exact means the same mathematics, not the same bits:
+the cached tokens' matmuls run at another shape, which a GEMM library may
+round differently in the last place.
 """
 
 from __future__ import annotations

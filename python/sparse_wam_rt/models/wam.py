@@ -41,7 +41,9 @@ The forward is split so that a sparse engine can run it on a packed sequence:
 ``prepare`` builds the step-invariant :class:`WAMContext` once per chunk and
 ``forward_tokens`` runs one step, taking every length from its inputs and
 calling ``attend(layer, q, k, v)`` at each joint attention (default: the
-model's own masked SDPA). ``forward`` chains the two.
+model's own masked SDPA; with ``cache_clean_kv``, q holds the future and
+action tokens and k, v the cached clean ones ahead of theirs). ``forward``
+chains the two.
 """
 
 from __future__ import annotations
@@ -223,8 +225,10 @@ class WAMContext:
         rope: (1 or B', N, 2, d) rotary table (see :func:`~.rope.rope_table`)
             per token a step computes (the joint sequence less the cached
             segments), in the model dtype.
-        observation: (B', Ns, Dv) embedded observation tokens.
-        text_prefix: (B', T, Dv) embedded text prefix, or ``None``.
+        observation: (B', Ns, Dv) embedded observation tokens, or ``None``
+            with ``clean_kv`` (the steps read its keys and values only).
+        text_prefix: (B', T, Dv) embedded text prefix, or ``None`` (no
+            prefix, or ``clean_kv``).
         text_kv: per layer, per stream ``(k, v)`` (B', Nh, T, d) of the text
             cross-attention, or ``None``.
         batch: B'.
@@ -235,7 +239,7 @@ class WAMContext:
     """
 
     rope: torch.Tensor
-    observation: torch.Tensor
+    observation: torch.Tensor | None
     text_prefix: torch.Tensor | None
     text_kv: list | None
     batch: int
@@ -420,7 +424,7 @@ class JointBlock(nn.Module):
         if clean_kv is not None:
             k = torch.cat([clean_kv[0], k], dim=1)
         out = attend(layer, q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2))
-        out = out.transpose(1, 2).flatten(2)  # (B, N, Nh*d)
+        out = out.transpose(1, 2).flatten(2)  # (B, Nq, Nh*d): the streams' tokens
         outs = out.split([x.shape[1] for x in streams], dim=1)
         kv = text_kv if text_kv is not None else [None] * len(streams)
         return [expert.finish(x, o, m, c) for expert, x, o, m, c in zip(experts, streams, outs, mods, kv)]
@@ -508,26 +512,28 @@ class JointWAM(nn.Module):
             clean = [observation] if text_prefix is None else [text_prefix, observation]
             n_clean = sum(t.shape[1] for t in clean)
             clean_kv = self._clean_kv(torch.cat(clean, dim=1), rope[:, :n_clean], text_kv)
-            rope = rope[:, n_clean:]
+            # The steps read only the cache: the embeddings would be step inputs no step reads.
+            rope, observation, text_prefix = rope[:, n_clean:], None, None
         return WAMContext(rope=rope, observation=observation, text_prefix=text_prefix, text_kv=text_kv,
                           batch=obs.shape[0], clean_kv=clean_kv)
 
     def _clean_kv(self, x: torch.Tensor, rope: torch.Tensor, text_kv) -> list:
-        """Per layer ``(k, v)`` (B', n, Nkv, d) of the clean tokens x (B', n, Dv).
+        """Per layer ``(k, v)`` (B', n, Nkv, d) of the clean tokens x (B', n, Dv), contiguous.
 
         The clean tokens' forward alone, as every step would run it: sigma-0
-        modulation, attention among themselves under the layout's mask (text
-        sees text; the observation sees text and itself), the video expert
-        (the clean tokens lead the video stream). The last layer needs only
-        its keys and values: its attention output and FFN would feed nothing.
+        modulation, the video expert (the clean tokens lead the video
+        stream), and attention among themselves under the block mask, one
+        unmasked call per segment over the keys it sees (text sees text; the
+        observation sees text and itself), so that only visible pairs are
+        computed, as the FLOP count says. The last layer needs only its keys
+        and values: its attention output and FFN would feed nothing.
         """
         cfg = self.config
         B = x.shape[0]
         t = self.time_embed(_sinusoid(torch.zeros(B, device=x.device), self.time_freq_dim).to(x.dtype))
         terms = (self.time_proj[0](t).unflatten(-1, (8, x.shape[-1])) + self.scale_ones)[:, None, :6]  # (B', 1, 6, Dv)
         rope = rope_factors(rope)
-        clean = self.config.clean_segments
-        mask = self._mask(clean, clean, x.device)
+        blocks = self._clean_blocks()
         gqa = cfg.num_kv_heads != cfg.num_heads
         cache = []
         for i, block in enumerate(self.blocks):
@@ -535,12 +541,32 @@ class JointWAM(nn.Module):
             mod = Modulation(terms + expert.modulation, x.shape[1], x.shape[1])
             q, k, v = expert.qkv_heads(x, mod)
             q, k = rotate(q, *rope), rotate(k, *rope)
-            cache.append((k, v))
+            # v is a view of the fused QKV output: a copy of its own keeps
+            # 1/(Nh/Nkv + 2) of that allocation alive for the chunk, not all of it.
+            cache.append((k, v.contiguous()))
             if i + 1 < len(self.blocks):
-                o = F.scaled_dot_product_attention(q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2),
-                                                   attn_mask=mask, enable_gqa=gqa)
+                qh, kh, vh = (t.transpose(1, 2) for t in (q, k, v))
+                outs = [F.scaled_dot_product_attention(qh[:, :, q0:q1], kh[:, :, :n_keys], vh[:, :, :n_keys],
+                                                       enable_gqa=gqa) for (q0, q1), n_keys in blocks]
+                o = outs[0] if len(outs) == 1 else torch.cat(outs, dim=2)
                 x = expert.finish(x, o.transpose(1, 2).flatten(2), mod, text_kv[i][0] if text_kv else None)
         return cache
+
+    def _clean_blocks(self) -> list[tuple[tuple[int, int], int]]:
+        """``((row0, row1), n_keys)`` per clean segment: its rows among the clean
+        tokens and how many leading clean tokens it sees (under the block
+        mask each sees the clean segments up to and including its own)."""
+        cfg = self.config
+        lengths, vis = dict(cfg.segments()), cfg.visibility()
+        blocks, start = [], 0
+        for i, name in enumerate(cfg.clean_segments):
+            leading = cfg.clean_segments[:i + 1]
+            if set(vis[name]) != set(leading):  # the rule of WAMConfig.visibility; checked, not assumed
+                raise AssertionError(f"clean segment {name!r} sees {vis[name]}, expected {leading}")
+            stop = start + lengths[name]
+            blocks.append(((start, stop), stop))
+            start = stop
+        return blocks
 
     def _check_inference(self) -> None:
         if torch.is_grad_enabled() and self.patch_embed.weight.requires_grad:
@@ -571,12 +597,15 @@ class JointWAM(nn.Module):
 
         Args:
             ctx: from :meth:`prepare`, or its packed version (rope
-                rows gathered to the packed sequence).
+                rows gathered to the packed sequence). With ``clean_kv`` the
+                rope covers the future and action tokens only, and the step
+                runs those alone against the cached clean keys and values.
             x_future: (B', n_fut, C) noisy future tokens (n_fut = F*Ns dense).
             x_action: (B', H, A) noisy actions.
             sigma: (B',) or scalar noise level in [0, 1].
-            attend: ``attend(layer, q, k, v) -> (B', Nh, N, d)``; ``None``
-                uses the model's own masked SDPA.
+            attend: ``attend(layer, q, k, v) -> (B', Nh, Nq, d)`` with q
+                (B', Nh, Nq, d) and k, v (B', Nkv, N, d) (Nq = N less the
+                cached clean tokens); ``None`` uses the model's own masked SDPA.
 
         Returns:
             ``(v_future (B', n_fut, C), v_action (B', H, A))`` in the model dtype.
