@@ -151,8 +151,8 @@ def summarise(name, cfg, base, results, parts=None) -> dict:
 
 def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> dict:
     cfg = get_preset(name)
-    if args.no_clean_kv_cache:
-        cfg = cfg.replace(cache_clean_kv=False)
+    if args.clean_kv_cache is not None:
+        cfg = cfg.replace(cache_clean_kv=args.clean_kv_cache)
     log(f"{name}: building the model ({cfg.num_layers} layers) on {device} in {args.dtype}"
         + (", clean tokens' K/V cached per chunk" if cfg.cache_clean_kv else ""))
     model = build_model(cfg, seed=args.seed, device=device, dtype=dtype).eval()
@@ -285,9 +285,13 @@ def main(argv=None) -> int:
     parser.add_argument("--scoring-group-bytes", type=int, default=0, metavar="N",
                         help="SparseConfig.scoring_group_bytes of the Sparse-WAM variants (default 0: "
                              "one scoring launch per layer)")
-    parser.add_argument("--no-clean-kv-cache", action="store_true",
-                        help="run every step over the clean tokens too, in both policies (WAMConfig."
-                             "cache_clean_kv=False; fastwam-joint caches their keys and values per chunk)")
+    cache = parser.add_mutually_exclusive_group()
+    cache.add_argument("--no-clean-kv-cache", dest="clean_kv_cache", action="store_false", default=None,
+                       help="run every step over the clean tokens too, in both policies (WAMConfig."
+                            "cache_clean_kv=False; default: the preset's)")
+    cache.add_argument("--clean-kv-cache", dest="clean_kv_cache", action="store_true", default=None,
+                       help="compute the step-invariant clean tokens' keys and values once per chunk, in both "
+                            "policies (WAMConfig.cache_clean_kv=True; default: the preset's)")
     parser.add_argument("--json", default=None, help="write the figures here")
     args = parser.parse_args(argv)
     args.backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())

@@ -65,6 +65,21 @@ def test_e2e_keeps_pilots_breakdown_of_a_cpu_run(tmp_path):
     assert overhead["total_pct"] == pytest.approx(100 * sum(overhead["parts_ms"].values()) / overhead["chunk_ms"])
 
 
+def test_e2e_switches_the_clean_kv_cache_both_ways(tmp_path):
+    e2e = _load(ROOT / "bench" / "e2e.py", "bench_e2e_cache")
+    rows = {}
+    for flag in ("--clean-kv-cache", "--no-clean-kv-cache"):
+        out = tmp_path / f"{flag}.json"
+        assert e2e.main(["--device", "cpu", "--presets", "tiny", "--backends", "eager", "--runs", "1",
+                         "--warmup", "0", flag, "--json", str(out)]) == 0
+        rows[flag] = json.loads(out.read_text())["presets"][0]
+    on, off = rows["--clean-kv-cache"], rows["--no-clean-kv-cache"]
+    assert on["cache_clean_kv"] is True and off["cache_clean_kv"] is False
+    assert on["flops_pct"] < off["flops_pct"]  # the cache takes per-step work away from both policies, dense's more
+    with pytest.raises(SystemExit):
+        e2e.main(["--device", "cpu", "--presets", "tiny", "--clean-kv-cache", "--no-clean-kv-cache"])
+
+
 def test_e2e_memory_windows_see_no_earlier_variants_chunk(monkeypatch):
     # A variant's peak must count its own chunks only: a chunk result left
     # alive from the variant before would sit inside the next window.

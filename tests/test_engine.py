@@ -76,15 +76,16 @@ def test_a_partial_sparse_step_is_the_dense_forward_with_the_omitted_keys_hidden
     assert torch.equal(v_f[~kept], torch.zeros_like(v_f[~kept]))  # omitted rows: the cache's
 
 
-@pytest.mark.parametrize("text_mode, mot", [("cross", True), ("prefix", True), ("prefix", False)])
-def test_cached_clean_keys_and_values_change_no_chunk(text_mode, mot):
+@pytest.mark.parametrize("text_mode, mot, mask", [("cross", True, "fastwam"), ("prefix", True, "fastwam"),
+                                                  ("prefix", False, "fastwam"), ("prefix", False, "full")])
+def test_cached_clean_keys_and_values_change_no_chunk(text_mode, mot, mask):
     """The engine on a model with cache_clean_kv (tiny: guidance 2, so both
     branches' clean rows are cached; with a text prefix, two key-only
     segments): its sparse and dense chunks equal those of the same weights
     without the cache, selection included, while its layouts mark the clean
     segments key-only."""
     base = get_preset("tiny")
-    base = base.replace(text_mode=text_mode, mixture_of_transformers=mot,
+    base = base.replace(text_mode=text_mode, mixture_of_transformers=mot, attention_mask=mask,
                         action_hidden=base.action_hidden if mot else base.video_hidden)
     results = {}
     for cache in (False, True):
@@ -94,7 +95,8 @@ def test_cached_clean_keys_and_values_change_no_chunk(text_mode, mot):
         inputs, noise = inputs_and_noise(policy)
         results[cache] = policy.sample(inputs, noise=noise), policy.sample_dense(inputs, noise=noise)
     assert policy.layout.key_only_names == policy.packed_layout.key_only_names == cfg.cached_segments
-    assert policy.packed_layout.query_total == policy.packed_layout.total - cfg.tokens_per_frame - cfg.prefix_tokens
+    cached_tokens = sum(n for name, n in cfg.segments() if name in cfg.cached_segments)
+    assert cached_tokens and policy.packed_layout.query_total == policy.packed_layout.total - cached_tokens
     (sparse, dense), (sparse_cached, dense_cached) = results[False], results[True]
     assert torch.equal(sparse_cached.selection, sparse.selection)
     for got, want in ((sparse_cached, sparse), (dense_cached, dense)):

@@ -165,16 +165,19 @@ def test_time_terms_of_clean_tokens_do_not_depend_on_sigma():
     assert not torch.allclose(k03[:, :, t + ns:], k08[:, :, t + ns:])  # future + actions: noisy
 
 
-@pytest.mark.parametrize("text_mode, mot", [("cross", True), ("cross", False), ("prefix", True), ("prefix", False)])
+@pytest.mark.parametrize("text_mode, mot, mask", [("cross", True, "fastwam"), ("cross", False, "fastwam"),
+                                                  ("prefix", True, "fastwam"), ("prefix", False, "fastwam"),
+                                                  ("prefix", False, "full")])
 @pytest.mark.parametrize("unconditional", [False, True])
-def test_cached_clean_keys_and_values_give_the_full_forward(text_mode, mot, unconditional):
+def test_cached_clean_keys_and_values_give_the_full_forward(text_mode, mot, mask, unconditional):
     """cache_clean_kv is exact, not an approximation (float64, same weights,
     both text modes, with and without MoT, with the guidance branch's
-    zero-text rows): prepare holds the clean tokens' keys and values of
-    every layer, each in an allocation of its own, and the rotary rows of
-    the other tokens; a step's attention runs the other tokens' queries only."""
+    zero-text rows; under full attention only a text prefix is cached):
+    prepare holds the cached segments' keys and values of every layer, each
+    in an allocation of its own, and the rotary rows of the other tokens; a
+    step's attention runs the other tokens' queries only."""
     base = get_preset("tiny")
-    cfg = base.replace(text_mode=text_mode, mixture_of_transformers=mot,
+    cfg = base.replace(text_mode=text_mode, mixture_of_transformers=mot, attention_mask=mask,
                        action_hidden=base.action_hidden if mot else base.video_hidden)
     full = build_model(cfg, seed=4, dtype=torch.float64)
     cached = build_model(cfg.replace(cache_clean_kv=True), seed=4, dtype=torch.float64)
@@ -196,10 +199,12 @@ def test_cached_clean_keys_and_values_give_the_full_forward(text_mode, mot, unco
         got = cached.forward_tokens(ctx, x_f, x_a, sigma, attend=attend)
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
-    n_clean = cfg.prefix_tokens + cfg.tokens_per_frame
-    n_step = cfg.future_frames * cfg.tokens_per_frame + cfg.action_horizon
-    assert cached.config.cached_segments == (("text", "obs") if text_mode == "prefix" else ("obs",))
-    assert len(ctx.clean_kv) == cfg.num_layers and ctx.observation is None and ctx.text_prefix is None
+    segments = {"fastwam": ("text", "obs") if text_mode == "prefix" else ("obs",), "full": ("text",)}[mask]
+    assert cached.config.cached_segments == segments
+    n_clean = sum(n for name, n in cfg.segments() if name in segments)
+    n_step = cfg.prefix_tokens + cfg.tokens_per_frame * (1 + cfg.future_frames) + cfg.action_horizon - n_clean
+    assert len(ctx.clean_kv) == cfg.num_layers and ctx.text_prefix is None
+    assert (ctx.observation is None) == ("obs" in segments)
     for kv in ctx.clean_kv:
         for t in kv:  # not views of the fused QKV output, which would stay alive with them
             assert t.shape == (rows, n_clean, cfg.num_kv_heads, cfg.head_dim)
@@ -252,8 +257,9 @@ def test_invalid_model_configs_raise_clear_errors():
         base.replace(num_kv_heads=3)
     with pytest.raises(ValueError, match="guidance_scale=2.0 needs text"):
         base.replace(text_mode="none", text_tokens=0, text_dim=0)
-    with pytest.raises(ValueError, match="cache_clean_kv=True needs attention_mask='fastwam'"):
-        get_preset("cosmos3-edge").replace(cache_clean_kv=True)
+    with pytest.raises(ValueError, match="cache_clean_kv=True needs a clean segment that sees only clean ones"):
+        base.replace(attention_mask="full", cache_clean_kv=True)  # cross text: nothing is step-invariant
+    assert get_preset("cosmos3-edge").replace(cache_clean_kv=True).cached_segments == ("text",)
     with pytest.raises(ValueError, match="cache_clean_kv must be a bool"):
         base.replace(cache_clean_kv="yes")
     model = build_model(base)
@@ -335,7 +341,8 @@ def _matmul_attention(q, k, v, attn_mask=None, dropout_p=0.0, is_causal=False, s
 @pytest.mark.parametrize("name, batch, full_steps, changes", [
     ("tiny", 1, (0,), {}), ("tiny", 2, (0, 2), {}), ("cosmos3-edge", 1, (0,), {}), ("fastwam-joint", 1, (0,), {}),
     # two key-only segments, attended per segment in prepare, and guidance rows
-    ("tiny", 1, (0,), {"text_mode": "prefix", "cache_clean_kv": True})])
+    ("tiny", 1, (0,), {"text_mode": "prefix", "cache_clean_kv": True}),
+    ("cosmos3-edge", 1, (0,), {"cache_clean_kv": True})])  # full attention: the text prefix cached
 def test_chunk_flops_count_what_a_whole_chunk_runs(monkeypatch, name, batch, full_steps, changes):
     """chunk_flops against torch's counter over whole dense and sparse chunks
     through the engine (every matmul: attention over the visible pairs,

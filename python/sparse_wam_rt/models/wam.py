@@ -27,12 +27,13 @@ with, depending on the configuration:
 * optional text conditioning, by per-expert cross-attention (``"cross"``;
   text K/V computed once per chunk) or as a prefix of the joint sequence
   (``"prefix"``);
-* optionally (``cache_clean_kv=True``, FastWAM's block mask only) the clean
-  tokens' per-layer keys and values computed once per chunk: under that mask
-  the observation (and a text prefix) see only clean tokens, their
-  modulation is sigma 0's and their text K/V is the chunk's, so their hidden
-  states are the same at every step; a step then runs the noisy tokens only
-  and attends them to the cached clean keys (exact, not an approximation).
+* optionally (``cache_clean_kv=True``) the per-layer keys and values of the
+  clean segments that see only clean segments computed once per chunk
+  (FastWAM's block mask: the observation and a text prefix; full attention:
+  a text prefix): their modulation is sigma 0's and their text K/V is the
+  chunk's, so their hidden states are the same at every step; a step then
+  runs the other tokens only and attends them to the cached keys (exact,
+  not an approximation).
 
 Weights are seeded random (no pretrained weights are available);
 ``load_state_dict`` takes a checkpoint of the same configuration.
@@ -82,10 +83,11 @@ class WAMConfig:
         text_mode: ``"none"``, ``"cross"`` or ``"prefix"``.
         text_tokens, text_dim: text length T and embedding width.
         attention_mask: ``"fastwam"`` (block visibility) or ``"full"``.
-        cache_clean_kv: compute the clean tokens' (observation, text prefix)
-            keys and values of every layer once per chunk in ``prepare``,
-            instead of their whole forward at every step (see the module
-            docstring); needs ``attention_mask="fastwam"``.
+        cache_clean_kv: compute the keys and values of every layer of the
+            clean segments that see only clean segments (``cached_segments``)
+            once per chunk in ``prepare``, instead of their whole forward at
+            every step (see the module docstring); needs such a segment: the
+            block mask, or a text prefix.
         rope_theta: rotary base.
         num_steps, shift, guidance_scale: the backbone's sampler defaults.
         notes: free text (which dimensions are assumed rather than public).
@@ -149,10 +151,11 @@ class WAMConfig:
             raise ValueError(f"WAMConfig.attention_mask must be 'fastwam' or 'full', got {self.attention_mask!r}")
         if not isinstance(self.cache_clean_kv, bool):
             raise ValueError(f"WAMConfig.cache_clean_kv must be a bool, got {self.cache_clean_kv!r}")
-        if self.cache_clean_kv and self.attention_mask != "fastwam":
-            raise ValueError(f"WAMConfig: cache_clean_kv=True needs attention_mask='fastwam' (with "
-                             f"{self.attention_mask!r} the observation sees the noisy tokens, so its keys and "
-                             "values change from step to step)")
+        if self.cache_clean_kv and not self.cached_segments:
+            raise ValueError(f"WAMConfig: cache_clean_kv=True needs a clean segment that sees only clean ones: "
+                             f"attention_mask='fastwam' or text_mode='prefix' (with attention_mask="
+                             f"{self.attention_mask!r} and text_mode={self.text_mode!r} the observation sees "
+                             "the noisy tokens, so its keys and values change from step to step)")
         if self.guidance_scale != 1.0 and self.text_mode == "none":
             raise ValueError(f"WAMConfig: guidance_scale={self.guidance_scale} needs text conditioning to drop "
                              "(text_mode 'cross' or 'prefix')")
@@ -183,8 +186,17 @@ class WAMConfig:
 
     @property
     def cached_segments(self) -> tuple[str, ...]:
-        """The segments whose keys and values ``prepare`` computes (none unless cache_clean_kv)."""
-        return self.clean_segments if self.cache_clean_kv else ()
+        """The segments whose keys and values ``prepare`` computes (none unless
+        cache_clean_kv): the leading clean segments that see only each other
+        (the block mask: text and observation; full attention: text)."""
+        if not self.cache_clean_kv:
+            return ()
+        vis, cached = self.visibility(), []
+        for name in self.clean_segments:
+            if not set(vis[name]) <= set(cached) | {name}:
+                break
+            cached.append(name)
+        return tuple(cached)
 
     def visibility(self) -> dict[str, tuple[str, ...]]:
         """Key segments each query segment sees (see the module docstring)."""
@@ -226,16 +238,16 @@ class WAMContext:
             per token a step computes (the joint sequence less the cached
             segments), in the model dtype.
         observation: (B', Ns, Dv) embedded observation tokens, or ``None``
-            with ``clean_kv`` (the steps read its keys and values only).
+            where it is a cached segment (the steps read its keys and values only).
         text_prefix: (B', T, Dv) embedded text prefix, or ``None`` (no
-            prefix, or ``clean_kv``).
+            prefix, or a cached segment).
         text_kv: per layer, per stream ``(k, v)`` (B', Nh, T, d) of the text
             cross-attention, or ``None``.
         batch: B'.
-        clean_kv: with ``cache_clean_kv``, per layer ``(k, v)`` (B', n_clean,
-            Nkv, d) of the clean tokens (after q/k norm and RoPE, tokens on
-            dim 1), which every step's joint attention prepends to its own;
-            else ``None``.
+        clean_kv: with ``cache_clean_kv``, per layer ``(k, v)`` (B', n_cached,
+            Nkv, d) of the cached segments' tokens (after q/k norm and RoPE,
+            tokens on dim 1), which every step's joint attention prepends to
+            its own; else ``None``.
     """
 
     rope: torch.Tensor
@@ -507,25 +519,27 @@ class JointWAM(nn.Module):
         observation = self.patch_embed(obs.to(device, dtype))
         text_prefix = self.text_embed(text) if cfg.text_mode == "prefix" else None
         clean_kv = None
-        if cfg.cache_clean_kv:  # the clean tokens' forward through the layers
+        if cfg.cache_clean_kv:  # the cached segments' forward through the layers
             self._check_inference()
-            clean = [observation] if text_prefix is None else [text_prefix, observation]
-            n_clean = sum(t.shape[1] for t in clean)
-            clean_kv = self._clean_kv(torch.cat(clean, dim=1), rope[:, :n_clean], text_kv)
-            # The steps read only the cache: the embeddings would be step inputs no step reads.
-            rope, observation, text_prefix = rope[:, n_clean:], None, None
+            cached = [t for name, t in (("text", text_prefix), ("obs", observation)) if name in cfg.cached_segments]
+            n_cached = sum(t.shape[1] for t in cached)
+            clean_kv = self._clean_kv(torch.cat(cached, dim=1), rope[:, :n_cached], text_kv)
+            # The steps read only the cache there: the embeddings would be step inputs no step reads.
+            rope = rope[:, n_cached:]
+            text_prefix = None if "text" in cfg.cached_segments else text_prefix
+            observation = None if "obs" in cfg.cached_segments else observation
         return WAMContext(rope=rope, observation=observation, text_prefix=text_prefix, text_kv=text_kv,
                           batch=obs.shape[0], clean_kv=clean_kv)
 
     def _clean_kv(self, x: torch.Tensor, rope: torch.Tensor, text_kv) -> list:
-        """Per layer ``(k, v)`` (B', n, Nkv, d) of the clean tokens x (B', n, Dv), contiguous.
+        """Per layer ``(k, v)`` (B', n, Nkv, d) of the cached tokens x (B', n, Dv), contiguous.
 
-        The clean tokens' forward alone, as every step would run it: sigma-0
-        modulation, the video expert (the clean tokens lead the video
-        stream), and attention among themselves under the block mask, one
-        unmasked call per segment over the keys it sees (text sees text; the
-        observation sees text and itself), so that only visible pairs are
-        computed, as the FLOP count says. The last layer needs only its keys
+        The cached segments' forward alone, as every step would run it:
+        sigma-0 modulation, the video expert (clean tokens lead the video
+        stream), and attention among themselves, one unmasked call per
+        segment over the keys it sees (text sees text; under the block mask
+        the observation sees text and itself), so that only visible pairs
+        are computed, as the FLOP count says. The last layer needs only its keys
         and values: its attention output and FFN would feed nothing.
         """
         cfg = self.config
@@ -553,14 +567,14 @@ class JointWAM(nn.Module):
         return cache
 
     def _clean_blocks(self) -> list[tuple[tuple[int, int], int]]:
-        """``((row0, row1), n_keys)`` per clean segment: its rows among the clean
-        tokens and how many leading clean tokens it sees (under the block
-        mask each sees the clean segments up to and including its own)."""
+        """``((row0, row1), n_keys)`` per cached segment: its rows among the cached
+        tokens and how many leading cached tokens it sees (each sees the
+        cached segments up to and including its own)."""
         cfg = self.config
         lengths, vis = dict(cfg.segments()), cfg.visibility()
         blocks, start = [], 0
-        for i, name in enumerate(cfg.clean_segments):
-            leading = cfg.clean_segments[:i + 1]
+        for i, name in enumerate(cfg.cached_segments):
+            leading = cfg.cached_segments[:i + 1]
             if set(vis[name]) != set(leading):  # the rule of WAMConfig.visibility; checked, not assumed
                 raise AssertionError(f"clean segment {name!r} sees {vis[name]}, expected {leading}")
             stop = start + lengths[name]
@@ -613,11 +627,11 @@ class JointWAM(nn.Module):
         cfg = self.config
         B, dtype = ctx.batch, self.patch_embed.weight.dtype
         self._check_inference()
-        if ctx.clean_kv is not None:
-            clean = []  # their keys and values are cached; their queries do not run
-        else:
-            clean = [ctx.text_prefix] if ctx.text_prefix is not None else []
-            clean.append(ctx.observation)
+        # Clean tokens whose keys and values are cached run no query (their context entry is None).
+        if ctx.observation is None and ctx.clean_kv is None:
+            raise ValueError("WAMContext.observation is None but the context caches no keys and values "
+                             "(clean_kv is None): build the context with this model's prepare()")
+        clean = [t for t in (ctx.text_prefix, ctx.observation) if t is not None]
         n_clean = sum(t.shape[1] for t in clean)
         future = self.patch_embed(x_future.to(dtype))
         action = self.action_embed(x_action.to(dtype))
