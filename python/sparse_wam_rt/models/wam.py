@@ -42,9 +42,9 @@ The forward is split so that a sparse engine can run it on a packed sequence:
 ``prepare`` builds the step-invariant :class:`WAMContext` once per chunk and
 ``forward_tokens`` runs one step, taking every length from its inputs and
 calling ``attend(layer, q, k, v)`` at each joint attention (default: the
-model's own masked SDPA; with ``cache_clean_kv``, q holds the future and
-action tokens and k, v the cached clean ones ahead of theirs). ``forward``
-chains the two.
+model's own masked SDPA; with ``cache_clean_kv``, q holds the tokens of the
+segments that are not cached, and k, v the cached ones ahead of theirs).
+``forward`` chains the two.
 """
 
 from __future__ import annotations
@@ -419,7 +419,7 @@ class JointBlock(nn.Module):
         clean tokens leading stream s. ``rope``: the forward's
         :func:`~.rope.rope_factors` ``(cos, sin)``. ``clean_kv``: the cached
         clean ``(k, v)`` of this layer, prepended to the keys and values (the
-        streams then hold no clean token), or ``None``.
+        streams then hold none of the cached tokens), or ``None``.
         """
         experts = self.experts()
         mods = [Modulation(t + expert.modulation, c, x.shape[1])
@@ -612,8 +612,8 @@ class JointWAM(nn.Module):
         Args:
             ctx: from :meth:`prepare`, or its packed version (rope
                 rows gathered to the packed sequence). With ``clean_kv`` the
-                rope covers the future and action tokens only, and the step
-                runs those alone against the cached clean keys and values.
+                rope covers the segments that are not cached, and the step
+                runs those alone against the cached keys and values.
             x_future: (B', n_fut, C) noisy future tokens (n_fut = F*Ns dense).
             x_action: (B', H, A) noisy actions.
             sigma: (B',) or scalar noise level in [0, 1].
@@ -672,35 +672,24 @@ class JointWAM(nn.Module):
         """Dense forward (conditional branch) with the model's own attention."""
         return self.forward_tokens(self.prepare(inputs), x_future, x_action, sigma)
 
-    def _mask(self, queries, keys, device, tokens_per_frame: int | None = None) -> torch.Tensor:
-        """Boolean (n_q, n_k) visibility mask of one attention call whose query
-        rows are the tokens of the segments ``queries`` and whose key columns
-        are those of the segments ``keys`` (each in sequence order)."""
-        cfg = self.config
-        lengths = dict(cfg.segments(tokens_per_frame))
-
-        def offsets(names):
-            starts = itertools.accumulate((lengths[n] for n in names), initial=0)
-            return {n: (a, a + lengths[n]) for n, a in zip(names, starts)}
-        rows, cols = offsets(queries), offsets(keys)
-        mask = torch.zeros(sum(lengths[n] for n in queries), sum(lengths[n] for n in keys),
-                           dtype=torch.bool, device=device)
-        for query in queries:
-            q0, q1 = rows[query]
-            for key in cfg.visibility()[query]:
-                k0, k1 = cols[key]
-                mask[q0:q1, k0:k1] = True
-        return mask
-
     def _own_attention(self, n_future: int, device, *, cached: bool):
-        """SDPA with a boolean mask built from the visibility rule and the lengths:
-        query rows of the segments a step runs (all but the cached ones), key
-        columns of every segment."""
+        """SDPA with a boolean (n_q, N) mask built from the visibility rule and the
+        lengths: query rows of the segments a step runs (all but the cached
+        ones, where ``cached``), key columns of every segment."""
         cfg = self.config
         ns = n_future // cfg.future_frames
-        names = [name for name, _ in cfg.segments(ns)]
+        lengths = dict(cfg.segments(ns))
+        names = list(lengths)
         queries = [n for n in names if not (cached and n in cfg.cached_segments)]
-        mask = self._mask(queries, names, device, ns)
+
+        def offsets(segments):
+            starts = itertools.accumulate((lengths[n] for n in segments), initial=0)
+            return {n: (a, a + lengths[n]) for n, a in zip(segments, starts)}
+        rows, cols = offsets(queries), offsets(names)
+        mask = torch.zeros(sum(lengths[n] for n in queries), sum(lengths.values()), dtype=torch.bool, device=device)
+        for query in queries:
+            for key in cfg.visibility()[query]:
+                mask[slice(*rows[query]), slice(*cols[key])] = True
         gqa = cfg.num_kv_heads != cfg.num_heads
 
         def attend(layer, q, k, v):
