@@ -77,7 +77,8 @@ def test_a_partial_sparse_step_is_the_dense_forward_with_the_omitted_keys_hidden
 
 
 @pytest.mark.parametrize("text_mode, mot, mask", [("cross", True, "fastwam"), ("prefix", True, "fastwam"),
-                                                  ("prefix", False, "fastwam"), ("prefix", False, "full")])
+                                                  ("prefix", False, "fastwam"), ("prefix", True, "full"),
+                                                  ("prefix", False, "full")])
 def test_cached_clean_keys_and_values_change_no_chunk(text_mode, mot, mask):
     """The engine on a model with cache_clean_kv (tiny: guidance 2, so both
     branches' clean rows are cached; with a text prefix, two key-only

@@ -167,7 +167,7 @@ def test_time_terms_of_clean_tokens_do_not_depend_on_sigma():
 
 @pytest.mark.parametrize("text_mode, mot, mask", [("cross", True, "fastwam"), ("cross", False, "fastwam"),
                                                   ("prefix", True, "fastwam"), ("prefix", False, "fastwam"),
-                                                  ("prefix", False, "full")])
+                                                  ("prefix", True, "full"), ("prefix", False, "full")])
 @pytest.mark.parametrize("unconditional", [False, True])
 def test_cached_clean_keys_and_values_give_the_full_forward(text_mode, mot, mask, unconditional):
     """cache_clean_kv is exact, not an approximation (float64, same weights,

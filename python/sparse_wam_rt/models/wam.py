@@ -234,8 +234,8 @@ class WAMContext:
     """Step-invariant inputs of one chunk (what ``JointWAM.prepare`` returns).
 
     Attributes:
-        rope: (1 or B', N, 2, d) rotary table (see :func:`~.rope.rope_table`)
-            per token a step computes (the joint sequence less the cached
+        rope: (1 or B', Nq, 2, d) rotary table (see :func:`~.rope.rope_table`)
+            per token a step computes (Nq: the joint sequence less the cached
             segments), in the model dtype.
         observation: (B', Ns, Dv) embedded observation tokens, or ``None``
             where it is a cached segment (the steps read its keys and values only).
