@@ -13,8 +13,9 @@ import pytest
 import torch
 from torch.utils import _pytree as pytree
 
+from sparse_wam_rt.models import build_model
 from sparse_wam_rt.models.wam import WAMInputs
-from sparse_wam_rt.pilot import SparseConfig
+from sparse_wam_rt.pilot import SamplerConfig, SparseConfig, enable
 
 from pilot_helpers import inputs_and_noise, make_policy, rel_err, take_the_graphs_path_on_the_cpu
 
@@ -549,3 +550,31 @@ def test_run_chunk_after_sample_on_the_graphs_path(monkeypatch):
     want = policy.sample(inputs, noise=noise)
     got = policy.engine.run_chunk(inputs, noise)
     assert torch.equal(got.actions, want.actions) and torch.equal(got.selection, want.selection)
+
+
+@pytest.mark.parametrize("name, cached", [("fastwam-joint", ("obs",)), ("cosmos3-edge", ("text",))])
+def test_the_graphs_path_runs_cached_clean_keys_and_values_as_eager_does(monkeypatch, name, cached):
+    """The graphs backend's static buffers and recorded context, on the CPU
+    (no capture), with a model that caches its clean keys and values (the
+    scaled FastWAM: the observation; the scaled Cosmos Edge, full attention:
+    its text prefix): chunks of new conditions, one after another, equal
+    eager ones, so the cache is refreshed per chunk and read in place."""
+    from sparse_wam_rt.models import scaled_down
+
+    cfg = scaled_down(name).replace(cache_clean_kv=True)
+    assert cfg.cached_segments == cached
+
+    def policy():
+        return enable(build_model(cfg, seed=5), SparseConfig(core=3, anchors=2, informative_layers=2, backend="eager"),
+                      sampler=SamplerConfig(num_steps=3, shift=cfg.shift, guidance_scale=cfg.guidance_scale))
+    eager = policy()
+    chunks = [inputs_and_noise(eager, batch=1, seed=s) for s in (0, 1, 0)]
+    wants = [eager.sample(c, noise=n) for c, n in chunks]
+    graphs = policy()
+    take_the_graphs_path_on_the_cpu(monkeypatch)
+    for (c, n), want in zip(chunks, wants):
+        got = graphs.sample(c, noise=n)
+        assert torch.equal(got.selection, want.selection)
+        assert torch.equal(got.actions, want.actions) and torch.equal(got.future_latents, want.future_latents)
+    assert graphs.engine.runners["context"].recorded == 1
+    assert not torch.equal(wants[0].actions, wants[1].actions)  # the chunks' conditions differ
