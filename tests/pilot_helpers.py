@@ -13,6 +13,13 @@ def small_config(name):
     return get_preset(name) if name == "tiny" else scaled_down(name)
 
 
+def tiny_variant(text_mode, mot, mask, **changes):
+    """tiny with another text mode, expert split (MoT or one shared expert) and mask."""
+    base = get_preset("tiny")
+    return base.replace(text_mode=text_mode, mixture_of_transformers=mot, attention_mask=mask,
+                        action_hidden=base.action_hidden if mot else base.video_hidden, **changes)
+
+
 def make_policy(name="tiny", *, core=None, anchors=None, full_steps=(0,), num_steps=None, seed=0, **sparse):
     """A policy over a seeded CPU model; budgets default to a third of Ns."""
     cfg = small_config(name)

@@ -16,7 +16,7 @@ from sparse_wam_rt.pilot.engine import DenseStep
 from sparse_wam_rt.pilot.measures import core_score_maps, cross_frame_overlap, cross_step_overlap, overlap
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
-from pilot_helpers import PRESET_CASES, inputs_and_noise, keep_all, make_policy, rel_err
+from pilot_helpers import PRESET_CASES, inputs_and_noise, keep_all, make_policy, rel_err, tiny_variant
 
 
 # -- the strongest test: keep-all reproduces dense ----------------------------------
@@ -85,12 +85,9 @@ def test_cached_clean_keys_and_values_change_no_chunk(text_mode, mot, mask):
     segments): its sparse and dense chunks equal those of the same weights
     without the cache, selection included, while its layouts mark the clean
     segments key-only."""
-    base = get_preset("tiny")
-    base = base.replace(text_mode=text_mode, mixture_of_transformers=mot, attention_mask=mask,
-                        action_hidden=base.action_hidden if mot else base.video_hidden)
     results = {}
     for cache in (False, True):
-        cfg = base.replace(cache_clean_kv=cache)
+        cfg = tiny_variant(text_mode, mot, mask, cache_clean_kv=cache)
         policy = enable(build_model(cfg, seed=2), SparseConfig(core=24, anchors=12, informative_layers=2),
                         sampler=SamplerConfig(num_steps=4, shift=cfg.shift, guidance_scale=cfg.guidance_scale))
         inputs, noise = inputs_and_noise(policy)

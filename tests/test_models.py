@@ -13,7 +13,7 @@ from sparse_wam_rt.models.wam import Modulation
 from sparse_wam_rt.pilot import SparseConfig, enable
 from sparse_wam_rt.pilot.attention import attention_pairs as layout_pairs
 
-from pilot_helpers import PRESET_CASES, small_config
+from pilot_helpers import PRESET_CASES, small_config, tiny_variant
 
 # ALGORITHM.md section 6: layers, views, Ns, F, steps, guidance.
 PAPER = {
@@ -176,9 +176,7 @@ def test_cached_clean_keys_and_values_give_the_full_forward(text_mode, mot, mask
     prepare holds the cached segments' keys and values of every layer, each
     in an allocation of its own, and the rotary rows of the other tokens; a
     step's attention runs the other tokens' queries only."""
-    base = get_preset("tiny")
-    cfg = base.replace(text_mode=text_mode, mixture_of_transformers=mot, attention_mask=mask,
-                       action_hidden=base.action_hidden if mot else base.video_hidden)
+    cfg = tiny_variant(text_mode, mot, mask)
     full = build_model(cfg, seed=4, dtype=torch.float64)
     cached = build_model(cfg.replace(cache_clean_kv=True), seed=4, dtype=torch.float64)
     g = torch.Generator().manual_seed(7)

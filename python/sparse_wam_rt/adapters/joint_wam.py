@@ -6,8 +6,9 @@ The model already splits its forward into ``prepare`` (once per chunk) and
 its :class:`~sparse_wam_rt.models.WAMContext` and the engine's
 :class:`TokenContext`: the rotary table is the per-token tensor the engine
 packs; everything else passes through. With ``cache_clean_kv`` the cached
-segments (``WAMConfig.cached_segments``) are key-only in the layout (their keys and values are computed by
-``prepare``), and the rotary table covers the other segments.
+segments (``WAMConfig.cached_segments``) are key-only in the layout (their
+keys and values are computed by ``prepare``), and the rotary table covers
+the other segments.
 """
 
 from __future__ import annotations

@@ -64,6 +64,19 @@ def _streams(cfg: WAMConfig, tokens_per_frame: int):
             (cfg.action_horizon, cfg.action_hidden, cfg.action_ffn)]
 
 
+def _add_layers(c: FlopCount, cfg: WAMConfig, n: int, h: int, f: int, *, kv_layers: int, layers: int) -> None:
+    """The token-wise matmuls of ``n`` tokens of one expert (hidden h, FFN f):
+    q/k/v projections in ``kv_layers`` layers, everything after the joint
+    attention (out projection, text cross-attention, FFN) in ``layers``."""
+    nh, nkv, d = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+    c.add("qkv", kv_layers * 2 * n * h * (nh + 2 * nkv) * d)
+    c.add("out_proj", layers * 2 * n * nh * d * h)
+    c.add("ffn", layers * (3 if cfg.ffn_activation == "swiglu" else 2) * 2 * n * h * f)
+    if cfg.text_mode == "cross":
+        c.add("cross_proj", layers * 2 * (2 * n * h * nh * d))
+        c.add("cross_attention", layers * 4 * n * cfg.text_tokens * nh * d)
+
+
 def forward_flops(cfg: WAMConfig, *, tokens_per_frame: int | None = None, batch: int = 1) -> FlopCount:
     """One denoiser forward (``forward_tokens``) over ``batch`` rows.
 
@@ -72,22 +85,16 @@ def forward_flops(cfg: WAMConfig, *, tokens_per_frame: int | None = None, batch:
     """
     ns = cfg.tokens_per_frame if tokens_per_frame is None else tokens_per_frame
     n_fut, H = cfg.future_frames * ns, cfg.action_horizon
-    nh, nkv, d = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+    nh, d = cfg.num_heads, cfg.head_dim
     dv, da = cfg.video_hidden, cfg.action_hidden
     c = FlopCount()
     c.add("embed", 2 * n_fut * cfg.latent_channels * dv + 2 * H * cfg.action_dim * da)
     streams = _streams(cfg, ns)
     # Time embedding of two timesteps (clean and noisy) per row, then per-stream projections.
     c.add("time", 2 * (2 * 256 * dv + 2 * dv * dv + sum(2 * dv * 8 * h for _, h, _ in streams)))
-    ffn_mats = 3 if cfg.ffn_activation == "swiglu" else 2
     L = cfg.num_layers
     for n, h, f in streams:
-        c.add("qkv", L * 2 * n * h * (nh + 2 * nkv) * d)
-        c.add("out_proj", L * 2 * n * nh * d * h)
-        c.add("ffn", L * ffn_mats * 2 * n * h * f)
-        if cfg.text_mode == "cross":
-            c.add("cross_proj", L * 2 * (2 * n * h * nh * d))
-            c.add("cross_attention", L * 4 * n * cfg.text_tokens * nh * d)
+        _add_layers(c, cfg, n, h, f, kv_layers=L, layers=L)
     c.add("attention", L * 4 * attention_pairs(cfg, ns) * nh * d)
     c.add("head", 2 * n_fut * dv * cfg.latent_channels + 2 * H * da * cfg.action_dim)
     return c.scaled(batch)
@@ -108,16 +115,11 @@ def prepare_flops(cfg: WAMConfig, *, batch: int = 1) -> FlopCount:
         # but the last, whose outputs would feed nothing.
         lengths = dict(cfg.segments())
         n = sum(lengths[name] for name in cfg.cached_segments)
-        dv, nh, nkv, d = cfg.video_hidden, cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
-        L, ffn_mats = cfg.num_layers, (3 if cfg.ffn_activation == "swiglu" else 2)
+        dv, L = cfg.video_hidden, cfg.num_layers
         c.add("time", 2 * 256 * dv + 2 * dv * dv + 2 * dv * 8 * dv)
-        c.add("qkv", L * 2 * n * dv * (nh + 2 * nkv) * d)
-        c.add("out_proj", (L - 1) * 2 * n * nh * d * dv)
-        c.add("ffn", (L - 1) * ffn_mats * 2 * n * dv * cfg.video_ffn)
-        if cfg.text_mode == "cross":
-            c.add("cross_proj", (L - 1) * 2 * (2 * n * dv * nh * d))
-            c.add("cross_attention", (L - 1) * 4 * n * cfg.text_tokens * nh * d)
-        c.add("attention", (L - 1) * 4 * attention_pairs(cfg, queries=cfg.cached_segments) * nh * d)
+        _add_layers(c, cfg, n, dv, cfg.video_ffn, kv_layers=L, layers=L - 1)
+        c.add("attention", (L - 1) * 4 * attention_pairs(cfg, queries=cfg.cached_segments)
+              * cfg.num_heads * cfg.head_dim)
     return c.scaled(batch)
 
 

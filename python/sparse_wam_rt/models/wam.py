@@ -49,6 +49,7 @@ segments that are not cached, and k, v the cached ones ahead of theirs).
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass, field, replace
@@ -184,7 +185,7 @@ class WAMConfig:
         """Names of the clean segments (sigma 0, leading the sequence): text prefix, observation."""
         return ("text", "obs") if self.text_mode == "prefix" else ("obs",)
 
-    @property
+    @functools.cached_property  # read per segment by the layout, prepare and the FLOP count
     def cached_segments(self) -> tuple[str, ...]:
         """The segments whose keys and values ``prepare`` computes (none unless
         cache_clean_kv): the leading clean segments that see only each other
@@ -521,13 +522,14 @@ class JointWAM(nn.Module):
         clean_kv = None
         if cfg.cache_clean_kv:  # the cached segments' forward through the layers
             self._check_inference()
-            cached = [t for name, t in (("text", text_prefix), ("obs", observation)) if name in cfg.cached_segments]
+            cached_names = cfg.cached_segments
+            cached = [t for name, t in (("text", text_prefix), ("obs", observation)) if name in cached_names]
             n_cached = sum(t.shape[1] for t in cached)
             clean_kv = self._clean_kv(torch.cat(cached, dim=1), rope[:, :n_cached], text_kv)
             # The steps read only the cache there: the embeddings would be step inputs no step reads.
             rope = rope[:, n_cached:]
-            text_prefix = None if "text" in cfg.cached_segments else text_prefix
-            observation = None if "obs" in cfg.cached_segments else observation
+            text_prefix = None if "text" in cached_names else text_prefix
+            observation = None if "obs" in cached_names else observation
         return WAMContext(rope=rope, observation=observation, text_prefix=text_prefix, text_kv=text_kv,
                           batch=obs.shape[0], clean_kv=clean_kv)
 

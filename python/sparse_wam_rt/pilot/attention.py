@@ -115,8 +115,8 @@ class LayoutAttention:
     Call arguments: q (B', Nh, Nq, d) with Nq = ``layout.query_total`` (the
     tokens of the segments that are not key-only), k and v (B', Nkv, N, d)
     with N = ``layout.total`` (every segment's, key-only ones included),
-    tokens in layout order; Nq = N without key-only segments. Optionally ``attn_mask``, the
-    model's own mask at that site (an :class:`~sparse_wam_rt.adapters.SdpaRouter`
+    tokens in layout order; Nq = N without key-only segments. Optionally
+    ``attn_mask``, the model's own mask at that site (an :class:`~sparse_wam_rt.adapters.SdpaRouter`
     passes it on), which the layout's visibility replaces: it must be
     boolean, and where it can be read (eager, not inside a CUDA-graph capture
     or a compiled step) it must equal ``layout.visibility_mask()`` (Nq, N),
@@ -132,6 +132,7 @@ class LayoutAttention:
         self.spec = spec
         self.blocks = plan_query_blocks(layout)
         self.future = layout.bounds(layout.future.name)
+        self.tokens = (layout.query_total, layout.total)  # (Nq, N), checked at every call
         self._masks_read: set = set()  # (shape, device) of the model masks already compared
 
     def with_profiler(self, profiler: ScoreProfiler | None) -> "LayoutAttention":
@@ -156,7 +157,7 @@ class LayoutAttention:
                              f"{s.num_kv_heads} (or num_heads = {s.num_heads}, repeated), head_dim = {s.head_dim}")
 
     def _check_model_mask(self, layer: int, mask: torch.Tensor) -> None:
-        nq, n = self.layout.query_total, self.layout.total
+        nq, n = self.tokens
         if mask.dtype != torch.bool:
             raise ValueError(f"attention site {layer}: the model's attn_mask is {mask.dtype}; only a boolean "
                              "mask can be replaced by the layout's visibility (a float mask may carry a bias "
@@ -190,7 +191,7 @@ class LayoutAttention:
 
     def __call__(self, layer: int, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale=None,
                  attn_mask: torch.Tensor | None = None) -> torch.Tensor:
-        nq, n = self.layout.query_total, self.layout.total
+        nq, n = self.tokens
         if q.shape[2] != nq or k.shape[2] != n or v.shape[2] != n:
             raise ValueError(f"attention site {layer}: q/k/v must have {nq}/{n}/{n} tokens (layout "
                              f"{self.layout.describe()}), got {q.shape[2]}/{k.shape[2]}/{v.shape[2]}")
