@@ -22,15 +22,18 @@ FastWAM-like) per layer (scores) and per chunk (selection), a large synthetic
 scoring shape (F*Ns = 32768 keys), pack/merge (and the merge in place) at B 2,
 N 3000, D 3072 bf16 with M = 60% of N, and per chunk the Pilot work (scoring
 of every layer, one selection, and per sparse step one pack and one in-place
-merge of the future tokens at D = hidden, an upper bound) against one dense forward of a same-shape bf16
-block stack (hidden = Nh*d, FFN 4x, SDPA, L layers; tokens = (F+1)*Ns + H),
-with its launch floor: a CUDA graph of as many one-element kernels as that
-work launches (counted with torch.profiler).
+merge of the future tokens at D = hidden, an upper bound) against one dense
+step of the preset's own model (sparse_wam_rt.models, batch 1, bf16: what
+bench/e2e.py runs) and, for comparison with earlier runs, one forward of a
+same-shape bf16 block stack (hidden = Nh*d, FFN 4x, SDPA, L layers; tokens =
+(F+1)*Ns + H), with its launch floor: a CUDA graph of as many one-element
+kernels as that work launches (counted with torch.profiler).
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import platform
@@ -48,9 +51,9 @@ from sparse_wam_rt.cli import check_writable
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
 PRESETS = {
-    "edge": dict(Nh=16, Nkv=8, d=128, F=8, Ns=340, L=28, B=2, H=32, Kc=80, Ks=104, T=4),
-    "nano": dict(Nh=32, Nkv=8, d=128, F=8, Ns=360, L=36, B=2, H=32, Kc=80, Ks=104, T=4),
-    "fastwam": dict(Nh=24, Nkv=24, d=128, F=2, Ns=98, L=30, B=1, H=32, Kc=19, Ks=12, T=10),
+    "edge": dict(Nh=16, Nkv=8, d=128, F=8, Ns=340, L=28, B=2, H=32, Kc=80, Ks=104, T=4, model="cosmos3-edge"),
+    "nano": dict(Nh=32, Nkv=8, d=128, F=8, Ns=360, L=36, B=2, H=32, Kc=80, Ks=104, T=4, model="cosmos3-nano"),
+    "fastwam": dict(Nh=24, Nkv=24, d=128, F=2, Ns=98, L=30, B=1, H=32, Kc=19, Ks=12, T=10, model="fastwam-joint"),
 }
 LARGE = dict(Nh=32, Nkv=8, d=128, F=8, Ns=4096, B=2, H=32)
 LARGE_CPU = dict(Nh=8, Nkv=2, d=128, F=8, Ns=1024, B=1, H=32)  # what a 2-core machine can do
@@ -295,15 +298,9 @@ class Block(torch.nn.Module):
         return x + self.fc2(tnf.gelu(self.fc1(self.norm2(x)), approximate="tanh"))
 
 
-def dense_forward_us(c, device, timer):
-    """One forward of a same-shape bf16 block stack: ``(eager us, graph us, S, hidden)``.
-
-    Medians of CUDA-event timings, eagerly and as a CUDA graph replay (``None``
-    if capture fails). Pilot's work is read against the forward timed the same
-    way: at FastWAM's few hundred tokens an eager forward is bound by the
-    host's launch rate, which differs from machine to machine (13.0 against
-    8.1 ms for the same code, bench/RESULTS.md), and a replayed graph is not.
-    """
+def stack_forward(c, device):
+    """One forward of a same-shape bf16 block stack (hidden = Nh*d, FFN 4x,
+    GELU, LayerNorm, SDPA; tokens = (F+1)*Ns + H): ``(fn, tokens, hidden)``."""
     hidden = c["Nh"] * c["d"]
     S = (c["F"] + 1) * c["Ns"] + c["H"]
     stack = torch.nn.Sequential(*[Block(hidden, c["Nh"], c["Nkv"], c["d"], 4 * hidden)
@@ -312,14 +309,57 @@ def dense_forward_us(c, device, timer):
     for p_ in stack.parameters():
         torch.nn.init.normal_(p_, std=0.02)
     x = torch.randn(c["B"], S, hidden, device=device, dtype=torch.bfloat16)
+    return (lambda: stack(x)), S, hidden
+
+
+def model_forward(c, device):
+    """One dense step of the preset's own model (``c["model"]``, the one
+    bench/e2e.py runs: its FFN widths and activation, experts, text, mask and
+    clean-K/V cache), batch 1 in bf16, on the chunk's prepared context:
+    ``(fn, tokens)``, tokens being the queries of one branch's forward.
+
+    This is the dense forward Pilot's chunk work is read against: the block
+    stack has the paper shape's heads and tokens but not the models' FFNs
+    (FastWAM: GELU 14336 and an action expert, not one 4x FFN) or their text
+    and modulation weights. Its batch times the guidance branches must be the
+    chunk shape's B (Edge and Nano: 2, FastWAM: 1), else a ValueError.
+    """
+    from sparse_wam_rt.models import build_model, example_inputs, get_preset
+    from sparse_wam_rt.pilot.engine import DenseStep
+
+    cfg = get_preset(c["model"])
+    model = build_model(cfg, seed=0, device=device, dtype=torch.bfloat16)
+    engine = swr.enable(model, swr.SparseConfig.for_preset(c["model"], backend="eager")).engine
+    if engine.sampler.branches != c["B"]:
+        raise ValueError(f"model_forward: {c['model']} runs {engine.sampler.branches} guidance branch(es) at "
+                         f"batch 1, the chunk shape has B {c['B']}")
+    inputs = example_inputs(cfg, 1, generator=torch.Generator().manual_seed(1), device=device)
+    x_f, x_a = (t.to(device) for t in engine.initial_noise(1, torch.Generator().manual_seed(2)))
+    with torch.inference_mode():
+        ctx = engine.prepare(inputs)
+    step = DenseStep(engine.adapter, ctx, engine.dense_attention, engine.sampler)
+    args = step.inputs(x_f, x_a, engine.sigmas(device)[0])
+    return (lambda: step.fn(*args)), engine.layout.query_total
+
+
+def forward_us(fn, timer):
+    """``(eager us, graph us)`` of one forward ``fn``: medians of CUDA-event
+    timings, eagerly and as a CUDA graph replay (``None`` if capture fails).
+
+    Pilot's work is read against the forward timed the same way: at FastWAM's
+    few hundred tokens an eager forward is bound by the host's launch rate,
+    which differs from machine to machine (13.0 against 8.1 ms for the same
+    code, bench/RESULTS.md), and a replayed graph is not. Events rather than
+    timer.time_us: a forward of 5-150 ms would get one or two do_bench samples.
+    """
     runs = 5 if timer.quick else 11
 
-    def median_event_us(fn):
+    def median_event_us(f):
         ts = []
         for _ in range(runs):
             s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
             s.record()
-            fn()
+            f()
             e.record()
             torch.cuda.synchronize()
             ts.append(s.elapsed_time(e) * 1000.0)
@@ -327,15 +367,39 @@ def dense_forward_us(c, device, timer):
 
     with torch.inference_mode():
         for _ in range(2):
-            stack(x)
+            fn()
         torch.cuda.synchronize()
-        eager_us = median_event_us(lambda: stack(x))
-        # Events rather than timer.time_us: a forward of 9-150 ms would get one or two do_bench samples.
-        graph = timer.capture(lambda: stack(x))
+        eager_us = median_event_us(fn)
+        graph = timer.capture(fn)
         graph_us = None if graph is None else median_event_us(graph.replay)
-    del stack, x, graph
-    torch.cuda.empty_cache()
-    return eager_us, graph_us, S, hidden
+    del graph
+    return eager_us, graph_us
+
+
+DENSE_READING_KEYS = ("dense_us", "dense_eager_us", "dense_graph_us", "tokens", "pct_dense", "pct_dense_timing",
+                      "pct_dense_eager", "floor_pct_dense", "grouped_pct_dense")
+
+
+def dense_reading(prefix, forward=None, tokens=None, pilot=None):
+    """Pilot's chunk work as % of one dense forward, keys ``prefix`` +
+    DENSE_READING_KEYS (all ``None`` without a ``forward``).
+
+    forward: (eager us, graph us or None) of the dense forward; pilot: the
+    chunk work's eager_us, graph_us, best_us, floor_us and grouped_us (each
+    may be None but best_us). Graph against graph where both replayed (the
+    launch floor and the grouped work are graphs too); else the best of
+    Pilot's two against eager.
+    """
+    if forward is None:
+        return {prefix + k: None for k in DENSE_READING_KEYS}
+    eager_dus, graph_dus = forward
+    paired = graph_dus is not None and pilot["graph_us"] is not None
+    dus, mine = (graph_dus, pilot["graph_us"]) if paired else (eager_dus, pilot["best_us"])
+    pct = lambda us: None if us is None else 100.0 * us / dus  # noqa: E731
+    values = (dus, eager_dus, graph_dus, tokens, pct(mine), "graph vs graph" if paired else "min(eager, graph) vs eager",
+              None if pilot["eager_us"] is None else 100.0 * pilot["eager_us"] / eager_dus,
+              pct(pilot["floor_us"]), pct(pilot["grouped_us"]))
+    return {prefix + k: v for k, v in zip(DENSE_READING_KEYS, values)}
 
 
 # --------------------------------------------------------------------------
@@ -348,7 +412,7 @@ def main(argv=None):
                     choices=["cpu", "cuda"])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (the large shape stays the full F*Ns = 32768 keys on CUDA)")
     ap.add_argument("--json", metavar="PATH", help="write all numbers as JSON")
-    ap.add_argument("--no-dense", action="store_true", help="skip the dense block-stack forwards")
+    ap.add_argument("--no-dense", action="store_true", help="skip the dense forwards (the preset models and the block stacks)")
     ap.add_argument("--scoring-group-bytes", type=int, default=8 << 20, metavar="N",
                     help="per chunk, also time Pilot's work with SparseConfig.scoring_group_bytes = N "
                          "(layers scored per launch until their keys reach N bytes; 0: skip)")
@@ -544,29 +608,27 @@ def main(argv=None):
         except Exception as exc:  # noqa: BLE001  (the floor is context, not a target)
             print(f"launch floor failed: {type(exc).__name__}: {exc}", file=sys.stderr)
             n_kernels, floor_us = None, None
+        work_us = dict(eager_us=eager_us, graph_us=graph_us, best_us=pilot, floor_us=floor_us, grouped_us=grouped_us)
         entry = dict(preset=name, pilot_us=pilot, pilot_eager_us=eager_us, pilot_graph_us=graph_us,
-                     layers=L, sparse_steps=T - 1, pack_shape=[B, N, M, hidden], dense_us=None,
-                     pct_dense=None, kernels=n_kernels, launch_floor_us=floor_us, floor_pct_dense=None,
+                     layers=L, sparse_steps=T - 1, pack_shape=[B, N, M, hidden], model=c["model"],
+                     **dense_reading(""), **dense_reading("stack_"), kernels=n_kernels, launch_floor_us=floor_us,
                      scoring_group_bytes=args.scoring_group_bytes, pilot_graph_grouped_us=grouped_us,
-                     grouped_kernels=grouped_kernels,
-                     grouped_pct_dense=None)
+                     grouped_kernels=grouped_kernels)
         del layers, work, profiler
         if device.type == "cuda" and not args.no_dense:
-            torch.cuda.empty_cache()
-            try:
-                eager_dus, graph_dus, S, hid = dense_forward_us(c, device, timer)
-                # Graph against graph where both replayed (the launch floor and the
-                # grouped work are graphs too); else the best of Pilot's two against eager.
-                paired = graph_dus is not None and graph_us is not None
-                dus, mine = (graph_dus, graph_us) if paired else (eager_dus, pilot)
-                entry.update(dense_us=dus, dense_eager_us=eager_dus, dense_graph_us=graph_dus, tokens=S,
-                             hidden=hid, pct_dense=100.0 * mine / dus,
-                             pct_dense_timing="graph vs graph" if paired else "min(eager, graph) vs eager",
-                             pct_dense_eager=None if eager_us is None else 100.0 * eager_us / eager_dus,
-                             floor_pct_dense=None if floor_us is None else 100.0 * floor_us / dus,
-                             grouped_pct_dense=None if grouped_us is None else 100.0 * grouped_us / dus)
-            except Exception as exc:  # noqa: BLE001
-                print(f"dense forward failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+            # Two dense forwards to read the work against: the preset's own model
+            # (the target's reading, keys without a prefix) and the same-shape block
+            # stack (stack_*), which earlier runs used alone.
+            for prefix, build in (("", model_forward), ("stack_", stack_forward)):
+                torch.cuda.empty_cache()
+                try:
+                    fn, tokens, *_ = build(c, device)
+                    eager_dus, graph_dus = forward_us(fn, timer)
+                    del fn
+                    entry.update(dense_reading(prefix, (eager_dus, graph_dus), tokens, work_us))
+                except Exception as exc:  # noqa: BLE001
+                    print(f"dense forward ({prefix or 'model'}) failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+                gc.collect()
                 torch.cuda.empty_cache()
         chunk.append(entry)
         print(f"  chunk {name}: Pilot {pilot:.1f} us, dense {entry['dense_us']}", file=sys.stderr)
@@ -655,13 +717,14 @@ def main(argv=None):
     print()
     print(f"{'per chunk':10s} {'L':>3s} {'T-1':>4s} {'Pilot eager us':>15s} {'Pilot graph us':>15s} "
           f"{'dense fwd us':>13s} {'% dense':>8s} {'kernels':>8s} {'floor us':>9s} {'floor %':>8s} "
-          f"{'grouped us':>11s} {'kernels':>9s} {'grouped %':>10s}")
+          f"{'grouped us':>11s} {'kernels':>9s} {'grouped %':>10s} {'stack fwd us':>13s} {'% stack':>8s}")
     for e in chunk:
         print(f"{e['preset']:10s} {e['layers']:3d} {e['sparse_steps']:4d} {f(e['pilot_eager_us'], '15.1f')} "
               f"{f(e['pilot_graph_us'], '15.1f')} {f(e['dense_us'], '13.0f')} {f(e['pct_dense'], '8.2f')} "
               f"{f(e['kernels'], '8d')} {f(e['launch_floor_us'], '9.1f')} {f(e['floor_pct_dense'], '8.2f')} "
               f"{f(e['pilot_graph_grouped_us'], '11.1f')} {f(e['grouped_kernels'], '9d')} "
-              f"{f(e['grouped_pct_dense'], '10.2f')}")
+              f"{f(e['grouped_pct_dense'], '10.2f')} {f(e['stack_dense_us'], '13.0f')} {f(e['stack_pct_dense'], '8.2f')}")
+    print("(dense fwd: one dense step of the preset's model, batch 1; stack: the same-shape block stack)")
     print()
     for t in targets:
         mark = {True: "MET", False: "MISSED", None: "n/a"}[t["met"]]
@@ -681,11 +744,15 @@ def main(argv=None):
                           "(layers scored per launch until their keys reach it)",
                           "launch floor: CUDA graph replay of as many one-element add_ kernels as one Pilot "
                           "chunk launches (counted with torch.profiler), L2 flushed before each replay",
-                          "dense forward: bf16 block stack, hidden = Nh*d, FFN 4x, SDPA (GQA), LayerNorm, "
-                          "tokens = (F+1)*Ns + H, inference_mode, CUDA events median, eagerly "
-                          "(dense_eager_us) and as a CUDA graph replay (dense_graph_us); dense_us and "
-                          "pct_dense pair graph with graph where both replayed (pct_dense_timing), "
-                          "pct_dense_eager eager with eager"])
+                          "dense forward (dense_*, pct_dense, the target's reading): one dense step of the "
+                          "preset's own model (chunk[].model, as bench/e2e.py builds it), batch 1 (its guidance "
+                          "branches make the chunk shape's B), bf16, on a prepared context; tokens = queries "
+                          "per branch",
+                          "stack_*: the same against a bf16 block stack, hidden = Nh*d, FFN 4x, SDPA (GQA), "
+                          "LayerNorm, tokens = (F+1)*Ns + H (the only reading before 2026-12-23)",
+                          "both: inference_mode, CUDA events median, eagerly (*dense_eager_us) and as a CUDA "
+                          "graph replay (*dense_graph_us); *dense_us and *pct_dense pair graph with graph where "
+                          "both replayed (*pct_dense_timing), *pct_dense_eager eager with eager"])
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=1, default=lambda o: None)
         print(f"\nwrote {args.json}")

@@ -20,9 +20,11 @@ def tiny_variant(text_mode, mot, mask, **changes):
                         action_hidden=base.action_hidden if mot else base.video_hidden, **changes)
 
 
-def make_policy(name="tiny", *, core=None, anchors=None, full_steps=(0,), num_steps=None, seed=0, **sparse):
-    """A policy over a seeded CPU model; budgets default to a third of Ns."""
-    cfg = small_config(name)
+def make_policy(name="tiny", *, core=None, anchors=None, full_steps=(0,), num_steps=None, seed=0, model=None,
+                **sparse):
+    """A policy over a seeded CPU model (``model``: WAMConfig fields to
+    replace); budgets default to a third of Ns."""
+    cfg = small_config(name).replace(**(model or {}))
     ns = cfg.tokens_per_frame
     core = max(1, ns // 4) if core is None else core
     anchors = max(1, ns // 8) if anchors is None else anchors

@@ -296,8 +296,8 @@ def test_auto_backend_asks_the_runners_for_fallback():
     assert not any(r.fallback for r in explicit.engine.runners.values())
 
 
-def _cuda_policy_and_inputs(**config):
-    policy = make_policy("fastwam-joint", backend="eager", **config)
+def _cuda_policy_and_inputs(name="fastwam-joint", **config):
+    policy = make_policy(name, backend="eager", **config)
     policy.model.cuda()
     conditions, noise = inputs_and_noise(policy, batch=2)
     conditions = WAMInputs(conditions.observation.cuda(),
@@ -348,12 +348,18 @@ def test_cuda_graph_step_replay_matches_eager_step(backend, kind):
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.parametrize("name, model", [
+    ("fastwam-joint", None),  # its preset caches the observation's K/V (block mask)
+    ("cosmos3-edge", {"cache_clean_kv": True}),  # full attention: the text prefix cached, guidance on
+])
 @pytest.mark.parametrize("backend", ["graphs", "compile+graphs"])
-def test_cuda_graph_backends_match_eager_chunks(backend):
+def test_cuda_graph_backends_match_eager_chunks(backend, name, model):
     """Whole chunks on one model: a backend's chunks (the second replays the
-    graph recorded by the first) match eager Sparse-WAM."""
+    graph recorded by the first) match eager Sparse-WAM, on the scaled
+    FastWAM and on a scaled Cosmos Edge whose text prefix is cached."""
     torch._dynamo.reset()
-    policy, conditions, noise = _cuda_policy_and_inputs()
+    policy, conditions, noise = _cuda_policy_and_inputs(name, model=model)
+    assert policy.model.config.cached_segments == {"fastwam-joint": ("obs",), "cosmos3-edge": ("text",)}[name]
     other = WAMInputs(torch.randn_like(conditions.observation), torch.randn_like(conditions.text))
     wants = [policy.sample(c, noise=noise) for c in (conditions, other)]
     policy.engine.config = policy.engine.config.replace(backend=backend)

@@ -201,3 +201,47 @@ def test_kernels_rejects_an_unwritable_json_and_a_cpu_only_chunk_section(kernels
         with pytest.raises(SystemExit) as exc:
             kernels.main(["--device", "cpu", *argv])
         assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_kernel_bench_chunk_shapes_are_their_models_shapes(kernels):
+    """Each chunk shape of the kernel benchmark reads Pilot's work against its
+    preset model's dense step: the two must have the same heads, frames,
+    tokens, layers, budgets and steps, and the model's guidance branches at
+    batch 1 must make the shape's batch."""
+    from sparse_wam_rt import SparseConfig
+    from sparse_wam_rt.models import get_preset
+
+    for name, c in kernels.PRESETS.items():
+        cfg, sparse = get_preset(c["model"]), SparseConfig.for_preset(c["model"])
+        model = dict(Nh=cfg.num_heads, Nkv=cfg.num_kv_heads, d=cfg.head_dim, F=cfg.future_frames,
+                     Ns=cfg.tokens_per_frame, L=cfg.num_layers, H=cfg.action_horizon, Kc=sparse.core,
+                     Ks=sparse.anchors, T=cfg.num_steps, B=2 if cfg.guidance_scale != 1.0 else 1)
+        assert {k: c[k] for k in model} == model, name
+
+
+def test_model_forward_is_the_dense_chunks_first_step(kernels):
+    """The kernel benchmark's dense forward of a preset model (timed on a GPU
+    only) is the dense baseline's step: on the CPU, at the tiny preset, it
+    gives the first step's velocities of a dense chunk on the same inputs."""
+    import torch
+
+    from sparse_wam_rt import SparseConfig, enable
+    from sparse_wam_rt.models import build_model, example_inputs, get_preset
+
+    cpu = torch.device("cpu")
+    cfg = get_preset("tiny")
+    policy = enable(build_model(cfg, seed=0, device=cpu, dtype=torch.bfloat16),
+                    SparseConfig.for_preset("tiny", backend="eager"))
+    branches = policy.engine.sampler.branches
+    fn, tokens = kernels.model_forward(dict(model="tiny", B=branches), cpu)
+    assert tokens == policy.engine.layout.query_total
+    with torch.inference_mode():
+        v_future, v_action = fn()
+        inputs = example_inputs(cfg, 1, generator=torch.Generator().manual_seed(1), device=cpu)
+        noise = policy.engine.initial_noise(1, torch.Generator().manual_seed(2))
+        first = policy.engine.run_chunk(inputs, noise, mode="dense", trace=True).records[0]
+    assert v_future.shape == (1, cfg.future_frames * cfg.tokens_per_frame, policy.engine.channels)
+    assert torch.equal(v_future, first.v_future) and torch.equal(v_action, first.v_action)
+    assert not torch.equal(v_future, torch.zeros_like(v_future))
+    with pytest.raises(ValueError, match=r"guidance branch\(es\) at batch 1, the chunk shape has B"):
+        kernels.model_forward(dict(model="tiny", B=3 - branches), cpu)
