@@ -466,13 +466,56 @@ def main(argv=None):
         print(f"  {op:22s} {shape:34s} {kus:9.1f} us", file=sys.stderr)
         return row
 
+    # A second reading of some rows, with a read-only L2 flush. do_bench's flush
+    # writes 256 MB (zero_), which leaves L2 full of dirty lines: a kernel whose
+    # traffic fits in L2 then pays their write-back too (up to one extra DRAM
+    # write per line it allocates), while the large copy of the target's
+    # denominator amortises it. The read-only flush (a sum over 256 MiB) leaves
+    # only clean lines: the inputs still come from DRAM, nothing is written back.
+    clean_buf = torch.ones(64 << 20, dtype=torch.float32, device=device) if device.type == "cuda" else None
+
+    def clean_l2_us(fn):
+        if clean_buf is None:
+            return None
+        fn()
+        torch.cuda.synchronize()
+        n = 10 if args.quick else 50
+        ev = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(n)]
+        for a, b in ev:
+            clean_buf.sum()
+            a.record()
+            fn()
+            b.record()
+        torch.cuda.synchronize()
+        return 1000.0 * statistics.median(a.elapsed_time(b) for a, b in ev)
+
+    def add_clean(row, fn, ref_fn=None):
+        """The row's kernel (and, given ref_fn, its reference) timed after a
+        read-only flush: clean_l2_us, clean_l2_pct_copy (clean_l2_ref_us,
+        clean_l2_speedup), and a note."""
+        us = clean_l2_us(fn)
+        if us is not None:
+            gbps = row["bytes"] / (us * 1e-6) / 1e9
+            row.update(clean_l2_us=us, clean_l2_pct_copy=100.0 * gbps / copy_gbps)
+            note = f"read-only L2 flush: {us:.1f} us, {100.0 * gbps / copy_gbps:.1f} % copy"
+            if ref_fn is not None:
+                ref_us = clean_l2_us(ref_fn)
+                row.update(clean_l2_ref_us=ref_us, clean_l2_speedup=ref_us / us)
+                note += f", reference {ref_us:.1f} us, {ref_us / us:.1f}x"
+            row["note"] = (row["note"] + "; " if row["note"] else "") + note
+        return row
+
     # ---- scoring: one layer at each paper shape, and the large shape ------------
+    # The paper shapes get the read-only-flush reading too (kernel and reference):
+    # their 6-11 MB of keys would fit in L2, so the dirty flush's write-back is a
+    # share of their time that it is not at the large shape.
     for name, c in PRESETS.items() if "scoring" in sections else ():
         q, k, lse, alpha = scoring_inputs(c, device)
         nb = score_bytes(q, k, lse, c["B"] * c["F"] * c["Ns"])
-        record("action_future_scores", f"{name} B{c['B']} Nh{c['Nh']}/{c['Nkv']} F{c['F']} Ns{c['Ns']}", nb,
-               lambda: swr.action_future_scores(q, k, lse, alpha),
-               lambda: ref.action_future_scores(q, k, lse, alpha))
+        kernel_fn = lambda: swr.action_future_scores(q, k, lse, alpha)  # noqa: E731
+        ref_fn = lambda: ref.action_future_scores(q, k, lse, alpha)  # noqa: E731
+        add_clean(record("action_future_scores", f"{name} B{c['B']} Nh{c['Nh']}/{c['Nkv']} F{c['F']} Ns{c['Ns']}",
+                         nb, kernel_fn, ref_fn), kernel_fn, ref_fn)
         del q, k, lse, alpha
     large = LARGE if device.type == "cuda" else LARGE_CPU
     for layout in ("contiguous", "strided") if "scoring" in sections else ():
@@ -508,37 +551,7 @@ def main(argv=None):
     # ---- pack / merge ---------------------------------------------------------------
     # Context rows (not targets): a torch copy of the same bytes (pack: B*M rows,
     # merge: B*N rows) timed the same way, and each of these timed once more with
-    # a read-only L2 flush. do_bench's flush writes 256 MB (zero_), which leaves
-    # L2 full of dirty lines: a kernel whose traffic fits in L2 then pays their
-    # write-back too (up to one extra DRAM write per line it allocates), while
-    # the large copy of the target's denominator amortises it. The read-only
-    # flush (a sum over 256 MiB) leaves only clean lines.
-    clean_buf = torch.ones(64 << 20, dtype=torch.float32, device=device) if device.type == "cuda" else None
-
-    def clean_l2_us(fn):
-        if clean_buf is None:
-            return None
-        fn()
-        torch.cuda.synchronize()
-        n = 10 if args.quick else 50
-        ev = [(torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)) for _ in range(n)]
-        for a, b in ev:
-            clean_buf.sum()
-            a.record()
-            fn()
-            b.record()
-        torch.cuda.synchronize()
-        return 1000.0 * statistics.median(a.elapsed_time(b) for a, b in ev)
-
-    def add_clean(row, fn):
-        us = clean_l2_us(fn)
-        if us is not None:
-            gbps = row["bytes"] / (us * 1e-6) / 1e9
-            row.update(clean_l2_us=us, clean_l2_pct_copy=100.0 * gbps / copy_gbps)
-            row["note"] = (row["note"] + "; " if row["note"] else "") + \
-                f"read-only L2 flush: {us:.1f} us, {100.0 * gbps / copy_gbps:.1f} % copy"
-        return row
-
+    # a read-only L2 flush (add_clean).
     def pack_merge(B, N, D, M, label, with_ref=True):
         g = torch.Generator().manual_seed(1)
         x = torch.randn(B, N, D, device=device, dtype=torch.bfloat16)
@@ -689,7 +702,10 @@ def main(argv=None):
     targets = [
         row_target("scores_large_pct_copy", large_row, "pct_copy",
                    lambda r: r["shape"] + ("" if device.type == "cuda" else " (not the target shape on cpu)")),
-        *([row_target("scores_paper_speedup", r, "speedup") for r in paper_scores]
+        *([row_target("scores_paper_speedup", r, "speedup",
+                      lambda r: r["shape"] + (f" (read-only L2 flush: {r['clean_l2_speedup']:.1f}x)"
+                                              if r.get("clean_l2_speedup") else ""))
+           for r in paper_scores]
           or [row_target("scores_paper_speedup", None, "speedup")]),
         row_target("select_edge_us", edge_sel, "kernel_us",
                    lambda r: f"eager do_bench median; graph replay {r['graph_us']}"),
