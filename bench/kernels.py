@@ -711,7 +711,10 @@ def main(argv=None):
                    lambda r: f"eager do_bench median; graph replay {r['graph_us']}"),
         row_target("pack_pct_copy", pack_row, "pct_copy"),
         row_target("merge_pct_copy", merge_row, "pct_copy"),
-        *([target("pilot_chunk_pct_dense", e["pct_dense"], e["preset"]) for e in chunk]
+        *([target("pilot_chunk_pct_dense", e["pct_dense"],
+                  f"{e['preset']}: of {e['model']}'s dense step ({e['pct_dense_timing']}); of the block stack: "
+                  + ("-" if e["stack_pct_dense"] is None else f"{e['stack_pct_dense']:.2f} %"))
+           for e in chunk]
           or [target("pilot_chunk_pct_dense", None, "not measured")]),
     ]
 
