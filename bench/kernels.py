@@ -328,11 +328,14 @@ def model_forward(c, device):
     from sparse_wam_rt.pilot.engine import DenseStep
 
     cfg = get_preset(c["model"])
-    model = build_model(cfg, seed=0, device=device, dtype=torch.bfloat16)
-    engine = swr.enable(model, swr.SparseConfig.for_preset(c["model"], backend="eager")).engine
-    if engine.sampler.branches != c["B"]:
-        raise ValueError(f"model_forward: {c['model']} runs {engine.sampler.branches} guidance branch(es) at "
+    # The backbone's own sampler (what enable() would default to), checked before
+    # the weights are drawn: a full-size model is GBs on the device.
+    sampler = swr.SamplerConfig(num_steps=cfg.num_steps, shift=cfg.shift, guidance_scale=cfg.guidance_scale)
+    if sampler.branches != c["B"]:
+        raise ValueError(f"model_forward: {c['model']} runs {sampler.branches} guidance branch(es) at "
                          f"batch 1, the chunk shape has B {c['B']}")
+    model = build_model(cfg, seed=0, device=device, dtype=torch.bfloat16)
+    engine = swr.enable(model, swr.SparseConfig.for_preset(c["model"], backend="eager"), sampler=sampler).engine
     inputs = example_inputs(cfg, 1, generator=torch.Generator().manual_seed(1), device=device)
     x_f, x_a = (t.to(device) for t in engine.initial_noise(1, torch.Generator().manual_seed(2)))
     with torch.inference_mode():
@@ -350,7 +353,7 @@ def forward_us(fn, timer):
     few hundred tokens an eager forward is bound by the host's launch rate,
     which differs from machine to machine (13.0 against 8.1 ms for the same
     code, bench/RESULTS.md), and a replayed graph is not. Events rather than
-    timer.time_us: a forward of 5-150 ms would get one or two do_bench samples.
+    timer.time_us: a forward of 5-220 ms would get one or two do_bench samples.
     """
     runs = 5 if timer.quick else 11
 
@@ -472,7 +475,8 @@ def main(argv=None):
     # write per line it allocates), while the large copy of the target's
     # denominator amortises it. The read-only flush (a sum over 256 MiB) leaves
     # only clean lines: the inputs still come from DRAM, nothing is written back.
-    clean_buf = torch.ones(64 << 20, dtype=torch.float32, device=device) if device.type == "cuda" else None
+    clean_buf = (torch.ones(64 << 20, dtype=torch.float32, device=device)
+                 if device.type == "cuda" and sections & {"scoring", "packing"} else None)
 
     def clean_l2_us(fn):
         if clean_buf is None:
@@ -623,7 +627,7 @@ def main(argv=None):
             n_kernels, floor_us = None, None
         work_us = dict(eager_us=eager_us, graph_us=graph_us, best_us=pilot, floor_us=floor_us, grouped_us=grouped_us)
         entry = dict(preset=name, pilot_us=pilot, pilot_eager_us=eager_us, pilot_graph_us=graph_us,
-                     layers=L, sparse_steps=T - 1, pack_shape=[B, N, M, hidden], model=c["model"],
+                     layers=L, sparse_steps=T - 1, pack_shape=[B, N, M, hidden], hidden=hidden, model=c["model"],
                      **dense_reading(""), **dense_reading("stack_"), kernels=n_kernels, launch_floor_us=floor_us,
                      scoring_group_bytes=args.scoring_group_bytes, pilot_graph_grouped_us=grouped_us,
                      grouped_kernels=grouped_kernels)
@@ -634,13 +638,15 @@ def main(argv=None):
             # stack (stack_*), which earlier runs used alone.
             for prefix, build in (("", model_forward), ("stack_", stack_forward)):
                 torch.cuda.empty_cache()
+                fn = None  # the forward's closure holds its model: dropped whether or not it ran
                 try:
                     fn, tokens, *_ = build(c, device)
                     eager_dus, graph_dus = forward_us(fn, timer)
-                    del fn
                     entry.update(dense_reading(prefix, (eager_dus, graph_dus), tokens, work_us))
                 except Exception as exc:  # noqa: BLE001
                     print(f"dense forward ({prefix or 'model'}) failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+                finally:
+                    fn = None
                 gc.collect()
                 torch.cuda.empty_cache()
         chunk.append(entry)
@@ -712,7 +718,8 @@ def main(argv=None):
         row_target("pack_pct_copy", pack_row, "pct_copy"),
         row_target("merge_pct_copy", merge_row, "pct_copy"),
         *([target("pilot_chunk_pct_dense", e["pct_dense"],
-                  f"{e['preset']}: of {e['model']}'s dense step ({e['pct_dense_timing']}); of the block stack: "
+                  f"{e['preset']}: of {e['model']}'s dense step ({e['pct_dense_timing'] or 'not measured'}); "
+                  "of the block stack: "
                   + ("-" if e["stack_pct_dense"] is None else f"{e['stack_pct_dense']:.2f} %"))
            for e in chunk]
           or [target("pilot_chunk_pct_dense", None, "not measured")]),
@@ -755,6 +762,9 @@ def main(argv=None):
                    targets=targets, profile=profile, presets=PRESETS, large=large, pack=PACK,
                    notes=["kernel_us: eager call, device time (L2 flushed per call); graph_us: CUDA graph "
                           "replay; loop_us: back-to-back eager calls incl. host overhead",
+                          "clean_l2_us / clean_l2_pct_copy (paper-shape scoring, pack, merge, copies): the kernel "
+                          "after a read-only L2 flush (a sum over 256 MiB: clean lines, nothing to write back), "
+                          "CUDA events median; clean_l2_ref_us / clean_l2_speedup: the reference timed alike",
                           "Pilot per chunk = L x scoring (distinct per-layer tensors) + stack + 1 selection + "
                           "(T-1) x (pack + in-place merge) of the future tokens at D = hidden (an upper bound), timed as "
                           "one unit: pilot_us = min(eager, CUDA graph replay), L2 flushed before each run; pct_dense "

@@ -250,13 +250,14 @@ def test_model_forward_is_the_dense_chunks_first_step(kernels):
 def test_dense_reading_pairs_graph_with_graph(kernels):
     """Pilot's chunk share: graph replay against graph replay where both
     exist, else Pilot's best against the eager forward; every key prefixed."""
-    work = dict(eager_us=300.0, graph_us=200.0, best_us=200.0, floor_us=50.0, grouped_us=100.0)
+    # Pilot's eager run is its best here, so pairing graph with graph is visible.
+    work = dict(eager_us=150.0, graph_us=200.0, best_us=150.0, floor_us=50.0, grouped_us=100.0)
     r = kernels.dense_reading("stack_", (20000.0, 10000.0), 326, work)
     assert set(r) == {"stack_" + k for k in kernels.DENSE_READING_KEYS}
     assert r["stack_pct_dense"] == pytest.approx(2.0) and r["stack_pct_dense_timing"] == "graph vs graph"
     assert r["stack_floor_pct_dense"] == pytest.approx(0.5) and r["stack_grouped_pct_dense"] == pytest.approx(1.0)
-    assert r["stack_pct_dense_eager"] == pytest.approx(1.5) and r["stack_tokens"] == 326
-    unpaired = kernels.dense_reading("", (20000.0, None), 326, dict(work, graph_us=None, best_us=300.0))
-    assert unpaired["dense_us"] == 20000.0 and unpaired["pct_dense"] == pytest.approx(1.5)
+    assert r["stack_pct_dense_eager"] == pytest.approx(0.75) and r["stack_tokens"] == 326
+    unpaired = kernels.dense_reading("", (20000.0, None), 326, dict(work, graph_us=None))
+    assert unpaired["dense_us"] == 20000.0 and unpaired["pct_dense"] == pytest.approx(0.75)
     assert unpaired["pct_dense_timing"] == "min(eager, graph) vs eager"
     assert all(v is None for v in kernels.dense_reading("").values())
