@@ -300,7 +300,7 @@ class Block(torch.nn.Module):
 
 def stack_forward(c, device):
     """One forward of a same-shape bf16 block stack (hidden = Nh*d, FFN 4x,
-    GELU, LayerNorm, SDPA; tokens = (F+1)*Ns + H): ``(fn, tokens, hidden)``."""
+    GELU, LayerNorm, SDPA; tokens = (F+1)*Ns + H): ``(fn, tokens)``, as :func:`model_forward`."""
     hidden = c["Nh"] * c["d"]
     S = (c["F"] + 1) * c["Ns"] + c["H"]
     stack = torch.nn.Sequential(*[Block(hidden, c["Nh"], c["Nkv"], c["d"], 4 * hidden)
@@ -309,7 +309,7 @@ def stack_forward(c, device):
     for p_ in stack.parameters():
         torch.nn.init.normal_(p_, std=0.02)
     x = torch.randn(c["B"], S, hidden, device=device, dtype=torch.bfloat16)
-    return (lambda: stack(x)), S, hidden
+    return (lambda: stack(x)), S
 
 
 def model_forward(c, device):
@@ -640,7 +640,7 @@ def main(argv=None):
                 torch.cuda.empty_cache()
                 fn = None  # the forward's closure holds its model: dropped whether or not it ran
                 try:
-                    fn, tokens, *_ = build(c, device)
+                    fn, tokens = build(c, device)
                     eager_dus, graph_dus = forward_us(fn, timer)
                     entry.update(dense_reading(prefix, (eager_dus, graph_dus), tokens, work_us))
                 except Exception as exc:  # noqa: BLE001

@@ -687,10 +687,10 @@ class JointWAM(nn.Module):
         def offsets(segments):
             starts = itertools.accumulate((lengths[n] for n in segments), initial=0)
             return {n: (a, a + lengths[n]) for n, a in zip(segments, starts)}
-        rows, cols = offsets(queries), offsets(names)
+        rows, cols, vis = offsets(queries), offsets(names), cfg.visibility()
         mask = torch.zeros(sum(lengths[n] for n in queries), sum(lengths.values()), dtype=torch.bool, device=device)
         for query in queries:
-            for key in cfg.visibility()[query]:
+            for key in vis[query]:
                 mask[slice(*rows[query]), slice(*cols[key])] = True
         gqa = cfg.num_kv_heads != cfg.num_heads
 
