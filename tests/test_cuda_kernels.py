@@ -169,6 +169,25 @@ def test_scores_large_shape(g, dtype):
     assert torch.equal(got, swr.action_future_scores(q, k, lse, alpha, visible=vis))
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("d", [64, 128])
+def test_scores_grid_of_two_to_three_blocks_per_sm(g, dtype, d):
+    # About 2.5 blocks of 8 warps per SM (one key tile of 8 * NT keys per
+    # block, as at cosmos3-edge): at d = 128 the launcher takes the instance
+    # compiled for three blocks an SM, which saves a wave; at d = 64 the
+    # default one. Either way the scores must be the materialised ones, the
+    # same bits twice.
+    sms = torch.cuda.get_device_properties(CUDA).multi_processor_count
+    B, F, Nkv = 2, 8, 8
+    tile = 32 if d <= 64 else 16  # keys per block at this head dim (one round)
+    tiles = -(-5 * sms // (2 * B * F))  # ceil(2.5 * sms / (B * F))
+    inp = scoring_inputs(g, B=B, Nh=16, Nkv=Nkv, H=32, d=d, F=F, Ns=tiles * tile - 5, obs=9,
+                         dtype=dtype, with_visible=True)
+    got = scores_cuda(inp)
+    torch.testing.assert_close(got, materialised_scores64(inp).float(), rtol=2e-5, atol=1e-8)
+    assert torch.equal(got, scores_cuda(inp))
+
+
 def test_scores_on_a_side_stream(g):
     inp = scoring_inputs(g, B=2, Nh=8, Nkv=2, H=8, d=128, F=4, Ns=200, dtype=torch.bfloat16)
     expected = scores_cuda(inp)

@@ -35,13 +35,27 @@ void choose_launch(ScoreParams& p, int kpw, int sms, int max_warps) {
   p.TK = ks * nr * kpw;
 }
 
+dim3 grid_of(const ScoreParams& p) {
+  return dim3(cuda::ceil_div(p.Ns, p.TK), static_cast<unsigned>(p.F), static_cast<unsigned>(p.B));
+}
+size_t smem_of(const ScoreParams& p) { return sizeof(float) * static_cast<size_t>(p.WK) * p.TK; }
+
 template <typename Kernel>
 void launch(Kernel kernel, const ScoreParams& p, cudaStream_t stream) {
-  const dim3 grid(cuda::ceil_div(p.Ns, p.TK), static_cast<unsigned>(p.F), static_cast<unsigned>(p.B));
-  const dim3 block(32 * p.WK * p.KS);
-  const size_t smem = sizeof(float) * static_cast<size_t>(p.WK) * p.TK;
-  kernel<<<grid, block, smem, stream>>>(p);
+  kernel<<<grid_of(p), dim3(32 * p.WK * p.KS), smem_of(p), stream>>>(p);
   C10_CUDA_KERNEL_LAUNCH_CHECK();
+}
+
+// Waves of resident blocks that `kernel` needs for this launch on `sms` SMs
+// (occupancy from the runtime: registers, threads and shared memory).
+template <typename Kernel>
+long long waves(Kernel kernel, const ScoreParams& p, int sms) {
+  int per_sm = 0;
+  C10_CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kernel, 32 * p.WK * p.KS, smem_of(p)));
+  const dim3 g = grid_of(p);
+  const long long blocks = static_cast<long long>(g.x) * g.y * g.z;
+  const long long slots = static_cast<long long>(std::max(per_sm, 1)) * sms;
+  return (blocks + slots - 1) / slots;
 }
 
 template <typename T, int NCHUNK>
@@ -50,7 +64,26 @@ void launch_mma(ScoreParams& p, bool vec, int sms, cudaStream_t stream) {
   // The element-wise (unaligned) loads need more registers: smaller blocks.
   if (vec) {
     choose_launch(p, 8 * NT, sms, 16);
-    launch(cuda::scores_mma_kernel<T, NCHUNK, NT, true, 512>, p, stream);
+    const auto kernel = cuda::scores_mma_kernel<T, NCHUNK, NT, true, 512>;
+    // A grid a little over two blocks per SM (cosmos3-edge and -nano: 352 and
+    // 368 blocks of 8 warps on 132 SMs) runs in two waves at this instance's
+    // ~98 registers, each a full memory latency. Compiled for three blocks of
+    // 8 warps an SM (at most 80 registers), it runs in one. H100, 2026-12-23:
+    // Edge 12.0 -> 10.8 us after a read-only L2 flush, 14.2-14.5 -> 13.1-13.8
+    // after a dirty one. Only where it saves a wave: it spills a few bytes, and
+    // at the large shape (two waves either way) it took 91.5 us against 61.3.
+    // Only for 64 < d <= 128, the paper shapes' head dim, where it was timed.
+    if constexpr (NCHUNK == 4) {
+      const auto one_wave = cuda::scores_mma_kernel<T, NCHUNK, NT, true, 256, 3>;
+      if (p.WK * p.KS <= 8) {
+        const long long default_waves = waves(kernel, p, sms);
+        if (default_waves > 1 && waves(one_wave, p, sms) < default_waves) {
+          launch(one_wave, p, stream);
+          return;
+        }
+      }
+    }
+    launch(kernel, p, stream);
   } else {
     choose_launch(p, 8 * NT, sms, 8);
     launch(cuda::scores_mma_kernel<T, NCHUNK, NT, false, 256>, p, stream);

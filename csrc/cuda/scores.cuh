@@ -105,9 +105,10 @@ __device__ __forceinline__ uint4 load8_16bit(const uint16_t* p, int n) {
 
 // NCHUNK: head dim handled in chunks of 32 (d <= 32*NCHUNK); NT n-tiles of 8
 // keys per warp round (KPW = 8*NT keys).
-// MAXT: the block size the kernel is compiled for (registers per thread follow).
-template <typename T, int NCHUNK, int NT, bool VEC, int MAXT>
-__global__ void __launch_bounds__(MAXT, 1) scores_mma_kernel(const ScoreParams p) {
+// MAXT: the block size the kernel is compiled for, MINB: the blocks of MAXT
+// threads an SM must hold at once (registers per thread follow from both).
+template <typename T, int NCHUNK, int NT, bool VEC, int MAXT, int MINB = 1>
+__global__ void __launch_bounds__(MAXT, MINB) scores_mma_kernel(const ScoreParams p) {
   extern __shared__ float part[];  // [WK][TK]
   constexpr int KPW = 8 * NT;
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
