@@ -282,9 +282,10 @@ def main(argv=None) -> int:
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--scoring-group-bytes", type=int, default=0, metavar="N",
-                        help="SparseConfig.scoring_group_bytes of the Sparse-WAM variants (default 0: "
-                             "one scoring launch per layer)")
+    parser.add_argument("--scoring-group-bytes", type=int, default=None, metavar="N",
+                        help="SparseConfig.scoring_group_bytes of the Sparse-WAM variants (0: one scoring "
+                             "launch per layer; default: the engine's, which groups small layers with CUDA "
+                             "graphs only)")
     cache = parser.add_mutually_exclusive_group()
     cache.add_argument("--no-clean-kv-cache", dest="clean_kv_cache", action="store_false", default=None,
                        help="run every step over the clean tokens too, in both policies (WAMConfig."
@@ -308,7 +309,7 @@ def main(argv=None) -> int:
         check_writable(args.json, "--json")
     except ValueError as err:
         parser.error(str(err))
-    if args.scoring_group_bytes < 0:
+    if args.scoring_group_bytes is not None and args.scoring_group_bytes < 0:
         parser.error(f"--scoring-group-bytes must be >= 0, got {args.scoring_group_bytes}")
     if args.runs < 1 or args.warmup < 0:
         parser.error(f"--runs must be >= 1 and --warmup >= 0, got {args.runs} and {args.warmup}")

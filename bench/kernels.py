@@ -48,6 +48,7 @@ import torch.nn.functional as tnf
 import sparse_wam_rt as swr
 from sparse_wam_rt import reference as ref
 from sparse_wam_rt.cli import check_writable
+from sparse_wam_rt.pilot.config import AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
 PRESETS = {
@@ -236,7 +237,7 @@ def pilot_chunk_work(c, device):
 
     Scoring of every layer (each layer its own q/k/lse tensors) through the
     engine's profiler (one launch per layer unless its ``group_bytes`` is
-    set, as ``SparseConfig.scoring_group_bytes`` sets it), the stack, one
+    set, as ``SparseConfig.scoring_groups`` sets it), the stack, one
     selection, then per sparse step one pack and one in-place merge of the
     future tokens at D = hidden. The callable returns the selection.
     """
@@ -407,6 +408,20 @@ def dense_reading(prefix, forward=None, tokens=None, pilot=None):
 
 # --------------------------------------------------------------------------
 # main
+def engine_share(e, engine_grouping):
+    """(value, detail) of the Pilot-share target for one chunk entry: the
+    work as the engine runs it with CUDA graphs (its scoring grouped, when
+    ``engine_grouping`` says the grouped reading is the engine's default
+    one and it was measured), else one scoring launch per layer."""
+    grouped = engine_grouping and e["grouped_pct_dense"] is not None
+    fmt = lambda v: "-" if v is None else f"{v:.2f} %"  # noqa: E731
+    key = "grouped_pct_dense" if grouped else "pct_dense"
+    how = (f"scoring grouped as the engine does with graphs; one launch per layer: {fmt(e['pct_dense'])}"
+           if grouped else "one scoring launch per layer")
+    return e[key], (f"{e['preset']}: of {e['model']}'s dense step ({e['pct_dense_timing'] or 'not measured'}), "
+                    f"{how}; of the block stack: {fmt(e['stack_' + key])}")
+
+
 # --------------------------------------------------------------------------
 
 def main(argv=None):
@@ -416,9 +431,12 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (the large shape stays the full F*Ns = 32768 keys on CUDA)")
     ap.add_argument("--json", metavar="PATH", help="write all numbers as JSON")
     ap.add_argument("--no-dense", action="store_true", help="skip the dense forwards (the preset models and the block stacks)")
-    ap.add_argument("--scoring-group-bytes", type=int, default=8 << 20, metavar="N",
+    ap.add_argument("--scoring-group-bytes", type=int, default=None, metavar="N",
                     help="per chunk, also time Pilot's work with SparseConfig.scoring_group_bytes = N "
-                         "(layers scored per launch until their keys reach N bytes; 0: skip)")
+                         "(layers scored per launch until their keys reach N bytes; 0: skip; default: "
+                         "what the engine does with CUDA graphs, layers of at most "
+                         f"{AUTO_SCORING_GROUP_LAYER_BYTES >> 20} MiB of keys grouped up to "
+                         f"{AUTO_SCORING_GROUP_BYTES >> 20} MiB, which the target then reads)")
     ap.add_argument("--sections", default=",".join(SECTIONS),
                     help=f"comma-separated subset of {','.join(SECTIONS)} (default: all); targets of "
                          "sections left out read n/a")
@@ -428,7 +446,7 @@ def main(argv=None):
     sections = {x.strip() for x in args.sections.split(",") if x.strip()}
     if not sections or sections - set(SECTIONS):
         ap.error(f"--sections: expected a subset of {','.join(SECTIONS)}, got {args.sections!r}")
-    if args.scoring_group_bytes < 0:
+    if args.scoring_group_bytes is not None and args.scoring_group_bytes < 0:
         ap.error(f"--scoring-group-bytes must be >= 0, got {args.scoring_group_bytes}")
     try:
         check_writable(args.json, "--json")
@@ -599,6 +617,9 @@ def main(argv=None):
     # pack and one merge of the future tokens at D = hidden. Timed as a CUDA graph
     # replay (L2 flushed before each replay, not between layers) and eagerly.
     chunk = []
+    engine_grouping = args.scoring_group_bytes is None  # the grouped reading is what the engine runs with graphs
+    group_bytes, group_layer_bytes = ((AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES) if engine_grouping
+                                      else (args.scoring_group_bytes, None))
     for name, c in PRESETS.items() if "chunk" in sections else ():  # CUDA only (main() drops it elsewhere)
         B, F, Ns, L, T = c["B"], c["F"], c["Ns"], c["L"], c["T"]
         hidden, N, M = c["Nh"] * c["d"], F * Ns, F * (c["Kc"] + c["Ks"])
@@ -607,16 +628,17 @@ def main(argv=None):
         eager_us = timer.time_us(work)
         graph_us = timer.graph_us(work)
         pilot = min(v for v in (eager_us, graph_us) if v is not None)
-        # The same work with SparseConfig.scoring_group_bytes = --scoring-group-bytes.
+        # The same work with the scoring grouped as --scoring-group-bytes says
+        # (by default as the engine groups it with CUDA graphs).
         grouped_us = grouped_kernels = None
-        if args.scoring_group_bytes:
-            profiler.group_bytes = args.scoring_group_bytes
+        if group_bytes:
+            profiler.group_bytes, profiler.group_layer_bytes = group_bytes, group_layer_bytes
             grouped_us = timer.graph_us(work)
             try:
                 grouped_kernels = count_gpu_ops(work)
             except Exception as exc:  # noqa: BLE001  (context, not a target)
                 print(f"kernel count failed: {type(exc).__name__}: {exc}", file=sys.stderr)
-            profiler.group_bytes = 0
+            profiler.group_bytes, profiler.group_layer_bytes = 0, None
         # What the launches alone cost: a graph of as many trivial kernels as the
         # chunk's work issues. No per-launch design of this work can go below it.
         try:
@@ -629,7 +651,8 @@ def main(argv=None):
         entry = dict(preset=name, pilot_us=pilot, pilot_eager_us=eager_us, pilot_graph_us=graph_us,
                      layers=L, sparse_steps=T - 1, pack_shape=[B, N, M, hidden], hidden=hidden, model=c["model"],
                      **dense_reading(""), **dense_reading("stack_"), kernels=n_kernels, launch_floor_us=floor_us,
-                     scoring_group_bytes=args.scoring_group_bytes, pilot_graph_grouped_us=grouped_us,
+                     scoring_group_bytes=group_bytes, scoring_group_layer_bytes=group_layer_bytes,
+                     pilot_graph_grouped_us=grouped_us,
                      grouped_kernels=grouped_kernels)
         del layers, work, profiler
         if device.type == "cuda" and not args.no_dense:
@@ -717,11 +740,7 @@ def main(argv=None):
                    lambda r: f"eager do_bench median; graph replay {r['graph_us']}"),
         row_target("pack_pct_copy", pack_row, "pct_copy"),
         row_target("merge_pct_copy", merge_row, "pct_copy"),
-        *([target("pilot_chunk_pct_dense", e["pct_dense"],
-                  f"{e['preset']}: of {e['model']}'s dense step ({e['pct_dense_timing'] or 'not measured'}); "
-                  "of the block stack: "
-                  + ("-" if e["stack_pct_dense"] is None else f"{e['stack_pct_dense']:.2f} %"))
-           for e in chunk]
+        *([target("pilot_chunk_pct_dense", *engine_share(e, engine_grouping)) for e in chunk]
           or [target("pilot_chunk_pct_dense", None, "not measured")]),
     ]
 
@@ -769,11 +788,13 @@ def main(argv=None):
                           "(T-1) x (pack + in-place merge) of the future tokens at D = hidden (an upper bound), timed as "
                           "one unit: pilot_us = min(eager, CUDA graph replay), L2 flushed before each run; pct_dense "
                           "reads pilot_graph_us against the dense graph replay where both exist",
-                          "grouped: the Pilot graph with SparseConfig.scoring_group_bytes = scoring_group_bytes "
-                          "(layers scored per launch until their keys reach it)",
+                          "grouped: the Pilot graph with layers of at most scoring_group_layer_bytes of keys (null: "
+                          "any) scored per launch until their keys reach scoring_group_bytes; with the default "
+                          "--scoring-group-bytes that is what the engine runs with CUDA graphs "
+                          "(SparseConfig.scoring_groups), and the pilot_chunk_pct_dense target reads grouped_pct_dense",
                           "launch floor: CUDA graph replay of as many one-element add_ kernels as one Pilot "
                           "chunk launches (counted with torch.profiler), L2 flushed before each replay",
-                          "dense forward (dense_*, pct_dense, the target's reading): one dense step of the "
+                          "dense forward (dense_*, pct_dense; the target's reading with grouped_pct_dense): one dense step of the "
                           "preset's own model (chunk[].model, as bench/e2e.py builds it), batch 1 (its guidance "
                           "branches make the chunk shape's B), bf16, on a prepared context; tokens = queries "
                           "per branch",

@@ -247,6 +247,19 @@ def test_model_forward_is_the_dense_chunks_first_step(kernels):
         kernels.model_forward(dict(model="tiny", B=3 - branches), cpu)
 
 
+def test_pilot_share_target_reads_the_scoring_the_engine_runs(kernels):
+    """With the default --scoring-group-bytes the grouped reading is the
+    engine's own (CUDA graphs): the target reads it, naming the per-layer one
+    beside; with another budget, or none measured, it reads one launch per layer."""
+    e = dict(preset="fastwam", model="fastwam-joint", pct_dense_timing="graph vs graph", pct_dense=1.96,
+             grouped_pct_dense=1.06, stack_pct_dense=4.83, stack_grouped_pct_dense=2.63)
+    value, detail = kernels.engine_share(e, True)
+    assert value == 1.06 and "grouped as the engine does" in detail and "1.96 %" in detail and "2.63 %" in detail
+    for entry, engine_grouping in ((e, False), (dict(e, grouped_pct_dense=None), True)):
+        value, detail = kernels.engine_share(entry, engine_grouping)
+        assert value == 1.96 and "one scoring launch per layer" in detail and "4.83 %" in detail
+
+
 def test_dense_reading_pairs_graph_with_graph(kernels):
     """Pilot's chunk share: graph replay against graph replay where both
     exist, else Pilot's best against the eager forward; every key prefixed."""

@@ -12,7 +12,7 @@ from sparse_wam_rt.adapters import JointWAMAdapter, Segment, TokenLayout, WAMAda
 from sparse_wam_rt.models import WAMConfig, WAMInputs, build_model, get_preset
 from sparse_wam_rt.pilot import SamplerConfig, SparseConfig, enable, flow_matching_sigmas
 from sparse_wam_rt.pilot.attention import LayoutAttention, plan_query_blocks
-from sparse_wam_rt.pilot.engine import DenseStep
+from sparse_wam_rt.pilot.engine import DenseStep, ProfiledStep
 from sparse_wam_rt.pilot.measures import core_score_maps, cross_frame_overlap, cross_step_overlap, overlap
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
@@ -401,6 +401,34 @@ def test_scoring_group_bytes_must_be_a_non_negative_int():
         SparseConfig(core=2, anchors=1, scoring_group_bytes=True)
 
 
+def test_scoring_groups_by_default_only_with_cuda_graphs(monkeypatch):
+    """scoring_group_bytes=None groups small layers where CUDA graphs record the
+    steps (the held keys are pool scratch there) and nowhere else; an int means
+    that budget for layers of any size on every backend; the engine's full
+    step gets what its resolved backend calls for."""
+    from sparse_wam_rt.pilot.config import AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES
+    auto, fixed = SparseConfig(core=2, anchors=1), SparseConfig(core=2, anchors=1, scoring_group_bytes=4096)
+    assert auto.scoring_group_bytes is None
+    for backend in ("graphs", "compile+graphs"):
+        assert auto.scoring_groups(backend) == (AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES)
+    for backend in ("eager", "compile"):
+        assert auto.scoring_groups(backend) == (0, None)
+    for backend in ("eager", "graphs"):
+        assert fixed.scoring_groups(backend) == (4096, None)
+    seen = []
+    real_init = ProfiledStep.__init__
+
+    def spy(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        seen.append((self.profiler.group_bytes, self.profiler.group_layer_bytes))
+    monkeypatch.setattr(ProfiledStep, "__init__", spy)
+    for cfg, want in ((auto, (0, None)), (fixed, (4096, None))):
+        policy = make_policy("tiny", num_steps=2, scoring_group_bytes=cfg.scoring_group_bytes)
+        assert policy.engine.backend == "eager"
+        policy.sample(*inputs_and_noise(policy)[:1], noise=inputs_and_noise(policy)[1])
+        assert seen[-1] == want
+
+
 def _layer_inputs(g, B, Nh, Nkv, H, N, d, dtype=torch.float32):
     q = torch.randn(B, Nh, H, d, generator=g).to(dtype)
     k = torch.randn(B, Nkv, N, d, generator=g).to(dtype)
@@ -438,6 +466,19 @@ def test_grouped_scoring_gives_the_per_layer_scores_with_fewer_launches(monkeypa
     # Launches: layers 0-3 in groups of group_layers, layer 4 alone (its own shapes), then 5-6.
     per_group = {2: [2, 2, 1, 2], 3: [3, 1, 1, 2], 7: [4, 1, 2]}[group_layers]
     assert batches == [B * n for n in per_group]
+    # A size limit per layer: float16 layers (half the bytes) with float32 ones
+    # at 2 and 3. Under the limit the float32 layers are scored one by one and
+    # close the group before them; without it they are grouped together.
+    mixed = [(q.half(), k.half(), lse) if l not in (2, 3) else (q, k, lse) for l, (q, k, lse) in enumerate(layers)]
+    for layer_limit, want_batches in ((layer_bytes // 2, [2, 1, 1, 3]), (None, [2, 2, 3])):
+        batches.clear()
+        limited = ScoreProfiler(alpha, L, B, group_bytes=1 << 30, group_layer_bytes=layer_limit)
+        for l, (q, k, lse) in enumerate(mixed):
+            limited.record(l, q, k, lse, scale)
+        got = limited.scores()
+        assert batches == [B * n for n in want_batches]
+        assert torch.equal(got, torch.stack([ops.action_future_scores(q, k, lse, alpha, scale=scale)
+                                             for q, k, lse in mixed], 1))
     with pytest.raises(RuntimeError, match="layer 1 profiled twice"):
         profiler.reset(alpha)
         profiler.record(1, *layers[1], scale)

@@ -10,7 +10,18 @@ from .. import ops
 from ..adapters.layout import TokenLayout
 from .graphs import BACKENDS
 
-__all__ = ["SparseConfig", "PAPER_SETTINGS"]
+__all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_SCORING_GROUP_LAYER_BYTES"]
+
+#: ``scoring_group_bytes=None`` with CUDA graphs: layers whose future keys are
+#: at most AUTO_SCORING_GROUP_LAYER_BYTES each are scored together until their
+#: keys reach AUTO_SCORING_GROUP_BYTES. The launch reads the layers' keys
+#: concatenated, a copy of them, which pays only where one layer's launch
+#: leaves most of the GPU idle: fastwam-joint's 1.2 MB of keys a layer (14
+#: thread blocks; seven layers a launch cut Pilot's chunk work from 262.8 to
+#: 142.0 us on an H100, bench/RESULTS.md), not Cosmos' 5.6 MB (176 blocks at
+#: batch 1, about as long as the copy that pairing two would add).
+AUTO_SCORING_GROUP_BYTES = 8 << 20
+AUTO_SCORING_GROUP_LAYER_BYTES = 2 << 20
 
 #: The paper's defaults per backbone (Table "Backbone and default Sparse-WAM
 #: configurations"): core tokens Kc and shared anchors Ks per frame, six
@@ -62,14 +73,19 @@ class SparseConfig:
             buffer is kept, and each chunk's scores copied out of it);
             ``False``: never.
         scoring_group_bytes: on full steps, score consecutive layers in one
-            launch until their future keys reach this many bytes (0, the
-            default: one launch per layer). Where one layer's scoring leaves
-            most of the GPU idle (fastwam-joint: 1.2 MB of keys, 14 thread
-            blocks a layer), fewer, fuller launches shorten the chunk's
-            profiling; the price is the pending layers' keys (and the key
-            tensors they are views of) held until their launch, up to about
-            this many bytes more at the full step's peak. The scores and the
-            selection are the same either way.
+            launch until their future keys reach this many bytes (0: one
+            launch per layer). Where one layer's scoring leaves most of the
+            GPU idle (fastwam-joint: 1.2 MB of keys, 14 thread blocks a
+            layer), fewer, fuller launches shorten the chunk's profiling; the
+            price is the pending layers' keys (and the key tensors they are
+            views of) held until their launch, up to about this many bytes
+            more at the full step's peak. ``None`` (default): where that
+            costs no memory, i.e. when CUDA graphs record the steps (the
+            held keys are then scratch of the graph's pool), layers of at
+            most :data:`AUTO_SCORING_GROUP_LAYER_BYTES` of keys are grouped
+            up to :data:`AUTO_SCORING_GROUP_BYTES`; without graphs, one
+            launch per layer. The scores and the selection are the same
+            either way.
     """
 
     core: int
@@ -80,7 +96,7 @@ class SparseConfig:
     full_steps: tuple[int, ...] = (0,)
     backend: str = "auto"
     keep_scores: bool | None = None
-    scoring_group_bytes: int = 0
+    scoring_group_bytes: int | None = None
 
     def __post_init__(self):
         _positive_int("core", self.core, 0)
@@ -115,7 +131,19 @@ class SparseConfig:
             raise ValueError(f"SparseConfig.backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.keep_scores is not None and not isinstance(self.keep_scores, bool):
             raise TypeError(f"SparseConfig.keep_scores must be None, True or False, got {self.keep_scores!r}")
-        _positive_int("scoring_group_bytes", self.scoring_group_bytes, 0)
+        if self.scoring_group_bytes is not None:
+            _positive_int("scoring_group_bytes", self.scoring_group_bytes, 0)
+
+    def scoring_groups(self, backend: str) -> tuple[int, int | None]:
+        """``(group_bytes, layer_bytes)`` of the full steps' scoring on
+        ``backend`` (a resolved backend name): layers of at most
+        ``layer_bytes`` of future keys (``None``: any) are scored together
+        until their keys reach ``group_bytes`` (see ``scoring_group_bytes``)."""
+        if self.scoring_group_bytes is not None:
+            return self.scoring_group_bytes, None
+        if "graphs" in backend:
+            return AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES
+        return 0, None
 
     @property
     def kept_per_frame(self) -> int:

@@ -231,8 +231,9 @@ class ProfiledStep(StepFunction):
             ``None`` (profile mode: every step scored, none selects).
         keep_scores: return the scores (at least one of select and
             keep_scores must be on).
-        scoring_group_bytes: layers scored per launch, by their future keys'
-            bytes (:class:`ScoreProfiler`; ``SparseConfig.scoring_group_bytes``).
+        scoring_groups: ``(group_bytes, layer_bytes)``, the layers scored per
+            launch by their future keys' bytes (:class:`ScoreProfiler`;
+            ``SparseConfig.scoring_groups``).
     """
 
     #: Leading inputs that change from step to step; alpha and the context change per chunk at most.
@@ -241,7 +242,7 @@ class ProfiledStep(StepFunction):
     def __init__(self, adapter: WAMAdapter, context: TokenContext, attention: LayoutAttention,
                  sampler: SamplerConfig, num_layers: int, cond_rows: int, *,
                  select: Callable[[torch.Tensor], torch.Tensor] | None = None, keep_scores: bool = True,
-                 scoring_group_bytes: int = 0):
+                 scoring_groups: tuple[int, int | None] = (0, None)):
         super().__init__(adapter, context, attention, sampler)
         if select is None and not keep_scores:
             raise ValueError("ProfiledStep: with neither select nor keep_scores the scores go nowhere")
@@ -249,7 +250,9 @@ class ProfiledStep(StepFunction):
         self.cond_rows = cond_rows
         self.select = select
         self.keep_scores = bool(keep_scores)
-        self.profiler = ScoreProfiler(None, num_layers, cond_rows, group_bytes=scoring_group_bytes)
+        group_bytes, layer_bytes = scoring_groups
+        self.profiler = ScoreProfiler(None, num_layers, cond_rows, group_bytes=group_bytes,
+                                      group_layer_bytes=layer_bytes)
         self.profiled_attention = attention.with_profiler(self.profiler)
 
     def structure(self) -> tuple:
@@ -805,7 +808,7 @@ class PilotEngine:
                                             self.spec.num_layers, batch,
                                             select=self.select if mode == "sparse" else None,
                                             keep_scores=keep_scores,
-                                            scoring_group_bytes=self.config.scoring_group_bytes)
+                                            scoring_groups=self.config.scoring_groups(backend))
                 runner = self._runner("full")
                 v_f, v_a, *rest = runner(profiled, profiled.inputs(x_f, x_a, sigma, self.alpha(x_f.device)))
                 # A replayed graph rewrites its outputs at every replay. The selection

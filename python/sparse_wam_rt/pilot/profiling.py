@@ -147,14 +147,18 @@ class ScoreProfiler:
             bytes (``SparseConfig.scoring_group_bytes``); 0: one launch per
             layer. The scores are the same (each batch row is scored on its
             own); the pending layers' tensors stay alive until their launch.
+        group_layer_bytes: only layers whose future keys are at most this
+            many bytes join a group; a larger one is scored on its own
+            (``None``: any size joins).
     """
 
     def __init__(self, alpha: torch.Tensor | None, num_layers: int, cond_rows: int, *, capture: bool = False,
-                 group_bytes: int = 0):
+                 group_bytes: int = 0, group_layer_bytes: int | None = None):
         self.num_layers = num_layers
         self.cond_rows = cond_rows
         self.capture = capture
         self.group_bytes = int(group_bytes)
+        self.group_layer_bytes = group_layer_bytes
         self.reset(alpha)
 
     def reset(self, alpha: torch.Tensor | None) -> None:
@@ -172,10 +176,11 @@ class ScoreProfiler:
         if layer in self._scores or any(p[0] == layer for p in self._pending):
             raise RuntimeError(f"layer {layer} profiled twice in one forward: attention sites must have "
                                "distinct layer indices")
-        if self._pending and not _stackable(self._pending[0], (layer, q_act, k_fut, lse, scale)):
+        joins = self.group_layer_bytes is None or _bytes(k_fut) <= self.group_layer_bytes
+        if self._pending and not (joins and _stackable(self._pending[0], (layer, q_act, k_fut, lse, scale))):
             self._score_pending()
         self._pending.append((layer, q_act, k_fut, lse, scale))
-        if sum(p[2].numel() * p[2].element_size() for p in self._pending) >= self.group_bytes:
+        if not joins or sum(_bytes(p[2]) for p in self._pending) >= self.group_bytes:
             self._score_pending()
         if self.capture:
             self.captured[layer] = dict(q_act=q_act.detach().clone(), k_fut=k_fut.detach().clone(),
@@ -210,6 +215,10 @@ class ScoreProfiler:
         scores = ops.action_future_scores(torch.cat(q), torch.cat(k), torch.cat(lse), self.alpha, scale=scales[0])
         for layer, s in zip(layers, scores.split(q[0].shape[0])):
             self._scores[layer] = s
+
+
+def _bytes(t: torch.Tensor) -> int:
+    return t.numel() * t.element_size()
 
 
 def _stackable(a: tuple, b: tuple) -> bool:
