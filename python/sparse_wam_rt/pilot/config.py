@@ -17,8 +17,8 @@ __all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_S
 #: keys reach AUTO_SCORING_GROUP_BYTES. The launch reads the layers' keys
 #: concatenated, a copy of them, which pays only where one layer's launch
 #: leaves most of the GPU idle: fastwam-joint's 1.2 MB of keys a layer (14
-#: thread blocks; seven layers a launch cut Pilot's chunk work from 262.8 to
-#: 142.0 us on an H100, bench/RESULTS.md), not Cosmos' 5.6 MB (176 blocks at
+#: thread blocks; seven layers a launch cut Pilot's chunk work from 263.1 to
+#: 144.8 us on an H100, bench/RESULTS.md), not Cosmos' 5.6 MB (176 blocks at
 #: batch 1, about as long as the copy that pairing two would add).
 AUTO_SCORING_GROUP_BYTES = 8 << 20
 AUTO_SCORING_GROUP_LAYER_BYTES = 2 << 20
@@ -79,13 +79,16 @@ class SparseConfig:
             layer), fewer, fuller launches shorten the chunk's profiling; the
             price is the pending layers' keys (and the key tensors they are
             views of) held until their launch, up to about this many bytes
-            more at the full step's peak. ``None`` (default): where that
-            costs no memory, i.e. when CUDA graphs record the steps (the
-            held keys are then scratch of the graph's pool), layers of at
-            most :data:`AUTO_SCORING_GROUP_LAYER_BYTES` of keys are grouped
-            up to :data:`AUTO_SCORING_GROUP_BYTES`; without graphs, one
-            launch per layer. The scores and the selection are the same
-            either way.
+            more at the full step's peak (twice that with the concatenated
+            copy the launch reads). ``None`` (default): when CUDA graphs
+            record the steps, layers of at most
+            :data:`AUTO_SCORING_GROUP_LAYER_BYTES` of keys are grouped up to
+            :data:`AUTO_SCORING_GROUP_BYTES`; the held keys are then scratch
+            of the graph's pool, so replayed chunks peak where ungrouped
+            ones do, and only the first chunk, which records the graph,
+            peaks higher (fastwam-joint: about +20 MiB of 13.4 GiB). Without
+            graphs, one launch per layer. The scores and the selection are
+            the same either way.
     """
 
     core: int
