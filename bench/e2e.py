@@ -45,6 +45,7 @@ from sparse_wam_rt.cli import check_writable, parse_device
 from sparse_wam_rt.models import build_model, example_inputs, get_preset, preset_names
 from sparse_wam_rt.models.flops import chunk_flops
 from sparse_wam_rt.pilot import SparseConfig, enable
+from sparse_wam_rt.pilot.profiling import ScoreProfiler
 from sparse_wam_rt.timing import median_ms
 
 DTYPES = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
@@ -66,8 +67,15 @@ def log(msg: str) -> None:
     print(f"[e2e {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
+PILOT_PIECES = ("scoring", "selection", "packing", "merging")
+
+
 def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
-    """Median ms of Pilot's pieces of one chunk, each run alone on the chunk's tensors."""
+    """Median ms of Pilot's pieces of one chunk, each run alone on the chunk's
+    tensors: PILOT_PIECES (scoring: one launch per layer), and
+    ``scoring_grouped``, the scoring grouped as the engine groups it where CUDA
+    graphs record the steps (``SparseConfig.scoring_groups("graphs")``; absent
+    where that is one launch per layer too)."""
     engine = policy.engine
     with torch.inference_mode():
         chunk = engine.run_chunk(inputs, noise, mode="sparse", capture=True)
@@ -81,9 +89,18 @@ def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
         v_packed = ops.pack_tokens(x_f, index, check_index=False)
         sparse_steps = len(engine.schedule.sparse_steps)
 
-        def scoring():
-            for cap in layers.values():
-                ops.action_future_scores(cap["q_act"], cap["k_fut"], cap["lse"], alpha, scale=cap["scale"])
+        def scoring(group_bytes=0, group_layer_bytes=None):
+            # Through the engine's profiler, which scores (and groups) as a full step does.
+            rows = next(iter(layers.values()))["q_act"].shape[0]
+            profiler = ScoreProfiler(alpha, engine.spec.num_layers, rows, group_bytes=group_bytes,
+                                     group_layer_bytes=group_layer_bytes)
+
+            def run():
+                profiler.reset(alpha)
+                for layer, cap in layers.items():
+                    profiler.record(layer, cap["q_act"], cap["k_fut"], cap["lse"], cap["scale"])
+                profiler.scores()
+            return run
 
         def packing():
             plan = engine.build_sparse_step(ctx, selection).plan
@@ -97,8 +114,11 @@ def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
             for _ in range(sparse_steps):
                 ops.scatter_merge_(v_packed, cache, index, check_index=False)
 
-        parts = {"scoring": scoring, "selection": lambda: engine.select(chunk.scores),
+        parts = {"scoring": scoring(), "selection": lambda: engine.select(chunk.scores),
                  "packing": packing, "merging": merging}
+        groups = engine.config.scoring_groups("graphs")
+        if groups[0]:
+            parts["scoring_grouped"] = scoring(*groups)
         return {name: median_ms(fn, device, warmup=3, runs=runs)[0] for name, fn in parts.items()}
 
 
@@ -140,12 +160,21 @@ def summarise(name, cfg, base, results, parts=None) -> dict:
         # The pieces are timed eagerly, one by one: total_pct reads them against the
         # fastest sparse chunk (the strictest reading, though that chunk may replay
         # graphs), total_pct_vs_sparse_eager against the eager chunk (like for like).
-        row["pilot_overhead"] = dict(reference_variant=best, chunk_ms=chunk_ms, parts_ms=parts,
-                                     parts_timed="eagerly, each piece alone; scoring one launch per layer",
-                                     parts_pct={k: 100.0 * v / chunk_ms for k, v in parts.items()},
-                                     total_pct=100.0 * sum(parts.values()) / chunk_ms,
-                                     total_pct_vs_sparse_eager=(100.0 * sum(parts.values()) / eager_ms
-                                                                if eager_ms else None))
+        # Scoring as that chunk's backend runs it: grouped where CUDA graphs record.
+        backend = best.split(" ", 1)[1]
+        grouped = parts.get("scoring_grouped") if base.scoring_groups(backend)[0] else None
+        pieces = {k: parts[k] for k in PILOT_PIECES}
+        if grouped is not None:
+            pieces["scoring"] = grouped
+        how = f"grouped as the engine does on {backend}" if grouped is not None else "one launch per layer"
+        row["pilot_overhead"] = dict(reference_variant=best, chunk_ms=chunk_ms, parts_ms=pieces,
+                                     parts_timed=f"eagerly, each piece alone; scoring {how}",
+                                     scoring_per_layer_ms=parts["scoring"],
+                                     parts_pct={k: 100.0 * v / chunk_ms for k, v in pieces.items()},
+                                     total_pct=100.0 * sum(pieces.values()) / chunk_ms,
+                                     # the eager chunk scores layer by layer
+                                     total_pct_vs_sparse_eager=(100.0 * sum(parts[k] for k in PILOT_PIECES)
+                                                                / eager_ms if eager_ms else None))
     return row
 
 
@@ -268,7 +297,8 @@ def print_table(rows) -> None:
             parts = ", ".join(f"{k} {v:.2f}%" for k, v in o["parts_pct"].items())
             vs_eager = o.get("total_pct_vs_sparse_eager")
             print(f"{row['preset']:<15} Pilot overhead ({o['reference_variant']}): {o['total_pct']:.2f}% "
-                  f"of the chunk ({parts})" + ("" if vs_eager is None else f"; {vs_eager:.2f}% of sparse eager"))
+                  f"of the chunk ({parts}; {o['parts_timed']})"
+                  + ("" if vs_eager is None else f"; {vs_eager:.2f}% of sparse eager"))
         print(f"{row['preset']:<15} FLOPs {row['flops_pct']:.1f}% of dense, ideal speedup {row['ideal_speedup']:.2f}x")
 
 

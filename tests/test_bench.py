@@ -63,6 +63,31 @@ def test_e2e_keeps_pilots_breakdown_of_a_cpu_run(tmp_path):
     assert set(overhead["parts_ms"]) == {"scoring", "selection", "packing", "merging"}
     assert all(v > 0 for v in overhead["parts_ms"].values())
     assert overhead["total_pct"] == pytest.approx(100 * sum(overhead["parts_ms"].values()) / overhead["chunk_ms"])
+    # An eager chunk scores layer by layer, and so does the piece read against it.
+    assert overhead["parts_ms"]["scoring"] == overhead["scoring_per_layer_ms"]
+    assert overhead["parts_timed"] == "eagerly, each piece alone; scoring one launch per layer"
+
+
+def test_e2e_reads_the_scoring_piece_as_the_reference_backend_runs_it():
+    """Against a graphs chunk the scoring piece is the grouped one (what the
+    engine runs there by default); against an eager chunk, the per-layer one;
+    with scoring_group_bytes=0 never grouped."""
+    from sparse_wam_rt.models import get_preset
+    from sparse_wam_rt.pilot import SparseConfig
+
+    e2e = _load(ROOT / "bench" / "e2e.py", "bench_e2e_pieces")
+    cfg = get_preset("tiny")
+    parts = dict(scoring=4.0, scoring_grouped=1.0, selection=0.5, packing=0.25, merging=0.25)
+    results = {"sparse eager": dict(median_ms=200.0), "sparse graphs": dict(median_ms=100.0)}
+    base = SparseConfig.for_preset("tiny")
+    o = e2e.summarise("tiny", cfg, base, results, parts)["pilot_overhead"]
+    assert o["reference_variant"] == "sparse graphs" and o["parts_ms"]["scoring"] == 1.0
+    assert o["parts_timed"] == "eagerly, each piece alone; scoring grouped as the engine does on graphs"
+    assert o["total_pct"] == pytest.approx(2.0) and o["total_pct_vs_sparse_eager"] == pytest.approx(2.5)
+    o = e2e.summarise("tiny", cfg, base, {"sparse eager": dict(median_ms=200.0)}, parts)["pilot_overhead"]
+    assert o["parts_ms"]["scoring"] == 4.0 and o["total_pct"] == pytest.approx(2.5)
+    o = e2e.summarise("tiny", cfg, base.replace(scoring_group_bytes=0), results, parts)["pilot_overhead"]
+    assert o["parts_ms"]["scoring"] == 4.0 and o["total_pct"] == pytest.approx(5.0)
 
 
 def test_e2e_switches_the_clean_kv_cache_both_ways(tmp_path):
