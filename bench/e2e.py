@@ -122,6 +122,17 @@ def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
         return {name: median_ms(fn, device, warmup=3, runs=runs)[0] for name, fn in parts.items()}
 
 
+def pilot_pieces(parts, base, backend):
+    """Pilot's pieces (PILOT_PIECES, ms) of a chunk run on ``backend``, and
+    whether its scoring piece is the grouped one: grouped where the config
+    groups on that backend and the grouped scoring was timed."""
+    pieces = {k: parts[k] for k in PILOT_PIECES}
+    grouped = base.scoring_groups(backend)[0] > 0 and "scoring_grouped" in parts
+    if grouped:
+        pieces["scoring"] = parts["scoring_grouped"]
+    return pieces, grouped
+
+
 def summarise(name, cfg, base, results, parts=None) -> dict:
     """The preset's row from the variants measured so far; ``parts``: Pilot's
     pieces in ms (pilot_overhead_ms), read as % of the fastest sparse chunk."""
@@ -162,19 +173,16 @@ def summarise(name, cfg, base, results, parts=None) -> dict:
         # graphs), total_pct_vs_sparse_eager against the eager chunk (like for like).
         # Scoring as that chunk's backend runs it: grouped where CUDA graphs record.
         backend = best.split(" ", 1)[1]
-        grouped = parts.get("scoring_grouped") if base.scoring_groups(backend)[0] else None
-        pieces = {k: parts[k] for k in PILOT_PIECES}
-        if grouped is not None:
-            pieces["scoring"] = grouped
-        how = f"grouped as the engine does on {backend}" if grouped is not None else "one launch per layer"
+        pieces, grouped = pilot_pieces(parts, base, backend)
+        eager_pieces, _ = pilot_pieces(parts, base, "eager")
+        how = f"grouped as the engine does on {backend}" if grouped else "one launch per layer"
         row["pilot_overhead"] = dict(reference_variant=best, chunk_ms=chunk_ms, parts_ms=pieces,
                                      parts_timed=f"eagerly, each piece alone; scoring {how}",
                                      scoring_per_layer_ms=parts["scoring"],
                                      parts_pct={k: 100.0 * v / chunk_ms for k, v in pieces.items()},
                                      total_pct=100.0 * sum(pieces.values()) / chunk_ms,
-                                     # the eager chunk scores layer by layer
-                                     total_pct_vs_sparse_eager=(100.0 * sum(parts[k] for k in PILOT_PIECES)
-                                                                / eager_ms if eager_ms else None))
+                                     total_pct_vs_sparse_eager=(100.0 * sum(eager_pieces.values()) / eager_ms
+                                                                if eager_ms else None))
     return row
 
 

@@ -416,8 +416,12 @@ def engine_share(e, engine_grouping):
     grouped = engine_grouping and e["grouped_pct_dense"] is not None
     fmt = lambda v: "-" if v is None else f"{v:.2f} %"  # noqa: E731
     key = "grouped_pct_dense" if grouped else "pct_dense"
-    how = (f"scoring grouped as the engine does with graphs; one launch per layer: {fmt(e['pct_dense'])}"
-           if grouped else "one scoring launch per layer")
+    if not grouped:
+        how = "one scoring launch per layer"
+    elif e.get("grouped_kernels") is not None and e.get("grouped_kernels") == e.get("kernels"):
+        how = "scoring as the engine does with graphs: no layer small enough to group"
+    else:
+        how = f"scoring grouped as the engine does with graphs; one launch per layer: {fmt(e['pct_dense'])}"
     return e[key], (f"{e['preset']}: of {e['model']}'s dense step ({e['pct_dense_timing'] or 'not measured'}), "
                     f"{how}; of the block stack: {fmt(e['stack_' + key])}")
 

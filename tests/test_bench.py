@@ -71,7 +71,7 @@ def test_e2e_keeps_pilots_breakdown_of_a_cpu_run(tmp_path):
 def test_e2e_reads_the_scoring_piece_as_the_reference_backend_runs_it():
     """Against a graphs chunk the scoring piece is the grouped one (what the
     engine runs there by default); against an eager chunk, the per-layer one;
-    with scoring_group_bytes=0 never grouped."""
+    with scoring_group_bytes=0 never grouped, with an explicit budget always."""
     from sparse_wam_rt.models import get_preset
     from sparse_wam_rt.pilot import SparseConfig
 
@@ -88,6 +88,8 @@ def test_e2e_reads_the_scoring_piece_as_the_reference_backend_runs_it():
     assert o["parts_ms"]["scoring"] == 4.0 and o["total_pct"] == pytest.approx(2.5)
     o = e2e.summarise("tiny", cfg, base.replace(scoring_group_bytes=0), results, parts)["pilot_overhead"]
     assert o["parts_ms"]["scoring"] == 4.0 and o["total_pct"] == pytest.approx(5.0)
+    o = e2e.summarise("tiny", cfg, base.replace(scoring_group_bytes=1 << 20), results, parts)["pilot_overhead"]
+    assert o["parts_ms"]["scoring"] == 1.0 and o["total_pct_vs_sparse_eager"] == pytest.approx(1.0)
 
 
 def test_e2e_switches_the_clean_kv_cache_both_ways(tmp_path):
@@ -278,8 +280,10 @@ def test_pilot_share_target_reads_the_scoring_the_engine_runs(kernels):
     beside; with another budget, or none measured, it reads one launch per layer."""
     e = dict(preset="fastwam", model="fastwam-joint", pct_dense_timing="graph vs graph", pct_dense=1.96,
              grouped_pct_dense=1.06, stack_pct_dense=4.83, stack_grouped_pct_dense=2.63)
-    value, detail = kernels.engine_share(e, True)
+    value, detail = kernels.engine_share(dict(e, kernels=53, grouped_kernels=43), True)
     assert value == 1.06 and "grouped as the engine does" in detail and "1.96 %" in detail and "2.63 %" in detail
+    value, detail = kernels.engine_share(dict(e, kernels=39, grouped_kernels=39), True)
+    assert value == 1.06 and "no layer small enough to group" in detail
     for entry, engine_grouping in ((e, False), (dict(e, grouped_pct_dense=None), True)):
         value, detail = kernels.engine_share(entry, engine_grouping)
         assert value == 1.96 and "one scoring launch per layer" in detail and "4.83 %" in detail

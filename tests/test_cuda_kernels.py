@@ -173,19 +173,32 @@ def test_scores_large_shape(g, dtype):
 @pytest.mark.parametrize("d", [64, 128])
 def test_scores_grid_of_two_to_three_blocks_per_sm(g, dtype, d):
     # About 2.5 blocks of 8 warps per SM (one key tile of 8 * NT keys per
-    # block, as at cosmos3-edge): at d = 128 the launcher takes the instance
-    # compiled for three blocks an SM, which saves a wave; at d = 64 the
-    # default one. Either way the scores must be the materialised ones, the
-    # same bits twice.
+    # block, as at cosmos3-edge with B 2): two waves at the default
+    # instance's registers, one at the instance compiled for three blocks an
+    # SM, which the launcher takes at d = 128 (on a card where the default
+    # fits two, as on the H100 and H200); at d = 64 the default one. The
+    # scores must be the materialised ones, the same bits twice, and the same
+    # bits as each sample scored alone (half the grid: one wave, the default
+    # instance), since both instances run the same arithmetic.
     sms = torch.cuda.get_device_properties(CUDA).multi_processor_count
     B, F, Nkv = 2, 8, 8
     tile = 32 if d <= 64 else 16  # keys per block at this head dim (one round)
     tiles = -(-5 * sms // (2 * B * F))  # ceil(2.5 * sms / (B * F))
     inp = scoring_inputs(g, B=B, Nh=16, Nkv=Nkv, H=32, d=d, F=F, Ns=tiles * tile - 5, obs=9,
                          dtype=dtype, with_visible=True)
-    got = scores_cuda(inp)
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+        got = scores_cuda(inp)
+    kernels = [e.key for e in prof.key_averages() if "scores_mma_kernel" in e.key]
+    assert len(kernels) == 1, kernels
+    assert (", 256, 3>" in kernels[0]) == (d == 128), kernels[0]
     torch.testing.assert_close(got, materialised_scores64(inp).float(), rtol=2e-5, atol=1e-8)
     assert torch.equal(got, scores_cuda(inp))
+    for b in range(B):
+        one = {k: (v[b:b + 1] if k in ("q_act", "k_fut", "lse") else v) for k, v in inp.items()}
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CUDA]) as prof:
+            alone = scores_cuda(one)
+        assert all(", 256, 3>" not in e.key for e in prof.key_averages() if "scores_mma_kernel" in e.key)
+        assert torch.equal(alone, got[b:b + 1])
 
 
 def test_scores_on_a_side_stream(g):

@@ -415,6 +415,9 @@ def test_scoring_groups_by_default_only_with_cuda_graphs(monkeypatch):
         assert auto.scoring_groups(backend) == (0, None)
     for backend in ("eager", "graphs"):
         assert fixed.scoring_groups(backend) == (4096, None)
+    for unresolved in ("auto", "cuda"):  # the engine must pass its resolved backend
+        with pytest.raises(ValueError, match="scoring_groups needs a resolved backend"):
+            auto.scoring_groups(unresolved)
     seen = []
     real_init = ProfiledStep.__init__
 
@@ -425,7 +428,8 @@ def test_scoring_groups_by_default_only_with_cuda_graphs(monkeypatch):
     for cfg, want in ((auto, (0, None)), (fixed, (4096, None))):
         policy = make_policy("tiny", num_steps=2, scoring_group_bytes=cfg.scoring_group_bytes)
         assert policy.engine.backend == "eager"
-        policy.sample(*inputs_and_noise(policy)[:1], noise=inputs_and_noise(policy)[1])
+        inputs, noise = inputs_and_noise(policy)
+        policy.sample(inputs, noise=noise)
         assert seen[-1] == want
 
 
@@ -497,7 +501,7 @@ def test_grouped_scoring_leaves_sparse_chunks_unchanged(device):
     scores, selection and latents as one launch per layer (on a GPU, with the
     full step replayed as a CUDA graph)."""
     backend = "graphs" if device == "cuda" else "eager"
-    want = make_policy("tiny", keep_scores=True, backend=backend)
+    want = make_policy("tiny", keep_scores=True, backend=backend, scoring_group_bytes=0)
     grouped = make_policy("tiny", keep_scores=True, backend=backend, scoring_group_bytes=1 << 30)
     inputs, noise = inputs_and_noise(want)
     if device == "cuda":

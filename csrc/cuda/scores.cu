@@ -65,19 +65,22 @@ void launch_mma(ScoreParams& p, bool vec, int sms, cudaStream_t stream) {
   if (vec) {
     choose_launch(p, 8 * NT, sms, 16);
     const auto kernel = cuda::scores_mma_kernel<T, NCHUNK, NT, true, 512>;
-    // A grid a little over two blocks per SM (cosmos3-edge and -nano: 352 and
-    // 368 blocks of 8 warps on 132 SMs) runs in two waves at this instance's
-    // ~98 registers, each a full memory latency. Compiled for three blocks of
-    // 8 warps an SM (at most 80 registers), it runs in one. H100, 2026-12-23:
-    // Edge 12.0 -> 10.8 us after a read-only L2 flush, 14.2-14.5 -> 13.1-13.8
-    // after a dirty one. Only where it saves a wave: it spills a few bytes, and
-    // at the large shape (two waves either way) it took 91.5 us against 61.3.
-    // Only for 64 < d <= 128, the paper shapes' head dim, where it was timed.
+    // A grid a little over two blocks per SM (the cosmos3-edge and -nano
+    // layers at B 2, as the kernel bench and a batch-2 engine score them: 352
+    // and 368 blocks of 8 warps on 132 SMs) runs in two waves at this
+    // instance's ~98 registers, each a full memory latency. Compiled for three
+    // blocks of 8 warps an SM (at most 80 registers), it runs in one. H100,
+    // 2026-12-23: Edge 12.0 -> 10.8 us after a read-only L2 flush, 14.2-14.5
+    // -> 13.1-13.8 after a dirty one. Only in that measured case, two waves
+    // made one: it spills a few bytes, and at the large shape (two waves
+    // either way, eight key rounds a warp) it took 91.5 us against 61.3, so a
+    // wave of it can cost more than the one it saves in bigger grids. Only for
+    // 64 < d <= 128, the paper shapes' head dim, where it was timed.
     if constexpr (NCHUNK == 4) {
       const auto one_wave = cuda::scores_mma_kernel<T, NCHUNK, NT, true, 256, 3>;
       if (p.WK * p.KS <= 8) {
         const long long default_waves = waves(kernel, p, sms);
-        if (default_waves > 1 && waves(one_wave, p, sms) < default_waves) {
+        if (default_waves == 2 && waves(one_wave, p, sms) == 1) {
           launch(one_wave, p, stream);
           return;
         }

@@ -16,10 +16,11 @@ __all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_S
 #: at most AUTO_SCORING_GROUP_LAYER_BYTES each are scored together until their
 #: keys reach AUTO_SCORING_GROUP_BYTES. The launch reads the layers' keys
 #: concatenated, a copy of them, which pays only where one layer's launch
-#: leaves most of the GPU idle: fastwam-joint's 1.2 MB of keys a layer (14
-#: thread blocks; seven layers a launch cut Pilot's chunk work from 263.1 to
-#: 144.8 us on an H100, bench/RESULTS.md), not Cosmos' 5.6 MB (176 blocks at
-#: batch 1, about as long as the copy that pairing two would add).
+#: leaves most of the GPU idle: fastwam-joint's 1.2 MB of keys a layer at
+#: batch 1 (14 thread blocks; seven layers a launch cut Pilot's chunk work
+#: from 263.1 to 144.8 us on an H100, bench/RESULTS.md), not Cosmos' 5.6 MB
+#: (176 blocks at batch 1, about as long as the copy that pairing two would
+#: add). The limits count the conditional rows' keys, so they scale with B.
 AUTO_SCORING_GROUP_BYTES = 8 << 20
 AUTO_SCORING_GROUP_LAYER_BYTES = 2 << 20
 
@@ -85,10 +86,13 @@ class SparseConfig:
             :data:`AUTO_SCORING_GROUP_LAYER_BYTES` of keys are grouped up to
             :data:`AUTO_SCORING_GROUP_BYTES`; the held keys are then scratch
             of the graph's pool, so replayed chunks peak where ungrouped
-            ones do, and only the first chunk, which records the graph,
-            peaks higher (fastwam-joint: about +20 MiB of 13.4 GiB). Without
-            graphs, one launch per layer. The scores and the selection are
-            the same either way.
+            ones do, and only a chunk that records graphs (the first, or
+            one with a new shape) peaks higher (fastwam-joint at batch 1:
+            about +20 MiB of 13.1 GiB). Without graphs, one launch per
+            layer. The limits count the conditional rows' keys, which grow
+            with the batch (fastwam-joint: 1.2 MB a layer at batch 1,
+            grouped; 2.4 MB at batch 2, not). The scores and the selection
+            are the same either way.
     """
 
     core: int
@@ -142,6 +146,9 @@ class SparseConfig:
         ``backend`` (a resolved backend name): layers of at most
         ``layer_bytes`` of future keys (``None``: any) are scored together
         until their keys reach ``group_bytes`` (see ``scoring_group_bytes``)."""
+        if backend not in BACKENDS or backend == "auto":
+            raise ValueError(f"SparseConfig.scoring_groups needs a resolved backend, one of {BACKENDS[1:]}, "
+                             f"got {backend!r}")
         if self.scoring_group_bytes is not None:
             return self.scoring_group_bytes, None
         if "graphs" in backend:
