@@ -48,7 +48,7 @@ import torch.nn.functional as tnf
 import sparse_wam_rt as swr
 from sparse_wam_rt import reference as ref
 from sparse_wam_rt.cli import check_writable
-from sparse_wam_rt.pilot.config import AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES
+from sparse_wam_rt.pilot.config import AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES, scoring_groups
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
 PRESETS = {
@@ -406,8 +406,6 @@ def dense_reading(prefix, forward=None, tokens=None, pilot=None):
     return {prefix + k: v for k, v in zip(DENSE_READING_KEYS, values)}
 
 
-# --------------------------------------------------------------------------
-# main
 def engine_share(e, engine_grouping):
     """(value, detail) of the Pilot-share target for one chunk entry: the
     work as the engine runs it with CUDA graphs (its scoring grouped, when
@@ -426,6 +424,8 @@ def engine_share(e, engine_grouping):
                     f"{how}; of the block stack: {fmt(e['stack_' + key])}")
 
 
+# --------------------------------------------------------------------------
+# main
 # --------------------------------------------------------------------------
 
 def main(argv=None):
@@ -622,8 +622,7 @@ def main(argv=None):
     # replay (L2 flushed before each replay, not between layers) and eagerly.
     chunk = []
     engine_grouping = args.scoring_group_bytes is None  # the grouped reading is what the engine runs with graphs
-    group_bytes, group_layer_bytes = ((AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES) if engine_grouping
-                                      else (args.scoring_group_bytes, None))
+    group_bytes, group_layer_bytes = scoring_groups(args.scoring_group_bytes, "graphs")
     for name, c in PRESETS.items() if "chunk" in sections else ():  # CUDA only (main() drops it elsewhere)
         B, F, Ns, L, T = c["B"], c["F"], c["Ns"], c["L"], c["T"]
         hidden, N, M = c["Nh"] * c["d"], F * Ns, F * (c["Kc"] + c["Ks"])
@@ -665,7 +664,6 @@ def main(argv=None):
             # stack (stack_*), which earlier runs used alone.
             for prefix, build in (("", model_forward), ("stack_", stack_forward)):
                 torch.cuda.empty_cache()
-                fn = None  # the forward's closure holds its model: dropped whether or not it ran
                 try:
                     fn, tokens = build(c, device)
                     eager_dus, graph_dus = forward_us(fn, timer)
@@ -673,7 +671,7 @@ def main(argv=None):
                 except Exception as exc:  # noqa: BLE001
                     print(f"dense forward ({prefix or 'model'}) failed: {type(exc).__name__}: {exc}", file=sys.stderr)
                 finally:
-                    fn = None
+                    fn = None  # the forward's closure holds its model: dropped before the next is built
                 gc.collect()
                 torch.cuda.empty_cache()
         chunk.append(entry)

@@ -522,14 +522,13 @@ class JointWAM(nn.Module):
         clean_kv = None
         if cfg.cache_clean_kv:  # the cached segments' forward through the layers
             self._check_inference()
-            cached_names = cfg.cached_segments
-            cached = [t for name, t in (("text", text_prefix), ("obs", observation)) if name in cached_names]
+            cached = [t for name, t in (("text", text_prefix), ("obs", observation)) if name in cfg.cached_segments]
             n_cached = sum(t.shape[1] for t in cached)
             clean_kv = self._clean_kv(torch.cat(cached, dim=1), rope[:, :n_cached], text_kv)
             # The steps read only the cache there: the embeddings would be step inputs no step reads.
             rope = rope[:, n_cached:]
-            text_prefix = None if "text" in cached_names else text_prefix
-            observation = None if "obs" in cached_names else observation
+            text_prefix = None if "text" in cfg.cached_segments else text_prefix
+            observation = None if "obs" in cfg.cached_segments else observation
         return WAMContext(rope=rope, observation=observation, text_prefix=text_prefix, text_kv=text_kv,
                           batch=obs.shape[0], clean_kv=clean_kv)
 

@@ -10,7 +10,8 @@ from .. import ops
 from ..adapters.layout import TokenLayout
 from .graphs import BACKENDS
 
-__all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_SCORING_GROUP_LAYER_BYTES"]
+__all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_SCORING_GROUP_LAYER_BYTES",
+           "scoring_groups"]
 
 #: ``scoring_group_bytes=None`` with CUDA graphs: layers whose future keys are
 #: at most AUTO_SCORING_GROUP_LAYER_BYTES each are scored together until their
@@ -23,6 +24,21 @@ __all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_S
 #: add). The limits count the conditional rows' keys, so they scale with B.
 AUTO_SCORING_GROUP_BYTES = 8 << 20
 AUTO_SCORING_GROUP_LAYER_BYTES = 2 << 20
+
+
+def scoring_groups(scoring_group_bytes: int | None, backend: str) -> tuple[int, int | None]:
+    """``(group_bytes, layer_bytes)`` of the full steps' scoring on ``backend``
+    (a resolved backend name) for a ``SparseConfig.scoring_group_bytes``
+    setting: layers of at most ``layer_bytes`` of future keys (``None``: any)
+    are scored together until their keys reach ``group_bytes``."""
+    if backend not in BACKENDS or backend == "auto":
+        raise ValueError(f"SparseConfig.scoring_groups needs a resolved backend, one of {BACKENDS[1:]}, "
+                         f"got {backend!r}")
+    if scoring_group_bytes is not None:
+        return scoring_group_bytes, None
+    if "graphs" in backend:
+        return AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES
+    return 0, None
 
 #: The paper's defaults per backbone (Table "Backbone and default Sparse-WAM
 #: configurations"): core tokens Kc and shared anchors Ks per frame, six
@@ -143,17 +159,9 @@ class SparseConfig:
 
     def scoring_groups(self, backend: str) -> tuple[int, int | None]:
         """``(group_bytes, layer_bytes)`` of the full steps' scoring on
-        ``backend`` (a resolved backend name): layers of at most
-        ``layer_bytes`` of future keys (``None``: any) are scored together
-        until their keys reach ``group_bytes`` (see ``scoring_group_bytes``)."""
-        if backend not in BACKENDS or backend == "auto":
-            raise ValueError(f"SparseConfig.scoring_groups needs a resolved backend, one of {BACKENDS[1:]}, "
-                             f"got {backend!r}")
-        if self.scoring_group_bytes is not None:
-            return self.scoring_group_bytes, None
-        if "graphs" in backend:
-            return AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES
-        return 0, None
+        ``backend`` (a resolved backend name; see :func:`scoring_groups`
+        and ``scoring_group_bytes``)."""
+        return scoring_groups(self.scoring_group_bytes, backend)
 
     @property
     def kept_per_frame(self) -> int:
