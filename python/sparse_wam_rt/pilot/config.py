@@ -32,7 +32,7 @@ def scoring_groups(scoring_group_bytes: int | None, backend: str) -> tuple[int, 
     setting: layers of at most ``layer_bytes`` of future keys (``None``: any)
     are scored together until their keys reach ``group_bytes``."""
     if backend not in BACKENDS or backend == "auto":
-        raise ValueError(f"SparseConfig.scoring_groups needs a resolved backend, one of {BACKENDS[1:]}, "
+        raise ValueError(f"scoring_groups needs a resolved backend, one of {BACKENDS[1:]}, "
                          f"got {backend!r}")
     if scoring_group_bytes is not None:
         return scoring_group_bytes, None
