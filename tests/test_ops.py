@@ -550,7 +550,7 @@ def test_in_place_merge_writes_only_the_kept_rows_of_a_strided_cache():
 def test_in_place_merge_refuses_autograd_and_bumps_the_version():
     cached, packed, index = torch.randn(1, 4, 3), torch.randn(1, 2, 3), torch.tensor([[0, 2]])
     leaf = torch.randn(1, 4, 3, requires_grad=True)
-    with pytest.raises(RuntimeError, match="scatter_merge_: packed or cached requires grad"):
+    with pytest.raises(RuntimeError, match="scatter_merge_: cached requires grad"):
         swr.scatter_merge_(packed, leaf, index)
     with torch.no_grad():
         swr.scatter_merge_(packed, leaf, index)  # fine without autograd
@@ -587,12 +587,57 @@ def test_compiled_ops_check_their_arguments_too():
                                                      torch.randn(1, 2, 8).half(), torch.ones(2, 4) / 4, 0.5, None)
 
 
-def test_missing_backend_is_a_clear_error():
-    if swr.cuda_kernels_built():
-        pytest.skip("this build has CUDA kernels")
-    with pytest.raises(RuntimeError, match="no kernel for device meta"):
-        swr.pack_tokens(torch.randn(2, 5, 3, device="meta"), torch.zeros(2, 2, dtype=torch.long, device="meta"),
-                        check_index=False)
+def test_missing_backend_is_a_clear_error(monkeypatch):
+    # As on a build without this device's kernels (a CPU-only build given CUDA tensors).
+    monkeypatch.setitem(swr.ops._KERNEL_DEVICES, "pack_tokens", frozenset())
+    with pytest.raises(RuntimeError, match="pack_tokens: no kernel for device cpu in this build"):
+        swr.pack_tokens(torch.randn(2, 5, 3), torch.zeros(2, 2, dtype=torch.long))
+
+
+def test_meta_and_fake_tensors_take_the_fake_kernels():
+    """Shape inference without data: meta tensors (with the default index
+    check, which has no values to read) and FakeTensorMode give the shapes and
+    dtypes of the real call."""
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    def calls(dev):
+        q = torch.randn(2, 4, 8, 16, device=dev)
+        k = torch.randn(2, 2, 4 * 9, 16, device=dev)
+        lse, alpha = torch.randn(2, 4, 8, device=dev), torch.full((4, 2), 0.5, device=dev)
+        scores = torch.rand(2, 3, 4, 9, device=dev)
+        x, index = torch.randn(2, 9, 5, device=dev), torch.tensor([[0, 2, 5, 8], [1, 3, 4, 7]], device=dev)
+        packed = torch.randn(2, 4, 5, device=dev)
+        return [swr.action_future_scores(q, k, lse, alpha), *swr.layer_quality(scores),
+                swr.select_tokens(scores, core=2, anchors=3), swr.pack_tokens(x, index),
+                swr.scatter_merge(packed, x, index)]
+
+    want = [(tuple(t.shape), t.dtype) for t in calls("cpu")]
+    meta = calls("meta")
+    assert all(t.is_meta for t in meta) and [(tuple(t.shape), t.dtype) for t in meta] == want
+    with FakeTensorMode():
+        fake = calls("cpu")
+    assert [(tuple(t.shape), t.dtype) for t in fake] == want
+
+
+def test_ops_refuse_inputs_that_autograd_tracks():
+    """No op has a backward: an input that requires grad is refused while grad
+    mode is on (its gradient would otherwise silently never arrive), and taken
+    under no_grad."""
+    tracked = lambda *shape: torch.randn(*shape, requires_grad=True)  # noqa: E731
+    index = torch.tensor([[0, 2]])
+    cases = {
+        "action_future_scores: q_act, lse requires grad": lambda: swr.action_future_scores(
+            tracked(1, 2, 4, 8), torch.randn(1, 2, 2 * 3, 8), tracked(1, 2, 4), torch.full((2, 2), 0.5)),
+        "layer_quality: scores requires grad": lambda: swr.layer_quality(tracked(1, 2, 2, 5)),
+        "pack_tokens: x requires grad": lambda: swr.pack_tokens(tracked(1, 4, 3), index),
+        "scatter_merge: packed requires grad": lambda: swr.scatter_merge(tracked(1, 2, 3), torch.randn(1, 4, 3), index),
+        "scatter_merge_: cached requires grad": lambda: swr.scatter_merge_(torch.randn(1, 2, 3), tracked(1, 4, 3), index),
+    }
+    for message, call in cases.items():
+        with pytest.raises(RuntimeError, match=message + ", and the op has no backward"):
+            call()
+        with torch.no_grad():
+            call()
 
 
 # --------------------------------------------------------------------------

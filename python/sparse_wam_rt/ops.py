@@ -15,6 +15,11 @@ written out in :mod:`sparse_wam_rt.reference`): B batch, Nh/Nkv query/kv heads, 
 tokens, d head dim, F future frames, Ns tokens per frame, G = H / F queries
 per frame, L layers. Floating inputs may be float32, float16 or bfloat16;
 arithmetic is float32 (float64 inside selection).
+
+The ops are for inference and have no backward: with grad mode on, an input
+that requires grad is refused (run them under ``torch.no_grad()`` or
+``torch.inference_mode()``, as the engine does), rather than giving outputs
+whose gradients would silently never reach it.
 """
 
 from __future__ import annotations
@@ -142,10 +147,16 @@ def _check_index(index, batch: int, name_batch: str) -> None:
         raise ValueError(f"index batch {index.shape[0]} must match {name_batch} batch {batch}")
 
 
+def _is_fake(t: torch.Tensor) -> bool:
+    """A FakeTensor (FakeTensorMode, export): it has no values to read."""
+    return isinstance(t, torch._subclasses.FakeTensor)
+
+
 def _check_index_values(index, n: int, distinct: bool) -> None:
     """Eager-only value check (one device read on the GPU); skipped under
-    tracing and CUDA-graph capture, where the caller vouches for the index."""
-    if index.numel() == 0 or torch.compiler.is_compiling() or index.is_meta:
+    tracing, for meta and fake tensors, and under CUDA-graph capture, where
+    the caller vouches for the index."""
+    if index.numel() == 0 or torch.compiler.is_compiling() or index.is_meta or _is_fake(index):
         return
     if index.device.type == "cuda" and torch.cuda.is_current_stream_capturing():
         return
@@ -201,11 +212,24 @@ def cuda_kernels_built() -> bool:
 
 
 def _require_backend(op: str, t: torch.Tensor) -> None:
-    if t.device.type not in _KERNEL_DEVICES[op]:
+    # Meta tensors take the fake kernels below (shapes only), on every build.
+    if t.device.type != "meta" and t.device.type not in _KERNEL_DEVICES[op]:
         raise RuntimeError(
             f"sparse_wam_rt.{op}: no kernel for device {t.device} in this build "
             f"(CUDA kernels built: {cuda_kernels_built()}); use sparse_wam_rt.reference.{op} "
             "or rebuild with SPARSE_WAM_RT_CUDA=ON on a machine with a CUDA torch")
+
+
+def _inference_only(op: str, **tensors) -> None:
+    """Refuses inputs that autograd would track: none of the ops has a backward."""
+    if not torch.is_grad_enabled():
+        return
+    tracked = [name for name, t in tensors.items() if t is not None and t.requires_grad]
+    if tracked:
+        raise RuntimeError(
+            f"sparse_wam_rt.{op}: {', '.join(tracked)} requires grad, and the op has no backward "
+            "(it is for inference); call it under torch.no_grad() or torch.inference_mode(), or "
+            "pass detached tensors")
 
 
 # --------------------------------------------------------------------------
@@ -237,6 +261,7 @@ def action_future_scores(q_act, k_fut, lse, alpha, *, scale=None, visible=None) 
         float32 (B, F, Ns).
     """
     _check_scores_args(q_act, k_fut, lse, alpha, scale, visible)
+    _inference_only("action_future_scores", q_act=q_act, k_fut=k_fut, lse=lse, alpha=alpha)
     _require_backend("action_future_scores", q_act)
     s = float(q_act.shape[-1] ** -0.5 if scale is None else scale)
     return _OPS.action_future_scores(q_act, k_fut, lse, alpha, s, visible)
@@ -245,10 +270,17 @@ def action_future_scores(q_act, k_fut, lse, alpha, *, scale=None, visible=None) 
 def layer_quality(scores):
     """Per-layer quality ``Q = R * (1 - E)`` from scores (B, L, F, Ns).
 
-    Returns ``(R, E, Q)``, each float32 (B, L). Negative and non-finite
-    scores count as 0.
+    Args:
+        scores: (B, L, F, Ns) float32/float16/bfloat16, contiguous or not
+            (``action_future_scores`` of every layer, stacked on dim 1).
+            Negative and non-finite entries count as 0.
+
+    Returns:
+        ``(R, E, Q)``, each float32 (B, L): attention mass per frame, its
+        normalised entropy, and the quality (float64 inside).
     """
     _check_scores_tensor(scores)
+    _inference_only("layer_quality", scores=scores)
     _require_backend("layer_quality", scores)
     return tuple(_OPS.layer_quality(scores))
 
@@ -293,6 +325,7 @@ def pack_tokens(x, index, *, check_index: bool = True) -> torch.Tensor:
         (B, M, D), dtype of x, contiguous.
     """
     _check_pack_args(x, index)
+    _inference_only("pack_tokens", x=x)
     if check_index:
         _check_index_values(index, x.shape[1], distinct=False)
     _require_backend("pack_tokens", x)
@@ -319,6 +352,7 @@ def scatter_merge(packed, cached, index, *, check_index: bool = True) -> torch.T
         (B, N, D), dtype of cached, contiguous.
     """
     _check_merge_args(packed, cached, index)
+    _inference_only("scatter_merge", packed=packed, cached=cached)
     if check_index:
         _check_index_values(index, cached.shape[1], distinct=True)
     _require_backend("scatter_merge", cached)
@@ -350,9 +384,7 @@ def scatter_merge_(packed, cached, index, *, check_index: bool = True) -> torch.
         ``cached``.
     """
     _check_merge_args(packed, cached, index)
-    if torch.is_grad_enabled() and (packed.requires_grad or cached.requires_grad):
-        raise RuntimeError("scatter_merge_: packed or cached requires grad, and the in-place merge has no "
-                           "autograd formula; call it under torch.no_grad() or torch.inference_mode()")
+    _inference_only("scatter_merge_", packed=packed, cached=cached)
     if check_index:
         _check_index_values(index, cached.shape[1], distinct=True)
     _require_backend("scatter_merge_", cached)
