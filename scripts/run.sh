@@ -6,8 +6,9 @@
 #   bash scripts/run.sh bench [args...]  kernel micro-benchmarks (bench/kernels.py)
 #
 # Set-up (idempotent): a virtual environment in .venv (or $SWR_VENV); torch is
-# reused from the base interpreter when it has one (the venv then sees system
-# site-packages), else the CPU build torch==2.13.0 is installed; then build
+# reused from the base interpreter ($PYTHON, default python3) when it has one
+# (the venv then sees its site-packages, even where $PYTHON is itself a venv's),
+# else the CPU build torch==2.13.0 is installed; then build
 # tools, test tools, and the extension itself (pip --no-build-isolation).
 # Without a job name it runs the tests.
 set -euo pipefail
@@ -31,6 +32,14 @@ if [ ! -x "$VENV/bin/python" ]; then
   fi
 fi
 VPY="$VENV/bin/python"
+if ! "$VPY" -c "import torch" >/dev/null 2>&1 && "$PY" -c "import torch" >/dev/null 2>&1; then
+  # $PY is itself a virtual environment's: --system-site-packages shows its base
+  # interpreter's packages, not its own, so point the new venv at its torch.
+  torch_site=$("$PY" -c "import os, torch; print(os.path.dirname(os.path.dirname(torch.__file__)))")
+  venv_site=$("$VPY" -c "import sysconfig; print(sysconfig.get_paths()['purelib'])")
+  echo "[setup] reusing torch from $torch_site" >&2
+  echo "$torch_site" > "$venv_site/_swr_base_torch.pth"
+fi
 if ! "$VPY" -c "import torch" >/dev/null 2>&1; then
   # Pinned on purpose: a bare `torch` would resolve to a multi-GB CUDA build.
   echo "[setup] installing torch==2.13.0 (CPU build)" >&2
