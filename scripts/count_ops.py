@@ -38,7 +38,8 @@ class OpCounter(TorchDispatchMode):
 
 def count_chunk_ops(preset: str, layers: int | None = None) -> dict[str, collections.Counter]:
     """Op counts of one eager dense chunk and one eager sparse chunk of ``preset``'s CPU-sized copy."""
-    cfg = scaled_down(preset, num_layers=layers or get_preset(preset).num_layers, grid_factor=1, hidden=32,
+    cfg = scaled_down(preset, num_layers=get_preset(preset).num_layers if layers is None else layers,
+                      grid_factor=1, hidden=32,
                       head_dim=8)
     policy = enable(build_model(cfg, seed=0).eval(), SparseConfig.for_preset(preset).replace(backend="eager"))
     inputs = example_inputs(cfg, 1, generator=torch.Generator().manual_seed(1))
@@ -58,7 +59,7 @@ def main(argv=None) -> int:
     p.add_argument("--layers", type=int, default=None, help="layers (default: the preset's own)")
     p.add_argument("--top", type=int, default=12, help="most frequent ops to list")
     args = p.parse_args(argv)
-    layers = args.layers or get_preset(args.preset).num_layers
+    layers = get_preset(args.preset).num_layers if args.layers is None else args.layers
     if layers < 1:
         p.error(f"--layers must be >= 1, got {layers}")
     steps = get_preset(args.preset).num_steps

@@ -878,6 +878,8 @@ def test_other_invalid_settings_raise_clear_errors(no_compute):
     enable(no_text, SparseConfig(core=4, anchors=2), sampler=SamplerConfig(num_steps=4))  # no guidance: fine
     with pytest.raises(TypeError, match=r"noise must be a pair of tensors .* got Tensor"):
         policy.sample(inputs, noise=torch.zeros(1, 192, 16))
+    with pytest.raises(TypeError, match=r"noise\[1\] must be a floating-point tensor, got int64"):
+        policy.sample(inputs, noise=(torch.randn(1, 192, 16), torch.randint(0, 3, (1, 16, 4))))
     with pytest.raises(TypeError, match=r"SparseConfig.full_steps must be a sequence of step indices, e.g. \(0,\), got 0"):
         SparseConfig(core=4, anchors=2, full_steps=0)
     for field, value, match in (("shift", float("inf"), "shift must be finite and > 0, got inf"),

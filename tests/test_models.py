@@ -263,6 +263,10 @@ def test_invalid_model_configs_raise_clear_errors():
     model = build_model(base)
     with pytest.raises(ValueError, match=r"observation must have shape \(B, Ns, C\) = \(B, 96, 16\)"):
         model.prepare(WAMInputs(torch.zeros(1, 95, 16), torch.zeros(1, 8, 32)))
+    with pytest.raises(TypeError, match="WAMInputs.observation must be a floating-point tensor, got int64"):
+        model.prepare(WAMInputs(torch.randint(0, 3, (1, 96, 16)), torch.randn(1, 8, 32)))
+    with pytest.raises(TypeError, match="WAMInputs.text must be a floating-point tensor, got bool"):
+        model.prepare(WAMInputs(torch.randn(1, 96, 16), torch.ones(1, 8, 32, dtype=torch.bool)))
 
 
 # -- FLOP counter ----------------------------------------------------------------

@@ -672,6 +672,9 @@ class PilotEngine:
             raise ValueError(f"noise[0] (future latents) must have shape (B, F*Ns, C) = {want_f}, got {tuple(x_f.shape)}")
         if tuple(x_a.shape) != want_a:
             raise ValueError(f"noise[1] (actions) must have shape (B, H, A) = {want_a}, got {tuple(x_a.shape)}")
+        for i, t in enumerate(noise):  # integer noise would be cast to float and run, meaningless
+            if not t.is_floating_point():
+                raise TypeError(f"noise[{i}] must be a floating-point tensor, got {str(t.dtype).replace('torch.', '')}")
         device = self.adapter.device
         return x_f.to(device, torch.float32), x_a.to(device, torch.float32)
 
