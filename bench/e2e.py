@@ -312,14 +312,15 @@ def print_table(rows) -> None:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--presets", default="cosmos3-edge,cosmos3-nano,fastwam-joint")
-    parser.add_argument("--device", default="cuda")
+    parser.add_argument("--presets", default="cosmos3-edge,cosmos3-nano,fastwam-joint",
+                        help="comma-separated presets (default: %(default)s)")
+    parser.add_argument("--device", default="cuda", help="device to time on (default: %(default)s)")
     parser.add_argument("--dtype", default="bfloat16", choices=list(DTYPES))
     parser.add_argument("--backends", default="eager,graphs,compile,compile+graphs",
                         help="comma-separated subset of eager,graphs,compile,compile+graphs")
-    parser.add_argument("--warmup", type=int, default=5)
-    parser.add_argument("--runs", type=int, default=30)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--warmup", type=int, default=5, help="untimed chunks first (default: %(default)s)")
+    parser.add_argument("--runs", type=int, default=30, help="timed chunks; the median is reported (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the weights, inputs and noise (default: %(default)s)")
     parser.add_argument("--scoring-group-bytes", type=int, default=None, metavar="N",
                         help="SparseConfig.scoring_group_bytes of the Sparse-WAM variants (0: one scoring "
                              "launch per layer; default: the engine's, which groups small layers with CUDA "

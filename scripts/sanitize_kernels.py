@@ -3,10 +3,17 @@ fallback paths and out-of-range indices, for compute-sanitizer (memcheck,
 racecheck): `compute-sanitizer --tool memcheck python scripts/sanitize_kernels.py`.
 Prints "sanitize: ok" at the end."""
 
+import argparse
+import sys
+
 import torch
 
 import sparse_wam_rt as swr
 
+argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter).parse_args()
+if not (torch.cuda.is_available() and swr.cuda_kernels_built()):
+    sys.exit("sanitize_kernels: needs a CUDA device and a build with the CUDA kernels "
+             f"(CUDA available: {torch.cuda.is_available()}, CUDA kernels built: {swr.cuda_kernels_built()})")
 dev = torch.device("cuda")
 torch.manual_seed(0)
 

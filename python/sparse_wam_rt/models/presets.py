@@ -162,9 +162,11 @@ def scaled_down(preset: str | WAMConfig, *, num_layers: int = 2, hidden: int = 6
 
 def example_inputs(config: WAMConfig, batch: int = 1, *, generator: torch.Generator | None = None,
                    device=None) -> WAMInputs:
-    """Seeded random conditions: observation (B, Ns, C) and, if used, text (B, T, text_dim).
+    """Random conditions: observation (B, Ns, C) and, if used, text (B, T, text_dim).
 
-    Drawn on the CPU generator, then moved to ``device`` (float32).
+    Drawn on the CPU from ``generator`` (torch's global generator when None,
+    so pass a seeded one for repeatable inputs), then moved to ``device``
+    (float32).
     """
     obs = torch.randn(batch, config.tokens_per_frame, config.latent_channels, generator=generator)
     text = None
