@@ -427,7 +427,7 @@ def _scores_args(**over):
     (dict(alpha=torch.ones(2, 2)), ValueError, r"alpha must have shape \(F, H/F\) = \(2, 4\), got \(2, 2\)"),
     (dict(visible=torch.ones(8, 20)), TypeError, "visible must have dtype in .*bool.*got float32"),
     (dict(visible=torch.ones(8, 19, dtype=torch.bool)), ValueError, r"visible must have shape \(H, F\*Ns\) = \(8, 20\)"),
-    (dict(k_fut=torch.randn(2, 2, 20, 16).half()), TypeError, "k_fut dtype .* must match q_act dtype"),
+    (dict(k_fut=torch.randn(2, 2, 20, 16).half()), TypeError, "k_fut dtype float16 must match q_act dtype float32"),
     (dict(lse=torch.randn(2, 4, 8, device="meta")), RuntimeError, "lse is on meta but q_act is on cpu"),
 ])
 def test_scores_bad_input(over, exc, match):
@@ -515,7 +515,7 @@ def test_select_and_quality_bad_scores():
     (lambda: swr.scatter_merge_(torch.randn(2, 2, 3), torch.randn(2, 5, 3), [[0, 1], [2, 3]]),
      TypeError, "index must be a torch.Tensor, got list"),
     (lambda: swr.scatter_merge(torch.randn(2, 2, 3).half(), torch.randn(2, 5, 3), torch.zeros(2, 2, dtype=torch.long)),
-     TypeError, "packed dtype torch.float16 must match cached dtype torch.float32"),
+     TypeError, "packed dtype float16 must match cached dtype float32"),
     (lambda: swr.scatter_merge(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.zeros(2, 3, dtype=torch.long)),
      ValueError, r"index must have shape \(B, M\) = \(2, 2\), got \(2, 3\)"),
     (lambda: swr.scatter_merge(torch.randn(2, 2, 3), torch.randn(2, 5, 3), torch.tensor([[0, 9]] * 2)),

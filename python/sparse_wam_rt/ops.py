@@ -49,14 +49,19 @@ _OPS = torch.ops.sparse_wam_rt
 # argument checks (shared by the wrappers and the fake kernels)
 # --------------------------------------------------------------------------
 
+def _name(dtype: torch.dtype) -> str:
+    """'float16' for torch.float16: dtypes as every message here spells them."""
+    return str(dtype).replace("torch.", "")
+
+
 def _tensor(name: str, t, rank: int | None = None, dtypes=None) -> None:
     if not isinstance(t, torch.Tensor):
         raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
     if rank is not None and t.dim() != rank:
         raise ValueError(f"{name} must have {rank} dims, got shape {tuple(t.shape)}")
     if dtypes is not None and t.dtype not in dtypes:
-        names = ", ".join(str(d).replace("torch.", "") for d in dtypes)
-        raise TypeError(f"{name} must have dtype in ({names}), got {str(t.dtype).replace('torch.', '')}")
+        names = ", ".join(_name(d) for d in dtypes)
+        raise TypeError(f"{name} must have dtype in ({names}), got {_name(t.dtype)}")
 
 
 def _same_device(**tensors) -> None:
@@ -89,7 +94,7 @@ def _check_scores_args(q_act, k_fut, lse, alpha, scale, visible) -> tuple[int, i
     _same_device(q_act=q_act, k_fut=k_fut, lse=lse, alpha=alpha, visible=visible)
     B, Nh, H, d = q_act.shape
     if k_fut.dtype != q_act.dtype:
-        raise TypeError(f"k_fut dtype {k_fut.dtype} must match q_act dtype {q_act.dtype}")
+        raise TypeError(f"k_fut dtype {_name(k_fut.dtype)} must match q_act dtype {_name(q_act.dtype)}")
     if k_fut.shape[0] != B or k_fut.shape[3] != d:
         raise ValueError(
             f"k_fut must have shape (B={B}, Nkv, F*Ns, d={d}), got {tuple(k_fut.shape)}")
@@ -142,7 +147,7 @@ def _check_select_args(scores, core, anchors, informative_layers, cv_penalty) ->
 def _check_index(index, batch: int, name_batch: str) -> None:
     _tensor("index", index, 2)
     if index.dtype not in (torch.int64, torch.int32):
-        raise TypeError(f"index must have dtype int64 or int32, got {str(index.dtype).replace('torch.', '')}")
+        raise TypeError(f"index must have dtype int64 or int32, got {_name(index.dtype)}")
     if index.shape[0] != batch:
         raise ValueError(f"index batch {index.shape[0]} must match {name_batch} batch {batch}")
 
@@ -183,7 +188,7 @@ def _check_merge_args(packed, cached, index) -> None:
     _tensor("index", index, 2)
     _same_device(packed=packed, cached=cached, index=index)
     if packed.dtype != cached.dtype:
-        raise TypeError(f"packed dtype {packed.dtype} must match cached dtype {cached.dtype}")
+        raise TypeError(f"packed dtype {_name(packed.dtype)} must match cached dtype {_name(cached.dtype)}")
     B, N, D = cached.shape
     if packed.shape[0] != B or packed.shape[2] != D:
         raise ValueError(f"packed must have shape (B={B}, M, D={D}), got {tuple(packed.shape)}")
