@@ -305,6 +305,9 @@ class SpecAdapter(TwinTowerAdapter):
     ({"head_dim": 16}, r"q has 4 heads of dim 12, the adapter's AttentionSpec says num_heads = 4, head_dim = 16"),
     ({"num_layers": 2}, r"attention site 2: layer index must be in \[0, 2\) \(AttentionSpec.num_layers = 2\)"),
     ({"num_heads": 2, "num_kv_heads": 2}, r"q has 4 heads of dim 12, the adapter's AttentionSpec says num_heads = 2"),
+    # SDPA's default 12 ** -0.5 is what the model computes with; a spec that says otherwise is wrong
+    ({"scale": 0.1}, r"attention site 0: the call's softmax scale 0.288675 differs from the adapter's "
+                     r"AttentionSpec.scale = 0.1"),
 ])
 def test_an_attention_spec_that_does_not_describe_the_model_is_refused(change, message):
     model = TwinTowerWAM().eval()
@@ -475,3 +478,65 @@ def test_attention_spec_takes_any_real_scale():
     for bad in (True, "0.1", torch.ones(2)):
         with pytest.raises(ValueError, match="AttentionSpec.scale must be None or a finite float > 0"):
             AttentionSpec(2, 4, 2, 8, scale=bad)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_a_reduced_precision_twin_tower_keeps_all_as_dense(dtype):
+    """The engine hands forward float32 latents whatever the model's dtype
+    (WAMAdapter.forward); the worked adapter casts them where they meet the
+    model's, so a bf16 or fp16 model runs, and keep-all equals dense."""
+    torch.manual_seed(0)
+    model = TwinTowerWAM(TwinTowerConfig()).eval().to(dtype)
+    ns = model.cfg.frame_tokens
+    policy = enable(model, SparseConfig(core=ns - 5, anchors=5, informative_layers=2),
+                    adapter=TwinTowerAdapter(model), sampler=SamplerConfig(num_steps=3))
+    obs, noise = data(policy, batch=1)
+    dense, sparse = policy.sample_dense(obs, noise=noise), policy.sample(obs, noise=noise)
+    assert dense.actions.dtype == torch.float32 and torch.isfinite(dense.actions).all()
+    assert torch.equal(sparse.actions, dense.actions)
+
+
+def test_a_float64_model_runs_dense_and_is_refused_sparse_at_its_first_site():
+    model = TwinTowerWAM(TwinTowerConfig()).eval().double()
+    policy = enable(model, SparseConfig(core=4, anchors=2, informative_layers=2),
+                    adapter=TwinTowerAdapter(model), sampler=SamplerConfig(num_steps=2))
+    obs, noise = data(policy, batch=1)
+    assert torch.isfinite(policy.sample_dense(obs, noise=noise).actions).all()
+    with pytest.raises(TypeError, match="attention site 0: q is float64, and Pilot's scoring and packing kernels "
+                                        "take float32, float16 or bfloat16"):
+        policy.sample(obs, noise=noise)
+
+
+class BrokenForwardAdapter(TwinTowerAdapter):
+    """Returns ``shape(v_future, v_action)`` from its forward."""
+
+    def __init__(self, model, shape):
+        super().__init__(model)
+        self.shape = shape
+
+    def forward(self, *args):
+        return self.shape(*super().forward(*args))
+
+
+@pytest.mark.parametrize("shape, error, message", [
+    (lambda f, a: (f, a, a), TypeError, r"BrokenForwardAdapter.forward must return a pair of tensors \(v_future, "
+                                         r"v_action\), got a tuple of 3"),
+    (lambda f, a: f, TypeError, "must return a pair of tensors .*, got Tensor"),
+    (lambda f, a: (f, a.round().long()), TypeError, "BrokenForwardAdapter.forward returned v_action of dtype int64; "
+                                                    "velocities must be floating point"),
+    (lambda f, a: (f[:, 1:], a), ValueError, "BrokenForwardAdapter.forward returned velocities of shapes"),
+])
+def test_a_forward_that_breaks_the_contract_is_refused(shape, error, message):
+    model = TwinTowerWAM(TwinTowerConfig()).eval()
+    policy = enable(model, SparseConfig(core=4, anchors=2, informative_layers=2),
+                    adapter=BrokenForwardAdapter(model, shape), sampler=SamplerConfig(num_steps=2))
+    obs, noise = data(policy, batch=1)
+    with pytest.raises(error, match=message):
+        policy.sample_dense(obs, noise=noise)
+
+
+def test_a_token_tensor_span_must_be_a_tuple_of_names():
+    with pytest.raises(TypeError, match=r"TokenTensor.span must be a tuple of segment names, got the string "
+                                        r"'fut'; write \('fut',\)"):
+        TokenTensor(torch.zeros(1, 4, 2), "fut")
+    assert TokenTensor(torch.zeros(1, 4, 2), ("fut",)).span == ("fut",)

@@ -66,7 +66,10 @@ class AttentionSpec:
         num_kv_heads: Nkv key/value heads (GQA: query head h reads kv head
             ``h // (Nh // Nkv)``); equal to Nh without GQA.
         head_dim: d.
-        scale: softmax scale; ``None`` means ``d ** -0.5``.
+        scale: softmax scale; ``None`` means ``d ** -0.5``. It is used where
+            a site calls ``attention`` without a scale of its own; a site that
+            passes one (an :class:`SdpaRouter` always passes the model's, as
+            SDPA would use it) must agree with it when it is set.
     """
 
     num_layers: int
@@ -118,6 +121,11 @@ class TokenTensor:
     data: torch.Tensor
     span: tuple[str, ...]
 
+    def __post_init__(self):
+        if isinstance(self.span, str):  # tuple("fut") would be ('f', 'u', 't')
+            raise TypeError(f"TokenTensor.span must be a tuple of segment names, got the string {self.span!r}; "
+                            f"write ({self.span!r},)")
+
 
 @dataclass
 class TokenContext:
@@ -143,7 +151,18 @@ class WAMAdapter(abc.ABC):
     """Describe a WAM to the engine (see the module docstring for the contract).
 
     Subclasses set ``self.model`` (the ``nn.Module``) and implement the four
-    abstract methods; the other methods have defaults.
+    abstract methods and :meth:`latent_shapes` (which the engine needs to draw
+    noise); the other methods have defaults. ``enable(model, config,
+    adapter=MyAdapter(model))`` (or ``enable(MyAdapter(model), config)``)
+    runs a model through it.
+
+    The engine cannot see how a model orders its tokens: the layout and the
+    spans of :meth:`prepare`'s tensors are its only description of them. A
+    model that passes its own boolean ``attn_mask`` through an
+    :class:`SdpaRouter` gets it compared with the layout's visibility, which
+    catches a layout that does not match; without one, test the adapter as
+    the tests do: with ``core + anchors = Ns`` a sparse chunk equals the
+    dense one, and the dense chunk should equal the model's own sampler.
     """
 
     model: torch.nn.Module
@@ -193,8 +212,10 @@ class WAMAdapter(abc.ABC):
 
         Args:
             context: from :meth:`prepare`, possibly packed by the engine.
-            x_future: (B', n_fut, C) noisy future tokens, n_fut = F*Ns or F*K.
-            x_action: (B', H, A) noisy actions.
+            x_future: (B', n_fut, C) float32 noisy future tokens, n_fut =
+                F*Ns or F*K; float32 whatever the model's dtype (the sampler
+                state), so cast it to the model's dtype where they meet.
+            x_action: (B', H, A) float32 noisy actions (likewise).
             sigma: (B',) float32 noise level in [0, 1].
             attention: call ``attention(layer, q, k, v)`` at each joint site.
 

@@ -100,8 +100,9 @@ class TwinTowerAdapter(WAMAdapter):
         mask = self.layer_mask(x_action.shape[1], obs.shape[1], x_future.shape[1], obs.device)
         freqs = torch.view_as_complex(context.tokens["freqs"].data)[:, :, None]   # (1|B, N, 1, d/2)
         clean = context.tokens["clean"].data[..., 0]                               # (1|B, Nv)
-        video = m.video_in(torch.cat([obs, x_future], 1))
-        a = m.action_in(x_action)
+        # The engine's noisy latents are float32 (the sampler state); the model may run in bf16.
+        video = m.video_in(torch.cat([obs, x_future.to(obs.dtype)], 1))
+        a = m.action_in(x_action.to(obs.dtype))
         ev = m.video_time(sigma[:, None] * (1 - clean))
         ea = m.action_time(sigma)[:, None]
         with self.router.route(attention):

@@ -65,7 +65,7 @@ class TimeMLP(nn.Module):
 
     def forward(self, t):
         """t (...,) -> (..., terms, width)."""
-        out = self.net(timestep_features(t))
+        out = self.net(timestep_features(t).to(self.net[0].weight.dtype))  # float32 features, model dtype
         return out.unflatten(-1, (self.terms, -1))
 
 

@@ -19,6 +19,7 @@ data-dependent control flow (graph-capturable).
 from __future__ import annotations
 
 import copy
+import math
 from dataclasses import dataclass
 
 import torch
@@ -96,6 +97,10 @@ def _take(t: torch.Tensor, ranges) -> torch.Tensor:
         a, b = ranges[0]
         return t if (a, b) == (0, t.shape[2]) else t[:, :, a:b]
     return torch.cat([t[:, :, a:b] for a, b in ranges], dim=2)
+
+
+# The dtypes Pilot's kernels take (ops.py); a profiled call in another fails here, naming its site.
+_SCORED_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 
 
 class LayoutAttention:
@@ -202,6 +207,15 @@ class LayoutAttention:
                              f"kv heads {k.shape[1]}")
         if attn_mask is not None:
             self._check_model_mask(layer, attn_mask)
+        if scale is not None and self.spec is not None and self.spec.scale is not None \
+                and not math.isclose(float(scale), self.spec.softmax_scale, rel_tol=1e-6):
+            raise ValueError(f"attention site {layer}: the call's softmax scale {float(scale):.6g} differs from "
+                             f"the adapter's AttentionSpec.scale = {self.spec.softmax_scale:.6g}; the call's "
+                             "is the one the model computes with: make the spec say the same, or leave it None")
+        if self.profiler is not None and q.dtype not in _SCORED_DTYPES:
+            raise TypeError(f"attention site {layer}: q is {str(q.dtype).replace('torch.', '')}, and Pilot's "
+                            "scoring and packing kernels take float32, float16 or bfloat16: run the model in "
+                            "one of those (say, model.float()) for sparse inference; dense inference takes any")
         scale = self.scale if scale is None else float(scale)
         gqa = k.shape[1] != q.shape[1]
         outs = []

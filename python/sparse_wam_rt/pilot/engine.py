@@ -182,10 +182,19 @@ class StepFunction:
     def _velocities(self, ctx, x_future, x_action, sigma, attention=None):
         """Guided float32 velocities of the forward over every branch."""
         x_future, x_action = _rows(x_future, self.branches), _rows(x_action, self.branches)
-        v_future, v_action = self.adapter.forward(ctx, x_future, x_action, sigma.expand(ctx.batch),
-                                                  self.attention if attention is None else attention)
+        out = self.adapter.forward(ctx, x_future, x_action, sigma.expand(ctx.batch),
+                                   self.attention if attention is None else attention)
+        name = type(self.adapter).__name__
+        if not (isinstance(out, (tuple, list)) and len(out) == 2 and all(isinstance(v, torch.Tensor) for v in out)):
+            got = f"a {type(out).__name__} of {len(out)}" if isinstance(out, (tuple, list)) else type(out).__name__
+            raise TypeError(f"{name}.forward must return a pair of tensors (v_future, v_action), got {got}")
+        v_future, v_action = out
+        for what, v in (("v_future", v_future), ("v_action", v_action)):
+            if not v.is_floating_point():  # cast to float32 below, it would run and mean nothing
+                raise TypeError(f"{name}.forward returned {what} of dtype {str(v.dtype).replace('torch.', '')}; "
+                                "velocities must be floating point")
         if v_future.shape != x_future.shape or v_action.shape != x_action.shape:
-            raise ValueError(f"{type(self.adapter).__name__}.forward returned velocities of shapes "
+            raise ValueError(f"{name}.forward returned velocities of shapes "
                              f"{tuple(v_future.shape)} and {tuple(v_action.shape)}, expected "
                              f"{tuple(x_future.shape)} and {tuple(x_action.shape)}")
         return (_guide(v_future, self.branches, self.guidance_scale),
