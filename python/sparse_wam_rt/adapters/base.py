@@ -250,7 +250,9 @@ class WAMAdapter(abc.ABC):
         raise TypeError(f"cannot infer the batch size of {type(conditions).__name__}: override batch_size()")
 
     def sampler_defaults(self) -> dict:
-        """Default sampler settings (``num_steps``, ``shift``, ``guidance_scale``)."""
+        """Default sampler settings (``num_steps``, ``shift``, ``guidance_scale``),
+        as keyword arguments of :class:`~sparse_wam_rt.pilot.SamplerConfig`;
+        by default none, so ``SamplerConfig()``'s (10 steps, shift 5, no guidance)."""
         return {}
 
     @property
