@@ -41,7 +41,8 @@ __all__ = [
     "scatter_merge_",
 ]
 
-_FLOATS = (torch.float32, torch.float16, torch.bfloat16)
+#: The floating dtypes every kernel takes.
+FLOAT_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 _OPS = torch.ops.sparse_wam_rt
 
 
@@ -49,8 +50,8 @@ _OPS = torch.ops.sparse_wam_rt
 # argument checks (shared by the wrappers and the fake kernels)
 # --------------------------------------------------------------------------
 
-def _name(dtype: torch.dtype) -> str:
-    """'float16' for torch.float16: dtypes as every message here spells them."""
+def dtype_name(dtype: torch.dtype) -> str:
+    """'float16' for torch.float16: dtypes as the project's messages spell them."""
     return str(dtype).replace("torch.", "")
 
 
@@ -60,8 +61,8 @@ def _tensor(name: str, t, rank: int | None = None, dtypes=None) -> None:
     if rank is not None and t.dim() != rank:
         raise ValueError(f"{name} must have {rank} dims, got shape {tuple(t.shape)}")
     if dtypes is not None and t.dtype not in dtypes:
-        names = ", ".join(_name(d) for d in dtypes)
-        raise TypeError(f"{name} must have dtype in ({names}), got {_name(t.dtype)}")
+        names = ", ".join(dtype_name(d) for d in dtypes)
+        raise TypeError(f"{name} must have dtype in ({names}), got {dtype_name(t.dtype)}")
 
 
 def _same_device(**tensors) -> None:
@@ -83,18 +84,18 @@ def _int(name: str, v, minimum: int = 0) -> None:
 
 def _check_scores_args(q_act, k_fut, lse, alpha, scale, visible) -> tuple[int, int, int]:
     """Validates action_future_scores' arguments; returns (B, F, Ns)."""
-    _tensor("q_act", q_act, 4, _FLOATS)
-    _tensor("k_fut", k_fut, 4, _FLOATS)
+    _tensor("q_act", q_act, 4, FLOAT_DTYPES)
+    _tensor("k_fut", k_fut, 4, FLOAT_DTYPES)
     # float32 only (ALGORITHM.md): a 16-bit lse shifts every exp(logit - lse) of its row,
     # by up to 1 % in bfloat16.
     _tensor("lse", lse, 3, (torch.float32,))
-    _tensor("alpha", alpha, 2, _FLOATS)
+    _tensor("alpha", alpha, 2, FLOAT_DTYPES)
     if visible is not None:
         _tensor("visible", visible, 2, (torch.bool,))
     _same_device(q_act=q_act, k_fut=k_fut, lse=lse, alpha=alpha, visible=visible)
     B, Nh, H, d = q_act.shape
     if k_fut.dtype != q_act.dtype:
-        raise TypeError(f"k_fut dtype {_name(k_fut.dtype)} must match q_act dtype {_name(q_act.dtype)}")
+        raise TypeError(f"k_fut dtype {dtype_name(k_fut.dtype)} must match q_act dtype {dtype_name(q_act.dtype)}")
     if k_fut.shape[0] != B or k_fut.shape[3] != d:
         raise ValueError(
             f"k_fut must have shape (B={B}, Nkv, F*Ns, d={d}), got {tuple(k_fut.shape)}")
@@ -124,7 +125,7 @@ def _check_scores_args(q_act, k_fut, lse, alpha, scale, visible) -> tuple[int, i
 
 
 def _check_scores_tensor(scores) -> None:
-    _tensor("scores", scores, 4, _FLOATS)
+    _tensor("scores", scores, 4, FLOAT_DTYPES)
     if min(scores.shape) < 1:
         raise ValueError(f"scores (B, L, F, Ns) must have no empty dimension, got {tuple(scores.shape)}")
 
@@ -147,7 +148,7 @@ def _check_select_args(scores, core, anchors, informative_layers, cv_penalty) ->
 def _check_index(index, batch: int, name_batch: str) -> None:
     _tensor("index", index, 2)
     if index.dtype not in (torch.int64, torch.int32):
-        raise TypeError(f"index must have dtype int64 or int32, got {_name(index.dtype)}")
+        raise TypeError(f"index must have dtype int64 or int32, got {dtype_name(index.dtype)}")
     if index.shape[0] != batch:
         raise ValueError(f"index batch {index.shape[0]} must match {name_batch} batch {batch}")
 
@@ -177,18 +178,18 @@ def _check_index_values(index, n: int, distinct: bool) -> None:
 
 
 def _check_pack_args(x, index) -> None:
-    _tensor("x", x, 3, _FLOATS)
+    _tensor("x", x, 3, FLOAT_DTYPES)
     _check_index(index, x.shape[0], "x")
     _same_device(x=x, index=index)
 
 
 def _check_merge_args(packed, cached, index) -> None:
-    _tensor("packed", packed, 3, _FLOATS)
-    _tensor("cached", cached, 3, _FLOATS)
+    _tensor("packed", packed, 3, FLOAT_DTYPES)
+    _tensor("cached", cached, 3, FLOAT_DTYPES)
     _tensor("index", index, 2)
     _same_device(packed=packed, cached=cached, index=index)
     if packed.dtype != cached.dtype:
-        raise TypeError(f"packed dtype {_name(packed.dtype)} must match cached dtype {_name(cached.dtype)}")
+        raise TypeError(f"packed dtype {dtype_name(packed.dtype)} must match cached dtype {dtype_name(cached.dtype)}")
     B, N, D = cached.shape
     if packed.shape[0] != B or packed.shape[2] != D:
         raise ValueError(f"packed must have shape (B={B}, M, D={D}), got {tuple(packed.shape)}")

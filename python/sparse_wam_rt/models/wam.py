@@ -595,6 +595,7 @@ class JointWAM(nn.Module):
         if obs.dim() != 3 or tuple(obs.shape[1:]) != want:
             raise ValueError(f"WAMInputs.observation must have shape (B, Ns, C) = (B, {want[0]}, {want[1]}), "
                              f"got {tuple(obs.shape)}")
+        # The dtype spelled as ops.dtype_name does; models/ imports nothing from the runtime.
         for name, t in (("observation", obs), ("text", text)):
             if t is not None and not t.is_floating_point():
                 raise TypeError(f"WAMInputs.{name} must be a floating-point tensor, "

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from .. import ops
 from ..adapters.base import AttentionSpec
 from ..adapters.layout import TokenLayout
 from .profiling import ScoreProfiler, attention_with_action_lse
@@ -97,10 +98,6 @@ def _take(t: torch.Tensor, ranges) -> torch.Tensor:
         a, b = ranges[0]
         return t if (a, b) == (0, t.shape[2]) else t[:, :, a:b]
     return torch.cat([t[:, :, a:b] for a, b in ranges], dim=2)
-
-
-# The dtypes Pilot's kernels take (ops.py); a profiled call in another fails here, naming its site.
-_SCORED_DTYPES = (torch.float32, torch.float16, torch.bfloat16)
 
 
 class LayoutAttention:
@@ -212,8 +209,8 @@ class LayoutAttention:
             raise ValueError(f"attention site {layer}: the call's softmax scale {float(scale):.6g} differs from "
                              f"the adapter's AttentionSpec.scale = {self.spec.softmax_scale:.6g}; the call's "
                              "is the one the model computes with: make the spec say the same, or leave it None")
-        if self.profiler is not None and q.dtype not in _SCORED_DTYPES:
-            raise TypeError(f"attention site {layer}: q is {str(q.dtype).replace('torch.', '')}, and Pilot's "
+        if self.profiler is not None and q.dtype not in ops.FLOAT_DTYPES:  # fail here, naming the site
+            raise TypeError(f"attention site {layer}: q is {ops.dtype_name(q.dtype)}, and Pilot's "
                             "scoring and packing kernels take float32, float16 or bfloat16: run the model in "
                             "one of those (say, model.float()) for sparse inference; dense inference takes any")
         scale = self.scale if scale is None else float(scale)

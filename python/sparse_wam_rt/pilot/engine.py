@@ -191,7 +191,7 @@ class StepFunction:
         v_future, v_action = out
         for what, v in (("v_future", v_future), ("v_action", v_action)):
             if not v.is_floating_point():  # cast to float32 below, it would run and mean nothing
-                raise TypeError(f"{name}.forward returned {what} of dtype {str(v.dtype).replace('torch.', '')}; "
+                raise TypeError(f"{name}.forward returned {what} of dtype {ops.dtype_name(v.dtype)}; "
                                 "velocities must be floating point")
         if v_future.shape != x_future.shape or v_action.shape != x_action.shape:
             raise ValueError(f"{name}.forward returned velocities of shapes "
@@ -683,7 +683,7 @@ class PilotEngine:
             raise ValueError(f"noise[1] (actions) must have shape (B, H, A) = {want_a}, got {tuple(x_a.shape)}")
         for i, t in enumerate(noise):  # integer noise would be cast to float and run, meaningless
             if not t.is_floating_point():
-                raise TypeError(f"noise[{i}] must be a floating-point tensor, got {str(t.dtype).replace('torch.', '')}")
+                raise TypeError(f"noise[{i}] must be a floating-point tensor, got {ops.dtype_name(t.dtype)}")
         device = self.adapter.device
         return x_f.to(device, torch.float32), x_a.to(device, torch.float32)
 
