@@ -23,8 +23,9 @@
 #
 # SWR_STEPS: space-separated step names to run (default: all of them; the
 #   wheel, install and import steps always run). Names: cuda-tests
-#   engine-tests bench memcheck racecheck selprof ncu profile memory e2e all-tests
-#   ab (ncu: Nsight Compute on one Edge select_tokens call; ab: see SWR_AB_PATCH).
+#   engine-tests bench memcheck racecheck selprof ncu ncu-scoring profile memory e2e
+#   all-tests ab (ncu: Nsight Compute on one Edge select_tokens call; ncu-scoring:
+#   on action_future_scores at Edge, FastWAM and the large shape; ab: see SWR_AB_PATCH).
 # SWR_AB_PATCH: space-separated patches of this tree (git apply / patch -p1),
 #   each "file" or "file=what[,what]" (file may stack patches, applied in
 #   order: "a.patch+b.patch"), to A/B against this tree in the same
@@ -218,15 +219,22 @@ await_ab_builds() {
 step bench 200 "$PYW" bench/kernels.py --device cuda --profile --json "$OUT/bench_kernels.json" ${SWR_BENCH_ARGS:-}
 # select_tokens kernel by kernel: torch.profiler spans with programmatic launch
 # off (each kernel's own time) and on; Nsight Compute on one Edge call (step ncu).
-step selprof:own-times 60 env SPARSE_WAM_RT_PDL=0 "$PYW" scripts/profile_selection.py
-step selprof:pdl 60 "$PYW" scripts/profile_selection.py
+step selprof:own-times 60 env SPARSE_WAM_RT_PDL=0 "$PYW" scripts/profile_kernels.py
+step selprof:pdl 60 "$PYW" scripts/profile_kernels.py
 NCU=$(command -v ncu || echo /usr/local/cuda/bin/ncu)
 if [ -x "$NCU" ]; then
   step ncu:selection 150 "$NCU" --target-processes all --launch-skip 3 --launch-count 3 \
     --kernel-name regex:"frame_stats_kernel|quality_kernel|values_kernel|rank_kernel" \
     --section SpeedOfLight --section LaunchStats --section Occupancy --section WarpStateStats \
     --section SchedulerStats --section SourceCounters \
-    "$PYW" scripts/profile_selection.py --once --shapes edge
+    "$PYW" scripts/profile_kernels.py --once --shapes edge
+  # action_future_scores at Edge, FastWAM and the large shape: two launches
+  # each (warm-up, call); ncu flushes the caches before each and locks clocks.
+  step ncu-scoring 150 "$NCU" --target-processes all \
+    --kernel-name regex:"scores_mma_kernel|scores_simt_kernel" \
+    --section SpeedOfLight --section LaunchStats --section Occupancy --section WarpStateStats \
+    --section SchedulerStats --section MemoryWorkloadAnalysis \
+    "$PYW" scripts/profile_kernels.py --op scoring --once --shapes edge,fastwam,large
 fi
 # A/B of kernel changes on the same card (step ab, SWR_AB_PATCH): each patched
 # tree (built in the background since the start: "A/B patches" above) gets its
@@ -253,7 +261,7 @@ if [ ${#AB_PATCHES[@]} -gt 0 ]; then
   for round in $(seq "${SWR_AB_ROUNDS:-2}"); do
     for what in selection scoring; do
       case "$what" in
-        selection) timing=(scripts/profile_selection.py) ;;
+        selection) timing=(scripts/profile_kernels.py) ;;
         scoring) timing=("${SCORES_BENCH[@]}") ;;
       esac
       users=()

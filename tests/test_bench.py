@@ -128,11 +128,17 @@ def test_e2e_memory_windows_see_no_earlier_variants_chunk(monkeypatch):
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="checks the no-GPU message")
-@pytest.mark.parametrize("script", ["profile_selection.py", "memory_report.py", "profile_forward.py"])
+@pytest.mark.parametrize("script", ["profile_kernels.py", "memory_report.py", "profile_forward.py"])
 def test_gpu_diagnostics_say_they_need_a_gpu(script, capsys):
     mod = _load(ROOT / "scripts" / script, script.removesuffix(".py"))
     assert mod.main([]) == 2
     assert "needs a CUDA device" in capsys.readouterr().err
+
+
+def test_profile_kernels_shapes_per_op():
+    pk = _load(ROOT / "scripts" / "profile_kernels.py", "profile_kernels")
+    assert set(pk.shapes_of("scoring")) == {"edge", "nano", "fastwam", "large"}
+    assert set(pk.shapes_of("selection")) == {"edge", "nano", "fastwam"}  # "large" has no L, Kc, Ks
 
 
 def test_profile_forward_sorts_kernels_by_kind():
