@@ -806,6 +806,9 @@ def test_h_not_divisible_by_f_raises_before_compute(no_compute):
     (dict(full_steps=(0, -1)), ValueError, r"full_steps must be non-negative ints, got \(0, -1\)"),
     (dict(query_weights="gauss"), ValueError, "query_weights must be 'central', 'uniform' or a tensor, got 'gauss'"),
     (dict(query_weights=[1.0, 2.0]), TypeError, "query_weights must be a str or a tensor, got list"),
+    (dict(full_steps="0"), TypeError, r"full_steps must be a sequence of step indices, e.g. \(0,\), got '0'"),
+    (dict(core=2.0), TypeError, "SparseConfig.core must be an int, got float 2.0"),
+    (dict(anchors=-1), ValueError, "SparseConfig.anchors must be >= 0, got -1"),
 ])
 def test_sparse_config_refuses_bad_fields(kw, exc, match):
     with pytest.raises(exc, match=match):
@@ -817,7 +820,7 @@ def test_engine_level_bad_inputs_name_what_is_wrong():
     for weights in (torch.tensor([1.0, -1.0] * 4), torch.full((8,), float("nan")), torch.zeros(2, 8)):
         with pytest.raises(ValueError, match="query_weights must be finite, non-negative, and every row"):
             enable(model, SparseConfig(core=4, anchors=2, query_weights=weights))
-    with pytest.raises(ValueError, match="SamplerConfig.num_steps must be a positive int, got 0"):
+    with pytest.raises(ValueError, match="SamplerConfig.num_steps must be >= 1, got 0"):
         SamplerConfig(num_steps=0)
     with pytest.raises(TypeError, match="adapter must be a sparse_wam_rt.adapters.WAMAdapter, got Linear"):
         enable(model, SparseConfig(core=4, anchors=2), adapter=torch.nn.Linear(1, 1))
@@ -882,11 +885,64 @@ def test_other_invalid_settings_raise_clear_errors(no_compute):
         policy.sample(inputs, noise=(torch.randn(1, 192, 16), torch.randint(0, 3, (1, 16, 4))))
     with pytest.raises(TypeError, match=r"SparseConfig.full_steps must be a sequence of step indices, e.g. \(0,\), got 0"):
         SparseConfig(core=4, anchors=2, full_steps=0)
-    for field, value, match in (("shift", float("inf"), "shift must be finite and > 0, got inf"),
-                                ("shift", True, "shift must be finite and > 0, got True"),
-                                ("guidance_scale", float("nan"), "guidance_scale must be finite and >= 0, got nan")):
-        with pytest.raises(ValueError, match=f"SamplerConfig.{match}"):
-            SamplerConfig(num_steps=4, **{field: value})
+    for field, value, exc, match in (
+            ("shift", float("inf"), ValueError, "shift must be finite and > 0, got inf"),
+            ("shift", 0, ValueError, "shift must be finite and > 0, got 0.0"),
+            ("shift", True, TypeError, "shift must be a float, got bool True"),
+            ("shift", "2", TypeError, "shift must be a float, got str '2'"),
+            ("num_steps", 2.0, TypeError, "num_steps must be an int, got float 2.0"),
+            ("guidance_scale", float("nan"), ValueError, "guidance_scale must be finite and >= 0, got nan")):
+        with pytest.raises(exc, match=f"SamplerConfig.{match}"):
+            SamplerConfig(**{"num_steps": 4, field: value})
+
+
+class _Integral:
+    """An integer type that is not int (as NumPy's are): registered as numbers.Integral."""
+
+    def __init__(self, v):
+        self.v = v
+
+    def __int__(self):
+        return self.v
+
+    __index__ = __int__
+
+    def __lt__(self, other):
+        return self.v < other
+
+
+__import__("numbers").Integral.register(_Integral)
+
+
+def test_settings_take_any_integral_and_store_plain_numbers():
+    c = SparseConfig(core=_Integral(4), anchors=_Integral(2), informative_layers=_Integral(3),
+                     full_steps=(_Integral(0), 2), scoring_group_bytes=_Integral(0))
+    assert (c.core, c.anchors, c.informative_layers, c.full_steps, c.scoring_group_bytes) == (4, 2, 3, (0, 2), 0)
+    assert all(type(v) is int for v in (c.core, c.anchors, c.informative_layers, c.scoring_group_bytes, *c.full_steps))
+    assert c == SparseConfig(core=4, anchors=2, informative_layers=3, full_steps=(0, 2), scoring_group_bytes=0)
+    s = SamplerConfig(num_steps=_Integral(4), shift=2, guidance_scale=1)
+    assert (type(s.num_steps), type(s.shift), type(s.guidance_scale)) == (int, float, float)
+    assert s == SamplerConfig(num_steps=4, shift=2.0)
+
+
+def test_tensor_query_weights_are_checked_frozen_and_compared_by_value():
+    w = torch.tensor([1.0, 2.0, 2.0, 1.0])
+    a, b = SparseConfig(core=4, anchors=2, query_weights=w), SparseConfig(core=4, anchors=2, query_weights=w.clone())
+    assert a == b and hash(a) == hash(b) and len({a, b}) == 1
+    assert a != SparseConfig(core=4, anchors=2, query_weights=w.flip(0) + 1) and a != SparseConfig(core=4, anchors=2)
+    w += 10  # the caller's tensor changes; the config keeps the weights it was given
+    assert torch.equal(a.query_weights, torch.tensor([1.0, 2.0, 2.0, 1.0]))
+    assert SparseConfig(core=4, anchors=2, query_weights=torch.tensor([1, 2, 2, 1])) == b  # integers: as float32
+    for bad, exc, match in (
+            (torch.tensor([1.0, -1.0, 1.0, 1.0]), ValueError, "finite, non-negative, and every row"),
+            (torch.tensor([[1.0, 1.0], [0.0, 0.0]]), ValueError, "every row must have a positive sum"),
+            (torch.ones(4, dtype=torch.bool), TypeError, "real floating or integer tensor, got bool"),
+            (torch.ones(4, dtype=torch.complex64), TypeError, "real floating or integer tensor, got complex64"),
+            (torch.ones(4, device="meta"), ValueError, "query_weights is a meta tensor"),
+            (torch.ones(2, 2, 2), ValueError, r"shape \(G,\) or \(F, G\) with G >= 1, got \(2, 2, 2\)"),
+            (torch.ones(0), ValueError, r"with G >= 1, got \(0,\)")):
+        with pytest.raises(exc, match=f"SparseConfig.{match}" if match.startswith("query") else match):
+            SparseConfig(core=4, anchors=2, query_weights=bad)
 
 
 def test_paper_settings():

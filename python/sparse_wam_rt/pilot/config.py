@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import numbers
+from dataclasses import dataclass, fields, replace
 
 import torch
 
 from .. import ops
 from ..adapters.layout import TokenLayout
+from .fields import int_field, real_field
 from .graphs import BACKENDS
 
 __all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_SCORING_GROUP_LAYER_BYTES",
@@ -52,14 +54,26 @@ PAPER_SETTINGS = {
 }
 
 
-def _positive_int(name, v, minimum=1):
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise TypeError(f"SparseConfig.{name} must be an int, got {type(v).__name__} {v!r}")
-    if v < minimum:
-        raise ValueError(f"SparseConfig.{name} must be >= {minimum}, got {v}")
+def _checked_query_weights(w: torch.Tensor) -> torch.Tensor:
+    """A tensor ``query_weights`` setting checked and frozen: a CPU float32 copy
+    (later in-place changes to the caller's tensor do not reach the config)."""
+    if w.is_meta:
+        raise ValueError("SparseConfig.query_weights is a meta tensor: it needs values")
+    if w.dtype == torch.bool or w.is_complex():
+        raise TypeError(f"SparseConfig.query_weights must be a real floating or integer tensor, got "
+                        f"{ops.dtype_name(w.dtype)}")
+    if w.dim() not in (1, 2) or w.numel() == 0:
+        raise ValueError(f"SparseConfig.query_weights must have shape (G,) or (F, G) with G >= 1, got "
+                         f"{tuple(w.shape)}")
+    w = w.detach().to("cpu", torch.float32, copy=True)
+    rows = w if w.dim() == 2 else w[None]
+    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or bool((rows.sum(1) <= 0).any()):
+        raise ValueError("SparseConfig.query_weights must be finite, non-negative, and every row "
+                         "must have a positive sum")
+    return w
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SparseConfig:
     """How Pilot selects and reuses tokens (ALGORITHM.md sections 1-4).
 
@@ -71,6 +85,9 @@ class SparseConfig:
         cv_penalty: lambda of the anchor key ``mu / (1 + lambda * CV)``.
         query_weights: ``"central"`` (default), ``"uniform"``, or a tensor of
             G weights (shared by every frame) or (F, G); rows are normalised.
+            A tensor is checked (finite, non-negative, each row a positive
+            sum) and stored as a CPU float32 copy; configs compare and hash
+            it by value.
         full_steps: denoising steps that run dense and refresh the selection
             and the velocity cache; must contain 0. Default ``(0,)``.
         backend: how fixed-shape steps execute, for the sparse steps and the
@@ -109,6 +126,11 @@ class SparseConfig:
             with the batch (fastwam-joint: 1.2 MB a layer at batch 1,
             grouped; 2.4 MB at batch 2, not). The scores and the selection
             are the same either way.
+
+    Integer and float fields accept any ``numbers.Integral`` / ``numbers.Real``
+    (NumPy scalars included, not bool) and store plain Python numbers. A field
+    of the wrong type raises ``TypeError``, a value out of range ``ValueError``,
+    each naming the field.
     """
 
     core: int
@@ -122,30 +144,36 @@ class SparseConfig:
     scoring_group_bytes: int | None = None
 
     def __post_init__(self):
-        _positive_int("core", self.core, 0)
-        _positive_int("anchors", self.anchors, 0)
+        def put(name, value):  # frozen: fields are normalised through object.__setattr__
+            object.__setattr__(self, name, value)
+
+        put("core", int_field("SparseConfig", "core", self.core, 0))
+        put("anchors", int_field("SparseConfig", "anchors", self.anchors, 0))
         if self.core + self.anchors < 1:
             raise ValueError(f"SparseConfig: core + anchors must be >= 1 token per frame, "
                              f"got {self.core} + {self.anchors}")
-        _positive_int("informative_layers", self.informative_layers)
-        if isinstance(self.cv_penalty, bool) or not isinstance(self.cv_penalty, (int, float)):
-            raise TypeError(f"SparseConfig.cv_penalty must be a float, got {type(self.cv_penalty).__name__}")
-        if not 0.0 <= self.cv_penalty < float("inf"):
-            raise ValueError(f"SparseConfig.cv_penalty must be finite and >= 0, got {self.cv_penalty}")
+        put("informative_layers", int_field("SparseConfig", "informative_layers", self.informative_layers))
+        put("cv_penalty", real_field("SparseConfig", "cv_penalty", self.cv_penalty, 0.0))
         if isinstance(self.query_weights, str):
             if self.query_weights not in ("central", "uniform"):
                 raise ValueError(f"SparseConfig.query_weights must be 'central', 'uniform' or a tensor, "
                                  f"got {self.query_weights!r}")
-        elif not isinstance(self.query_weights, torch.Tensor):
+        elif isinstance(self.query_weights, torch.Tensor):
+            put("query_weights", _checked_query_weights(self.query_weights))
+        else:
             raise TypeError(f"SparseConfig.query_weights must be a str or a tensor, got "
                             f"{type(self.query_weights).__name__}")
+        if isinstance(self.full_steps, (str, bytes)):
+            raise TypeError(f"SparseConfig.full_steps must be a sequence of step indices, e.g. (0,), "
+                            f"got {self.full_steps!r}")
         try:
             steps = tuple(self.full_steps)
         except TypeError:
             raise TypeError(f"SparseConfig.full_steps must be a sequence of step indices, e.g. (0,), "
                             f"got {self.full_steps!r}") from None
-        if not steps or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in steps):
+        if not steps or any(isinstance(s, bool) or not isinstance(s, numbers.Integral) or s < 0 for s in steps):
             raise ValueError(f"SparseConfig.full_steps must be non-negative ints, got {self.full_steps!r}")
+        steps = tuple(int(s) for s in steps)
         if 0 not in steps:
             raise ValueError(f"SparseConfig.full_steps must contain step 0 (the first step builds the "
                              f"selection), got {steps}")
@@ -155,7 +183,21 @@ class SparseConfig:
         if self.keep_scores is not None and not isinstance(self.keep_scores, bool):
             raise TypeError(f"SparseConfig.keep_scores must be None, True or False, got {self.keep_scores!r}")
         if self.scoring_group_bytes is not None:
-            _positive_int("scoring_group_bytes", self.scoring_group_bytes, 0)
+            put("scoring_group_bytes", int_field("SparseConfig", "scoring_group_bytes", self.scoring_group_bytes, 0))
+
+    def _key(self) -> tuple:
+        """The settings as a tuple of plain values (a tensor by shape and values)."""
+        def plain(v):
+            return ("tensor", tuple(v.shape), tuple(v.flatten().tolist())) if isinstance(v, torch.Tensor) else v
+        return tuple(plain(getattr(self, f.name)) for f in fields(self))
+
+    def __eq__(self, other) -> bool:
+        if other.__class__ is not self.__class__:
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
 
     def scoring_groups(self, backend: str) -> tuple[int, int | None]:
         """``(group_bytes, layer_bytes)`` of the full steps' scoring on
@@ -203,14 +245,11 @@ class SparseConfig:
         if isinstance(self.query_weights, str):
             w = ops.query_weights(group, self.query_weights).expand(frames, group)
         else:
-            w = self.query_weights.detach().float().cpu()
+            w = self.query_weights  # checked in __post_init__: CPU float32, rows of positive sum
             if w.dim() == 1:
                 w = w.expand(frames, -1)
             if tuple(w.shape) != (frames, group):
                 raise ValueError(f"SparseConfig.query_weights must have shape (G,) = ({group},) or (F, G) = "
                                  f"({frames}, {group}), got {tuple(self.query_weights.shape)}")
-            if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or bool((w.sum(1) <= 0).any()):
-                raise ValueError("SparseConfig.query_weights must be finite, non-negative, and every row "
-                                 "must have a positive sum")
             w = w / w.sum(dim=1, keepdim=True)
         return w.contiguous().to(device)

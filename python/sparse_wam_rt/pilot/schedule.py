@@ -8,18 +8,13 @@ which steps run dense (full) or packed (sparse). ALGORITHM.md section 4.
 
 from __future__ import annotations
 
-import math
-
 from dataclasses import dataclass
 
 import torch
 
+from .fields import int_field, real_field
+
 __all__ = ["SamplerConfig", "flow_matching_sigmas", "euler_update", "StepSchedule"]
-
-
-def _real(v) -> bool:
-    """An int or a float, not a bool (True would pass for 1)."""
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 @dataclass(frozen=True)
@@ -39,12 +34,11 @@ class SamplerConfig:
     guidance_scale: float = 1.0
 
     def __post_init__(self):
-        if isinstance(self.num_steps, bool) or not isinstance(self.num_steps, int) or self.num_steps < 1:
-            raise ValueError(f"SamplerConfig.num_steps must be a positive int, got {self.num_steps!r}")
-        if not (_real(self.shift) and 0 < self.shift < math.inf):
-            raise ValueError(f"SamplerConfig.shift must be finite and > 0, got {self.shift!r}")
-        if not (_real(self.guidance_scale) and 0 <= self.guidance_scale < math.inf):
-            raise ValueError(f"SamplerConfig.guidance_scale must be finite and >= 0, got {self.guidance_scale!r}")
+        # A wrong type raises TypeError, a value out of range ValueError (as SparseConfig's fields).
+        object.__setattr__(self, "num_steps", int_field("SamplerConfig", "num_steps", self.num_steps, 1))
+        object.__setattr__(self, "shift", real_field("SamplerConfig", "shift", self.shift, 0.0, strict=True))
+        object.__setattr__(self, "guidance_scale",
+                           real_field("SamplerConfig", "guidance_scale", self.guidance_scale, 0.0))
 
     @property
     def branches(self) -> int:

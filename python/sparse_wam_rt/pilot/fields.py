@@ -1,0 +1,36 @@
+"""Checks of the settings dataclasses' fields (SparseConfig, SamplerConfig).
+
+Each takes the owner's name for its message and returns the value as a plain
+Python number, so that a setting given as a NumPy scalar (``np.int64(80)``)
+is stored, compared and hashed like the int it stands for. ``bool`` is
+refused wherever a number is expected: ``True`` would pass for 1.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+__all__ = ["int_field", "real_field"]
+
+
+def int_field(owner: str, name: str, v, minimum: int = 1) -> int:
+    """``v`` as an int >= ``minimum``: TypeError for a non-integer (or bool),
+    ValueError below ``minimum``, each naming ``owner.name``."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+        raise TypeError(f"{owner}.{name} must be an int, got {type(v).__name__} {v!r}")
+    v = int(v)
+    if v < minimum:
+        raise ValueError(f"{owner}.{name} must be >= {minimum}, got {v}")
+    return v
+
+
+def real_field(owner: str, name: str, v, minimum: float, *, strict: bool = False) -> float:
+    """``v`` as a finite float >= ``minimum`` (> with ``strict``): TypeError for
+    a non-number (or bool), ValueError out of range, each naming ``owner.name``."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        raise TypeError(f"{owner}.{name} must be a float, got {type(v).__name__} {v!r}")
+    v = float(v)
+    if not (math.isfinite(v) and (v > minimum if strict else v >= minimum)):
+        raise ValueError(f"{owner}.{name} must be finite and {'>' if strict else '>='} {minimum:g}, got {v!r}")
+    return v
