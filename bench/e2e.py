@@ -41,7 +41,7 @@ import torch
 
 import sparse_wam_rt as swr
 from sparse_wam_rt import ops
-from sparse_wam_rt.cli import check_writable, parse_device
+from sparse_wam_rt.cli import Progress, check_fits_in_host_memory, check_writable, parse_device
 from sparse_wam_rt.models import build_model, example_inputs, get_preset, preset_names
 from sparse_wam_rt.models.flops import chunk_flops
 from sparse_wam_rt.pilot import SparseConfig, enable
@@ -207,14 +207,18 @@ def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> 
         run = (lambda p=policy, n=noise: p.sample(inputs, noise=n)) if sparse else \
               (lambda p=policy, n=noise: p.sample_dense(inputs, noise=n))
         log(f"{name}: {label}: {args.warmup} warm-up + {args.runs} timed chunks")
+        # A line every 30 s while a variant runs (compiling, or chunks on a CPU, can take minutes).
+        progress = Progress(args.warmup + 1 + args.runs, "lines", label=f"[e2e] {name}: {label}", every_s=30.0)
         try:
             for _ in range(args.warmup):
                 run()
+                progress.step("chunks")
             memory = _memory_window(device)
             # One untimed chunk inside the window: the window's release sends the
             # cached blocks back, and the first chunk after it allocates anew.
             run()
-            ms, samples = median_ms(run, device, warmup=0, runs=args.runs)
+            progress.step("chunks")
+            ms, samples = median_ms(run, device, warmup=0, runs=args.runs, progress=lambda: progress.step("chunks"))
             out = run()
             results[label] = dict(median_ms=ms, min_ms=min(samples), max_ms=max(samples), **memory(),
                                   actions=out.actions.float().cpu())
@@ -356,6 +360,14 @@ def main(argv=None) -> int:
         device = parse_device(args.device)
     except ValueError as err:
         parser.error(f"{err}; use --device cpu for a smoke run")
+    if device.type == "cpu":
+        for name in args.preset_list:  # before any run: a preset too big for this host would fail late
+            cfg = get_preset(name)
+            try:
+                check_fits_in_host_memory(cfg, "--presets", remedy="use --device cuda, or --presets tiny for a "
+                                                                   "smoke run")
+            except ValueError as err:
+                parser.error(str(err))
     if device.type != "cuda":
         dropped = [b for b in args.backends if "graphs" in b]
         args.backends = tuple(b for b in args.backends if "graphs" not in b)

@@ -47,7 +47,7 @@ import torch.nn.functional as tnf
 
 import sparse_wam_rt as swr
 from sparse_wam_rt import reference as ref
-from sparse_wam_rt.cli import check_writable
+from sparse_wam_rt.cli import check_writable, parse_device
 from sparse_wam_rt.pilot.config import AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES, scoring_groups
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
@@ -428,10 +428,25 @@ def engine_share(e, engine_grouping):
 # main
 # --------------------------------------------------------------------------
 
+def print_chunk_table(chunk, f) -> None:
+    """The per-chunk table (Pilot's work against a dense forward) of ``chunk`` rows."""
+    print()
+    print(f"{'per chunk':10s} {'L':>3s} {'T-1':>4s} {'Pilot eager us':>15s} {'Pilot graph us':>15s} "
+          f"{'dense fwd us':>13s} {'% dense':>8s} {'kernels':>8s} {'floor us':>9s} {'floor %':>8s} "
+          f"{'grouped us':>11s} {'kernels':>9s} {'grouped %':>10s} {'stack fwd us':>13s} {'% stack':>8s}")
+    for e in chunk:
+        print(f"{e['preset']:10s} {e['layers']:3d} {e['sparse_steps']:4d} {f(e['pilot_eager_us'], '15.1f')} "
+              f"{f(e['pilot_graph_us'], '15.1f')} {f(e['dense_us'], '13.0f')} {f(e['pct_dense'], '8.2f')} "
+              f"{f(e['kernels'], '8d')} {f(e['launch_floor_us'], '9.1f')} {f(e['floor_pct_dense'], '8.2f')} "
+              f"{f(e['pilot_graph_grouped_us'], '11.1f')} {f(e['grouped_kernels'], '9d')} "
+              f"{f(e['grouped_pct_dense'], '10.2f')} {f(e['stack_dense_us'], '13.0f')} {f(e['stack_pct_dense'], '8.2f')}")
+    print("(dense fwd: one dense step of the preset's model, batch 1; stack: the same-shape block stack)")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
-                    choices=["cpu", "cuda"])
+                    help="cpu, cuda or cuda:N (default: cuda if there is a GPU)")
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (the large shape stays the full F*Ns = 32768 keys on CUDA)")
     ap.add_argument("--json", metavar="PATH", help="write all numbers as JSON")
     ap.add_argument("--no-dense", action="store_true", help="skip the dense forwards (the preset models and the block stacks)")
@@ -445,7 +460,7 @@ def main(argv=None):
                     help=f"comma-separated subset of {','.join(SECTIONS)} (default: all); targets of "
                          "sections left out read n/a")
     ap.add_argument("--profile", action="store_true",
-                    help="also print per-kernel device times (torch.profiler) of a few calls")
+                    help="also print per-kernel device times (torch.profiler) of a few calls (CUDA only)")
     args = ap.parse_args(argv)
     sections = {x.strip() for x in args.sections.split(",") if x.strip()}
     if not sections or sections - set(SECTIONS):
@@ -456,14 +471,21 @@ def main(argv=None):
         check_writable(args.json, "--json")
     except ValueError as err:
         ap.error(str(err))
-    if args.device != "cuda" and "chunk" in sections:
+    try:
+        device = parse_device(args.device)
+    except ValueError as err:
+        ap.error(str(err))
+    if device.type == "cuda" and not swr.cuda_kernels_built():
+        ap.error(f"--device {args.device}: this build of sparse_wam_rt has no CUDA kernels")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    if device.type != "cuda" and "chunk" in sections:
         print("# --sections chunk: left out on the CPU (it compares with a CUDA dense forward)", file=sys.stderr)
         sections.discard("chunk")
         if not sections:
             ap.error("--sections chunk needs --device cuda")
-    device = torch.device(args.device)
-    if device.type == "cuda" and not (torch.cuda.is_available() and swr.cuda_kernels_built()):
-        sys.exit("--device cuda needs a GPU and a build with the CUDA kernels")
+    if device.type != "cuda" and args.profile:
+        print("# --profile: left out on the CPU (torch.profiler's CUDA kernel times)", file=sys.stderr)
     torch.manual_seed(0)
     timer = Timer(device, args.quick)
     card = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or platform.machine()
@@ -739,7 +761,8 @@ def main(argv=None):
            for r in paper_scores]
           or [row_target("scores_paper_speedup", None, "speedup")]),
         row_target("select_edge_us", edge_sel, "kernel_us",
-                   lambda r: f"eager do_bench median; graph replay {r['graph_us']}"),
+                   lambda r: f"eager do_bench median; graph replay {r['graph_us']}" if device.type == "cuda"
+                   else "perf_counter median"),
         row_target("pack_pct_copy", pack_row, "pct_copy"),
         row_target("merge_pct_copy", merge_row, "pct_copy"),
         *([target("pilot_chunk_pct_dense", *engine_share(e, engine_grouping)) for e in chunk]
@@ -761,17 +784,8 @@ def main(argv=None):
         print(f"{r['op']:21s} {r['shape']:50s} {f(r['ref_us'], '10.1f')} {f(r['kernel_us'], '10.1f')} "
               f"{f(r['graph_us'], '9.1f')} {f(r['loop_us'], '9.1f')} {f(r['speedup'], '8.1f')} "
               f"{r['GBps']:7.0f} {r['pct_copy']:6.1f}" + (f"  ({r['note']})" if r["note"] else ""))
-    print()
-    print(f"{'per chunk':10s} {'L':>3s} {'T-1':>4s} {'Pilot eager us':>15s} {'Pilot graph us':>15s} "
-          f"{'dense fwd us':>13s} {'% dense':>8s} {'kernels':>8s} {'floor us':>9s} {'floor %':>8s} "
-          f"{'grouped us':>11s} {'kernels':>9s} {'grouped %':>10s} {'stack fwd us':>13s} {'% stack':>8s}")
-    for e in chunk:
-        print(f"{e['preset']:10s} {e['layers']:3d} {e['sparse_steps']:4d} {f(e['pilot_eager_us'], '15.1f')} "
-              f"{f(e['pilot_graph_us'], '15.1f')} {f(e['dense_us'], '13.0f')} {f(e['pct_dense'], '8.2f')} "
-              f"{f(e['kernels'], '8d')} {f(e['launch_floor_us'], '9.1f')} {f(e['floor_pct_dense'], '8.2f')} "
-              f"{f(e['pilot_graph_grouped_us'], '11.1f')} {f(e['grouped_kernels'], '9d')} "
-              f"{f(e['grouped_pct_dense'], '10.2f')} {f(e['stack_dense_us'], '13.0f')} {f(e['stack_pct_dense'], '8.2f')}")
-    print("(dense fwd: one dense step of the preset's model, batch 1; stack: the same-shape block stack)")
+    if chunk:
+        print_chunk_table(chunk, f)
     print()
     for t in targets:
         mark = {True: "MET", False: "MISSED", None: "n/a"}[t["met"]]

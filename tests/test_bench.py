@@ -219,6 +219,7 @@ def test_pilot_chunk_work_scores_grouped_layers_alike(kernels, monkeypatch):
     (["--presets", ","], "--presets: none given"),
     (["--device", "foo"], "--device: expected cpu, cuda or cuda:N, got 'foo'"),
     (["--device", "cpu", "--json", "/nonexistent/e2e.json"], "the folder /nonexistent does not exist"),
+    (["--device", "cpu", "--json", "/tmp/"], "--json /tmp/: is a folder; expected a file path"),
 ])
 def test_e2e_rejects_bad_arguments_before_running(argv, message, capsys):
     e2e = _load(ROOT / "bench" / "e2e.py", "bench_e2e")
@@ -228,12 +229,37 @@ def test_e2e_rejects_bad_arguments_before_running(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
+def test_e2e_refuses_a_preset_too_big_for_the_host_before_building_it(capsys, monkeypatch):
+    from sparse_wam_rt import cli
+
+    e2e = _load(ROOT / "bench" / "e2e.py", "bench_e2e_memory")
+    monkeypatch.setattr(cli, "_physical_memory", lambda: 4 << 30)
+    monkeypatch.setattr(e2e, "build_model", lambda *a, **k: (_ for _ in ()).throw(AssertionError("built a model")))
+    with pytest.raises(SystemExit) as exc:
+        e2e.main(["--device", "cpu", "--presets", "tiny,cosmos3-edge", "--backends", "eager"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2
+    assert "--presets cosmos3-edge: its" in err and "this machine has 4.0 GiB: use --device cuda, or --presets tiny" in err
+
+
 def test_kernels_rejects_an_unwritable_json_and_a_cpu_only_chunk_section(kernels, capsys):
     for argv, message in ((["--json", "/nonexistent/k.json"], "the folder /nonexistent does not exist"),
+                          (["--json", "/tmp"], "--json /tmp: is a folder"),
                           (["--sections", "chunk"], "--sections chunk needs --device cuda")):
         with pytest.raises(SystemExit) as exc:
             kernels.main(["--device", "cpu", *argv])
         assert exc.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        kernels.main(["--device", "tpu"])
+    assert exc.value.code == 2 and "--device: expected cpu, cuda or cuda:N, got 'tpu'" in capsys.readouterr().err
+
+
+def test_kernels_on_the_cpu_says_what_it_leaves_out(kernels, capsys):
+    assert kernels.main(["--device", "cpu", "--quick", "--sections", "selection", "--profile"]) == 0
+    captured = capsys.readouterr()
+    assert "--profile: left out on the CPU" in captured.err
+    assert "per chunk" not in captured.out  # no empty per-chunk table
+    assert "perf_counter median" in captured.out and "do_bench" not in captured.out
 
 
 def test_kernel_bench_chunk_shapes_are_their_models_shapes(kernels):

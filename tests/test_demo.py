@@ -72,7 +72,7 @@ def test_demo_options_and_keep_all(tmp_path, capsys):
 def test_demo_rejects_invalid_budgets_before_running(capsys):
     rc = cli.main(["demo", "--core", "90", "--anchors", "10", "--progress", "off"])
     assert rc == 2
-    assert "core + anchors = 90 + 10 = 100 exceeds tokens per frame Ns = 96" in capsys.readouterr().err
+    assert "--core + --anchors = 90 + 10 = 100 exceeds tokens per frame Ns = 96" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("flag", ["--steps", "--chunks", "--batch"])
@@ -98,6 +98,78 @@ def test_progress_bar():
     silent = io.StringIO()
     cli.Progress(4, False, stream=silent).step()
     assert silent.getvalue() == ""
+    with pytest.raises(ValueError, match="Progress mode must be 'bar', 'lines' or 'off', got 'loud'"):
+        cli.Progress(4, "loud")
+
+
+def test_progress_lines_for_a_log():
+    readings = iter([0.0, 3.0, 12.0, 13.0, 30.0])  # start, then one reading per step
+    stream = io.StringIO()
+    log = cli.Progress(4, "lines", label="demo tiny", stream=stream, every_s=10.0, clock=lambda: next(readings))
+    for note in ("a", "b", "c", "d"):
+        log.step(note)
+    log.close()
+    # step 1 at 3 s: not due; step 2 at 12 s: due; step 3 at 13 s: not; step 4: the end, after a line
+    assert stream.getvalue() == "demo tiny: 2/4 b (12 s)\ndemo tiny: 4/4 d (30 s)\n"
+    quiet = io.StringIO()
+    fast = cli.Progress(3, "lines", stream=quiet, every_s=1e9)
+    for _ in range(3):
+        fast.step()
+    assert quiet.getvalue() == ""  # a short run writes nothing
+
+
+def test_demo_names_its_flags_in_settings_errors(capsys, monkeypatch):
+    monkeypatch.setattr("sparse_wam_rt.models.presets.build_model",
+                        lambda *a, **k: (_ for _ in ()).throw(AssertionError("built a model")))
+    for argv, message in ((["--core", "-1"], "error: --core must be >= 0, got -1"),
+                          (["--full-steps", "1"], "error: --full-steps must contain step 0"),
+                          (["--backend", "graphs"], "error: --backend graphs: backend 'graphs' needs a CUDA "
+                                                    "device, got cpu")):
+        assert cli.main(["demo", "--progress", "off", *argv]) == 2
+        assert message in capsys.readouterr().err
+    monkeypatch.undo()  # the budget is checked against the model's layout, at enable()
+    assert cli.main(["demo", "--progress", "off", "--anchors", "90"]) == 2
+    assert "error: --core + --anchors = 20 + 90 = 110 exceeds tokens per frame Ns = 96" in capsys.readouterr().err
+
+
+def test_demo_refuses_a_seed_outside_its_range(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["demo", "--seed", str(2**64 - 1)])
+    assert "argument --seed: expected 0 <= seed < 2**32, got 18446744073709551615" in capsys.readouterr().err
+
+
+def test_a_failed_run_is_one_line_with_exit_status_1(capsys, monkeypatch):
+    def out_of_memory(*a, **k):
+        raise RuntimeError("DefaultCPUAllocator: can't allocate memory: you tried to allocate 1 bytes.\n"
+                           "Exception raised from allocate_cpu at ...")
+    monkeypatch.setattr("sparse_wam_rt.models.presets.build_model", out_of_memory)
+    monkeypatch.delenv("SPARSE_WAM_RT_DEBUG", raising=False)
+    assert cli.main(["demo", "--progress", "off"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error (RuntimeError): DefaultCPUAllocator: can't allocate memory") and "allocate_cpu" not in err
+    monkeypatch.setenv("SPARSE_WAM_RT_DEBUG", "1")
+    with pytest.raises(RuntimeError, match="allocate_cpu"):
+        cli.main(["demo", "--progress", "off"])
+
+
+def test_demo_warns_before_hours_of_cpu_work(capsys, monkeypatch):
+    monkeypatch.setattr(cli, "_physical_memory", lambda: 1 << 50)  # the weights "fit"; stop at the build
+    monkeypatch.setattr("sparse_wam_rt.models.presets.build_model",
+                        lambda *a, **k: (_ for _ in ()).throw(MemoryError("stop here")))
+    assert cli.main(["demo", "--preset", "cosmos3-edge", "--progress", "off"]) == 1
+    err = capsys.readouterr().err
+    assert "note: cosmos3-edge makes 13 chunks of up to" in err and "--scaled runs the same layout" in err
+    assert cli.main(["demo", "--preset", "tiny", "--progress", "off"]) == 1  # small: no note
+    assert "note:" not in capsys.readouterr().err
+
+
+def test_demo_table_without_a_sparse_step(tmp_path, capsys):
+    out_json = tmp_path / "all_full.json"
+    assert cli.main(["demo", "--chunks", "1", "--warmup", "0", "--steps", "2", "--full-steps", "0,1",
+                     "--json", str(out_json), "--progress", "off"]) == 0
+    table = capsys.readouterr().out
+    assert "n/a (no sparse step)" in table and "(20 core + 12 anchors)" not in table
+    assert json.loads(out_json.read_text())["sparse_steps"] == 0
 
 
 def test_help_lists_the_subcommands():
@@ -122,6 +194,8 @@ def test_demo_on_cuda_bf16(tmp_path):
     (["--device", "meta"], "--device: expected cpu, cuda or cuda:N, got 'meta'"),
     (["--json", "/nonexistent/figures.json"], "--json /nonexistent/figures.json: the folder /nonexistent does not exist"),
     (["--heatmap", "/nonexistent/h.png"], "--heatmap /nonexistent/h.png: the folder /nonexistent does not exist"),
+    (["--json", "/tmp"], "--json /tmp: is a folder; expected a file path"),
+    (["--heatmap", "/tmp/no_such_folder_yet/"], "--heatmap /tmp/no_such_folder_yet/: is a folder"),
 ])
 def test_demo_rejects_a_bad_device_or_output_path_before_running(argv, message, capsys, monkeypatch):
     monkeypatch.setattr("sparse_wam_rt.models.presets.build_model",

@@ -832,6 +832,11 @@ def test_engine_level_bad_inputs_name_what_is_wrong():
         policy.engine.run_chunk(inputs, (x_f, x_a), mode="fast")
     with pytest.raises(TypeError, match="generator must be a torch.Generator, got int"):
         policy.sample(inputs, generator=3)
+    for batch, exc in ((0, ValueError), (-1, ValueError), (True, ValueError), (1.0, ValueError)):
+        with pytest.raises(exc, match=f"initial_noise: batch must be an int >= 1, got {batch!r}"):
+            policy.engine.initial_noise(batch)
+    with pytest.raises(TypeError, match="initial_noise: generator must be a torch.Generator, got int"):
+        policy.engine.initial_noise(1, 0)
     empty = WAMInputs(*(t[:0] if isinstance(t, torch.Tensor) else t for t in vars(inputs).values()))
     with pytest.raises(ValueError, match="conditions have batch 0: a chunk needs at least one sample"):
         policy.sample(empty)

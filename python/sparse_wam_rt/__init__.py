@@ -9,10 +9,14 @@ Public surface:
     ops (also at top level): action_future_scores, layer_quality,
         select_tokens, query_weights, pack_tokens, scatter_merge,
         scatter_merge_ (the merge in place)
+        cuda_kernels_built (whether this build has them)
     reference: the pure-PyTorch spec of every op
-    enable(model, config) -> SparseWAMPolicy: the one-line switch
+    enable(model, config, *, adapter, sampler) -> SparseWAMPolicy: the
+        one-line switch; SparseWAMPolicy.sample / sample_dense -> PolicyOutput
     SparseConfig: budgets, informative layers, CV penalty, schedule, backend
-    models: reference WAMs and presets; adapters: how a WAM describes itself
+    SamplerConfig: denoising steps, sigma shift, guidance scale
+    WAMAdapter, TokenLayout, Segment: how a WAM describes itself to the engine
+    models: reference WAMs and presets; adapters: the reference models' adapters
 """
 
 import torch  # noqa: F401  (must be imported before the compiled extension)

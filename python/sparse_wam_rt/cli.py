@@ -25,32 +25,56 @@ import torch
 from .pilot.graphs import BACKENDS
 from .timing import timed
 
-__all__ = ["main", "build_parser", "run_demo", "Progress"]
+__all__ = ["main", "build_parser", "run_demo", "Progress", "check_writable", "parse_device", "check_fits_in_host_memory"]
 
 _DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
 class Progress:
-    """A one-line progress bar on stderr (no dependency). Disabled: silent."""
+    """Progress on stderr (no dependency).
 
-    def __init__(self, total: int, enabled: bool, label: str = "", width: int = 28, stream=None):
-        self.total, self.enabled, self.label, self.width = max(total, 1), enabled, label, width
+    ``mode``: ``"bar"``, a one-line bar redrawn at each step (for a terminal);
+    ``"lines"``, a plain line ``label: done/total note (elapsed)`` at most
+    every ``every_s`` seconds (for a log: a short run writes nothing); or
+    ``"off"``. ``True`` / ``False`` stand for ``"bar"`` / ``"off"``.
+    ``clock``: seconds, for the lines' pacing and elapsed times.
+    """
+
+    def __init__(self, total: int, mode="bar", label: str = "", width: int = 28, stream=None,
+                 every_s: float = 10.0, clock=time.perf_counter):
+        mode = {True: "bar", False: "off"}.get(mode, mode)
+        if mode not in ("bar", "lines", "off"):
+            raise ValueError(f"Progress mode must be 'bar', 'lines' or 'off', got {mode!r}")
+        self.total, self.mode, self.label, self.width = max(total, 1), mode, label, width
         self.stream = stream or sys.stderr
-        self.done = 0
+        self.every_s, self.done, self._clock = every_s, 0, clock
+        self._t0 = self._last = clock()
+        self._wrote = False
+
+    @property
+    def enabled(self) -> bool:
+        return self.mode != "off"
 
     def step(self, note: str = "") -> None:
-        """Advances by one and redraws."""
+        """Advances by one and redraws (bar) or logs (lines, when due)."""
         self.done += 1
-        if not self.enabled:
+        if self.mode == "bar":
+            filled = self.width * self.done // self.total
+            bar = "#" * filled + "." * (self.width - filled)
+            self.stream.write(f"\r{self.label} [{bar}] {self.done}/{self.total} {note:<12}")
+        elif self.mode == "lines":
+            now = self._clock()
+            if now - self._last < self.every_s and not (self._wrote and self.done >= self.total):
+                return
+            self._last, self._wrote = now, True
+            self.stream.write(f"{self.label}: {self.done}/{self.total} {note} ({now - self._t0:.0f} s)\n")
+        else:
             return
-        filled = self.width * self.done // self.total
-        bar = "#" * filled + "." * (self.width - filled)
-        self.stream.write(f"\r{self.label} [{bar}] {self.done}/{self.total} {note:<12}")
         self.stream.flush()
 
     def close(self) -> None:
-        """Ends the line."""
-        if self.enabled:
+        """Ends the bar's line."""
+        if self.mode == "bar":
             self.stream.write("\n")
             self.stream.flush()
 
@@ -63,6 +87,16 @@ def _int_list(text: str) -> tuple[int, ...]:
     if not steps:
         raise argparse.ArgumentTypeError(f"expected at least one step number, got {text!r}")
     return steps
+
+
+def _seed(text: str) -> int:
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 0 <= seed < 2**32:  # chunk i's inputs are drawn with seed * 100003 + i + 1, within 64 bits
+        raise argparse.ArgumentTypeError(f"expected 0 <= seed < 2**32, got {seed}")
+    return seed
 
 
 def parse_device(text: str, flag: str = "--device") -> torch.device:
@@ -79,9 +113,12 @@ def parse_device(text: str, flag: str = "--device") -> torch.device:
 
 
 def check_writable(path: str | None, flag: str) -> None:
-    """Refuses, before a long run, an output path whose folder is missing or read-only."""
+    """Refuses, before a long run, an output path that names a folder, or whose
+    folder is missing or read-only."""
     if not path:
         return
+    if os.path.isdir(path) or path.endswith((os.sep, "/")):
+        raise ValueError(f"{flag} {path}: is a folder; expected a file path, e.g. {os.path.join(path, 'out')}")
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise ValueError(f"{flag} {path}: the folder {folder} does not exist")
@@ -96,9 +133,12 @@ def _physical_memory() -> int | None:
         return None
 
 
-def _check_fits_in_host_memory(cfg, flag: str) -> None:
-    """On the CPU, refuses a preset whose weights alone would not fit in memory
-    (build_model draws them in float32, then casts them one at a time)."""
+def check_fits_in_host_memory(cfg, flag: str,
+                              remedy: str = "add --scaled (the same layout, narrower and shallower) or use "
+                                            "--device cuda") -> None:
+    """On the CPU, refuses (``ValueError`` naming ``flag``, ending with
+    ``remedy``) a preset whose weights alone would not fit in this machine's
+    memory (build_model draws them in float32, then casts them one at a time)."""
     from .models.wam import JointWAM
 
     with torch.device("meta"):
@@ -107,8 +147,7 @@ def _check_fits_in_host_memory(cfg, flag: str) -> None:
     have = _physical_memory()
     if have is not None and need > 0.8 * have:
         raise ValueError(f"{flag} {cfg.name}: its {params / 1e9:.2f} B weights take {need / 2**30:.1f} GiB to build "
-                         f"(drawn in float32), this machine has {have / 2**30:.1f} GiB: add --scaled (the same "
-                         "layout, narrower and shallower) or use --device cuda")
+                         f"(drawn in float32), this machine has {have / 2**30:.1f} GiB: {remedy}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -139,7 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--warmup", type=int, default=None,
                       help="untimed warm-up chunks per mode (default: 1 on the CPU, 5 on CUDA)")
     demo.add_argument("--batch", type=int, default=1, help="samples per chunk (default: 1)")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the weights, inputs and noise (default: 0)")
+    demo.add_argument("--seed", type=_seed, default=0,
+                      help="seed of the weights, inputs and noise, 0 <= seed < 2**32 (default: 0)")
     demo.add_argument("--json", metavar="PATH", default=None, help="write the figures as JSON")
     demo.add_argument("--heatmap", metavar="PATH", default=None,
                       help="write a PNG of each future frame's core scores with the kept tokens framed "
@@ -149,7 +189,8 @@ def build_parser() -> argparse.ArgumentParser:
                            "compile+graphs on a GPU, falling back to graphs for a step that fails to "
                            "compile; eager on the CPU)")
     demo.add_argument("--progress", choices=("auto", "on", "off"), default="auto",
-                      help="progress bar on stderr (auto: when stderr is a terminal)")
+                      help="progress on stderr, one step a chunk (auto: a bar when stderr is a terminal, "
+                           "else a line every 10 s; on: the bar)")
     demo.set_defaults(handler=run_demo)
     presets = sub.add_parser("presets", help="list the model presets and their paper settings")
     presets.set_defaults(handler=list_presets)
@@ -172,6 +213,30 @@ def list_presets(args) -> dict:
 
 def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.double() - b.double()).norm() / b.double().norm().clamp_min(1e-30))
+
+
+#: Settings fields as the demo's flags spell them (for error messages).
+_FLAG_OF = (("SparseConfig: core + anchors", "--core + --anchors"), ("SparseConfig.core", "--core"),
+            ("SparseConfig.anchors", "--anchors"), ("SparseConfig.full_steps", "--full-steps"),
+            ("SparseConfig.backend", "--backend"), ("SamplerConfig.num_steps", "--steps"))
+
+
+class _SettingsNamedByFlags:
+    """Re-raises a settings error (ValueError / TypeError) with the fields it
+    names spelled as the demo's flags."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, err, tb):
+        if kind is None or not issubclass(kind, (ValueError, TypeError)):
+            return False
+        text = str(err)
+        for field, flag in _FLAG_OF:
+            text = text.replace(field, flag)
+        if text == str(err):
+            return False
+        raise kind(text) from err
 
 
 def _sparse_config(args, cfg, base_name):
@@ -204,7 +269,13 @@ def run_demo(args) -> dict:
     from .pilot.policy import enable
     from .pilot.schedule import SamplerConfig
 
+    from .pilot.graphs import resolve_backend
+
     device, dtype = parse_device(args.device), _DTYPES[args.dtype]
+    try:
+        resolve_backend(args.backend, device)
+    except ValueError as err:
+        raise ValueError(f"--backend {args.backend}: {err}") from None
     check_writable(args.json, "--json")
     check_writable(args.heatmap, "--heatmap")
     on_gpu = device.type == "cuda"
@@ -219,20 +290,28 @@ def run_demo(args) -> dict:
     if args.scaled:
         cfg = scaled_down(cfg)
     if device.type == "cpu":
-        _check_fits_in_host_memory(cfg, "--preset")
-    sampler = SamplerConfig(num_steps=cfg.num_steps if args.steps is None else args.steps, shift=cfg.shift,
-                            guidance_scale=cfg.guidance_scale)
-    sparse = _sparse_config(args, cfg, args.preset)
+        check_fits_in_host_memory(cfg, "--preset")
+    with _SettingsNamedByFlags():
+        sampler = SamplerConfig(num_steps=cfg.num_steps if args.steps is None else args.steps, shift=cfg.shift,
+                                guidance_scale=cfg.guidance_scale)
+        sparse = _sparse_config(args, cfg, args.preset)
+    runs = 2 * (args.warmup + args.chunks) + 1  # warm-up and timed chunks of both modes, one diagnostic
+    dense_flops = chunk_flops(cfg, num_steps=sampler.num_steps, batch=args.batch)["total"]
+    if device.type == "cpu" and runs * dense_flops > 2e13:
+        print(f"note: {cfg.name} makes {runs} chunks of up to {dense_flops / 1e12:.1f} TFLOP each; on a CPU "
+              "(tens of GFLOP/s) that can take hours. --scaled runs the same layout at a CPU's size; "
+              "--chunks 1 --warmup 0 runs the fewest chunks.", file=sys.stderr)
     model = build_model(cfg, seed=args.seed, device=device, dtype=dtype)
-    policy = enable(model, sparse, sampler=sampler)  # validates the settings before any compute
+    with _SettingsNamedByFlags():
+        policy = enable(model, sparse, sampler=sampler)  # validates the settings before any compute
 
     chunks = []
     for i in range(args.chunks):
         g = torch.Generator().manual_seed(args.seed * 100003 + i + 1)
         chunks.append((example_inputs(cfg, args.batch, generator=g, device=device),
                        policy.engine.initial_noise(args.batch, g)))
-    show = args.progress == "on" or (args.progress == "auto" and sys.stderr.isatty())
-    bar = Progress(2 * (args.warmup + args.chunks) + 1, show, label=f"demo {cfg.name}")
+    mode = {"on": "bar", "off": "off"}.get(args.progress, "bar" if sys.stderr.isatty() else "lines")
+    bar = Progress(runs, mode, label=f"demo {cfg.name}")
     for _ in range(args.warmup):
         policy.sample_dense(chunks[0][0], noise=chunks[0][1])
         bar.step("warm-up")
@@ -255,7 +334,7 @@ def run_demo(args) -> dict:
 
     k_layers = sparse.informative_layers
     kept, ns = sparse.kept_per_frame, cfg.tokens_per_frame
-    flops_dense = chunk_flops(cfg, num_steps=sampler.num_steps, batch=args.batch)["total"]
+    flops_dense = dense_flops
     flops_sparse = chunk_flops(cfg, kept_per_frame=kept, full_steps=sparse.full_steps,
                                num_steps=sampler.num_steps, batch=args.batch)["total"]
     med_dense, med_sparse = statistics.median(dense_ms), statistics.median(sparse_ms)
@@ -264,6 +343,7 @@ def run_demo(args) -> dict:
         "chunks": args.chunks, "warmup": args.warmup, "seed": args.seed,
         "num_steps": sampler.num_steps, "guidance_scale": sampler.guidance_scale,
         "full_steps": list(sparse.full_steps), "backend": policy.engine.backend,
+        "sparse_steps": sum(not policy.engine.schedule.is_full(k) for k in range(sampler.num_steps)),
         "core": sparse.core, "anchors": sparse.anchors, "informative_layers": k_layers,
         "tokens_per_frame": kept, "tokens_per_frame_dense": ns,
         "pruning_ratio": 1.0 - kept / ns,
@@ -294,15 +374,20 @@ def format_table(r: dict) -> str:
     """The demo's table as text."""
     def num(v, fmt):
         return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+    packed = r.get("sparse_steps", 1) > 0  # with every step full, nothing ran packed
+
+    def sparse_only(text):
+        return text if packed else "n/a (no sparse step)"
     rows = [
         ("median latency per chunk (ms)", num(r["dense_ms"], ".2f"), num(r["sparse_ms"], ".2f")),
         ("speedup", "1.00x", num(r["speedup"], ".2f") + "x"),
         ("FLOPs per chunk (GFLOP)", num(r["flops_dense"] / 1e9, ".3f"), num(r["flops_sparse"] / 1e9, ".3f")),
         ("FLOPs (% of dense)", "100.0 %", num(r["flops_pct"], ".1f") + " %"),
         ("tokens kept per frame", str(r["tokens_per_frame_dense"]),
-         f"{r['tokens_per_frame']} ({r['core']} core + {r['anchors']} anchors)"),
-        ("sequence length (tokens)", str(r["sequence_length_dense"]), str(r["sequence_length_sparse"])),
-        ("queries per step (tokens)", str(r["queries_per_step_dense"]), str(r["queries_per_step_sparse"])),
+         sparse_only(f"{r['tokens_per_frame']} ({r['core']} core + {r['anchors']} anchors)")),
+        ("sequence length (tokens)", str(r["sequence_length_dense"]), sparse_only(str(r["sequence_length_sparse"]))),
+        ("queries per step (tokens)", str(r["queries_per_step_dense"]),
+         sparse_only(str(r["queries_per_step_sparse"]))),
         ("action chunk rel. error vs dense", "", num(r["action_rel_err"], ".2e")),
         ("future latents rel. error vs dense", "", num(r["latent_rel_err"], ".2e")),
         ("cross-step attention overlap", num(r["cross_step_overlap"], ".3f"), ""),
@@ -321,14 +406,22 @@ def format_table(r: dict) -> str:
 
 
 def main(argv=None) -> int:
-    """Entry point; returns the exit code (2 for invalid settings, with the reason on stderr)."""
+    """Entry point; returns the exit code: 0, 2 for invalid settings, 1 for a
+    run that failed (out of memory, a file that could not be written, ...),
+    with the reason on stderr."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         args.handler(args)
-    except (ValueError, TypeError) as err:
+    except (ValueError, TypeError, RuntimeError, OSError, MemoryError) as err:
         if os.environ.get("SPARSE_WAM_RT_DEBUG"):
             raise  # the traceback, for an error that is not about the arguments
-        print(f"error: {err}\n(SPARSE_WAM_RT_DEBUG=1 shows where it was raised)", file=sys.stderr)
-        return 2
+        if isinstance(err, (ValueError, TypeError)):  # the settings: our own messages, whole
+            print(f"error: {err}\n(SPARSE_WAM_RT_DEBUG=1 shows where it was raised)", file=sys.stderr)
+            return 2
+        # A run that failed: torch's messages run to many lines; the first says what.
+        text = str(err).strip()
+        print(f"error ({type(err).__name__}): {text.splitlines()[0] if text else 'no message'}\n"
+              "(SPARSE_WAM_RT_DEBUG=1 shows the whole message and where it was raised)", file=sys.stderr)
+        return 1
     return 0

@@ -663,8 +663,13 @@ class PilotEngine:
         """``(x_future (B, F*Ns, C), x_action (B, H, A))`` float32 standard normal.
 
         Drawn on the CPU generator, then moved: a seed gives the same noise on
-        every device.
+        every device. ``batch``: B >= 1; ``generator``: a CPU
+        ``torch.Generator`` or ``None`` (torch's global one).
         """
+        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+            raise ValueError(f"initial_noise: batch must be an int >= 1, got {batch!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"initial_noise: generator must be a torch.Generator, got {type(generator).__name__}")
         x_f = torch.randn(batch, self.layout.future.length, self.channels, generator=generator)
         x_a = torch.randn(batch, self.layout.action_horizon, self.action_dim, generator=generator)
         return x_f.to(self.adapter.device), x_a.to(self.adapter.device)

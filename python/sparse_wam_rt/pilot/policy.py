@@ -132,10 +132,13 @@ def enable(model, config: SparseConfig | None = None, *, adapter: WAMAdapter | N
             ``sampler_defaults()`` (the backbone's steps, shift, guidance).
 
     Every setting is validated against the model's layout here, before any
-    compute: an invalid one raises ``ValueError`` naming the argument with
-    the expected and the actual value. The backend is checked against the
-    model's device at each chunk, before its compute (the model may be
-    moved after ``enable``).
+    compute: a value out of range raises ``ValueError`` and a wrong type
+    ``TypeError``, each naming the argument with the expected and the actual
+    value. Checked later, at each chunk before its compute (the model may be
+    moved or cast after ``enable``): the backend against the model's device,
+    and, in a sparse chunk, the attention's dtype at the first scored layer
+    (the kernels take float32, float16 and bfloat16; a float64 model runs
+    dense only).
     """
     adapter = _resolve_adapter(model, adapter)
     if config is None:
