@@ -53,6 +53,7 @@ class Progress:
 
     @property
     def enabled(self) -> bool:
+        """Whether anything may be written (mode is not ``"off"``)."""
         return self.mode != "off"
 
     def step(self, note: str = "") -> None:
