@@ -12,8 +12,9 @@ includes profiling, scoring, selection, packing, merging and the sampler;
 model building and compile/graph warm-up are excluded (they happen in the
 warm-up chunks).
 
-Variants: dense eager; dense optimised (CUDA graphs, and CUDA graphs +
-torch.compile); Sparse-WAM eager, + CUDA graphs, + compile (+ graphs). The
+Variants: dense and Sparse-WAM, each eager, with CUDA graphs, with
+torch.compile, and with both (``--backends``; dense optimised = the
+fastest dense variant). The
 matched speedup compares Sparse-WAM with the dense baseline of the same
 backend; ``vs best`` compares it with the fastest dense variant (dense
 optimised), ``vs eager`` with dense eager. ``err/dns`` is the relative error of the action chunk against dense

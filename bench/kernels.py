@@ -19,7 +19,7 @@ time.perf_counter medians.
 
 Shapes: the paper's three configurations (Cosmos3-Edge-like, Cosmos3-Nano-like,
 FastWAM-like) per layer (scores) and per chunk (selection), a large synthetic
-scoring shape (F*Ns = 32768 keys), pack/merge (and the merge in place) at B 2,
+scoring shape (F*Ns = 32768 keys on CUDA; 8192 on the CPU), pack/merge (and the merge in place) at B 2,
 N 3000, D 3072 bf16 with M = 60% of N, and per chunk the Pilot work (scoring
 of every layer, one selection, and per sparse step one pack and one in-place
 merge of the future tokens at D = hidden, an upper bound) against one dense

@@ -44,7 +44,7 @@
 # SWR_E2E_ARGS: more arguments of bench/e2e.py, e.g. "--scoring-group-bytes 8388608".
 # SWR_MEMORY_BACKENDS: backends of the memory step (default "graphs");
 #   SWR_MEMORY_PRESET: its preset (default cosmos3-edge); SWR_MEMORY_ARGS: more
-#   arguments, e.g. "--chunks 36 --window 31 --release" (bench/e2e.py's protocol).
+#   arguments, e.g. "--chunks 37 --window 32 --release" (bench/e2e.py's protocol).
 # SWR_PROFILE: "preset:dense|sparse" items of the profile step.
 # SWR_ENGINE_K: pytest -k filter of the engine-tests step (default "cuda");
 # SWR_CUDA_K: of the cuda-tests step (default: none, every test).
@@ -255,7 +255,7 @@ if [ ${#AB_PATCHES[@]} -gt 0 ]; then
       done
     fi
   done
-  # selection: profile_selection.py; scoring: bench/kernels.py's scoring
+  # selection: profile_kernels.py; scoring: bench/kernels.py's scoring
   # section with its profiler spans.
   SCORES_BENCH=(bench/kernels.py --device cuda --quick --no-dense --sections scoring --profile)
   for round in $(seq "${SWR_AB_ROUNDS:-2}"); do

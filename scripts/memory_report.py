@@ -2,8 +2,9 @@
 """What Sparse-WAM keeps allocated on the GPU that dense inference does not.
 
     python scripts/memory_report.py --preset cosmos3-edge --backends graphs,compile+graphs [--top 15]
-    python scripts/memory_report.py --preset fastwam-joint --backends graphs --chunks 36 --window 31 --release
-        (bench/e2e.py's protocol: 5 warm-up chunks, the cache emptied, 31 measured)
+    python scripts/memory_report.py --preset fastwam-joint --backends graphs --chunks 37 --window 32 --release
+        (bench/e2e.py's protocol: 5 warm-up chunks, the cache emptied, then a window of 32 chunks:
+        one untimed, 30 timed, one whose actions are kept; its peak is read over the window)
 
 For each backend, builds a fresh dense policy and a fresh Sparse-WAM policy in
 turn (as bench/e2e.py does), runs two chunks of each with the CUDA allocator
@@ -191,7 +192,7 @@ def main(argv=None) -> int:
     p.add_argument("--chunks", type=int, default=2, help="chunks per policy before reading (>= 1)")
     p.add_argument("--top", type=int, default=15, help="sites to print per backend")
     p.add_argument("--window", type=int, default=1,
-                   help="chunks in the steady-state window (the last ones; bench/e2e.py times 31)")
+                   help="chunks in the steady-state window (the last ones; bench/e2e.py's window has 32)")
     p.add_argument("--release", action="store_true",
                    help="empty the allocator's cache before the window, as bench/e2e.py does")
     args = p.parse_args(argv)

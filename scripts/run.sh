@@ -49,6 +49,12 @@ need=()
 for mod in scikit_build_core:scikit-build-core ninja:ninja pytest:pytest hypothesis:hypothesis numpy:numpy; do
   "$VPY" -c "import ${mod%%:*}" >/dev/null 2>&1 || need+=("${mod##*:}")
 done
+# The build needs CMake >= 3.24 (CMakeLists.txt); --no-build-isolation fetches none.
+cmake_version=$(cmake --version 2>/dev/null | head -1 | awk '{print $3}')
+if ! { [ -n "$cmake_version" ] && printf '3.24\n%s\n' "$cmake_version" | sort -V -C; } \
+   && ! "$VPY" -c "import cmake" >/dev/null 2>&1; then
+  need+=("cmake>=3.24")
+fi
 if [ ${#need[@]} -gt 0 ]; then
   echo "[setup] installing ${need[*]}" >&2
   "$VPY" -m pip install -q "${need[@]}"

@@ -1,10 +1,12 @@
 """Typed wrappers over the compiled ``torch.ops.sparse_wam_rt`` kernels.
 
 Every function checks its arguments first and raises a ``ValueError`` (bad
-shape or value), ``TypeError`` (bad dtype) or ``RuntimeError`` (device
-mismatch, backend missing) that names the argument together with the
-expected and the actual shape, dtype or device. Checks read tensor metadata
-only: none synchronises with the GPU.
+shape or value), ``TypeError`` (bad dtype), ``IndexError`` (an index value
+out of range) or ``RuntimeError`` (device mismatch, backend missing) that
+names the argument together with the expected and the actual shape, dtype or
+device. The shape, dtype and device checks read tensor metadata only; the
+index-value check of the packing ops (``check_index=True``, the default)
+reads the index once from the device.
 
 The same checks run inside the fake (meta) kernels registered at the end of
 this module, so that ``torch.compile(fullgraph=True)`` traces through the
@@ -13,11 +15,14 @@ ops and reports bad shapes at trace time.
 Shapes follow ``ALGORITHM.md`` (the team's contract; its formulas are
 written out in :mod:`sparse_wam_rt.reference`): B batch, Nh/Nkv query/kv heads, H action
 tokens, d head dim, F future frames, Ns tokens per frame, G = H / F queries
-per frame, L layers. Floating inputs may be float32, float16 or bfloat16;
-arithmetic is float32 (float64 inside selection).
+per frame, L layers. Floating inputs may be float32, float16 or bfloat16,
+except ``lse`` (float32 only); ``k_fut`` must have ``q_act``'s dtype.
+Arithmetic is float32 (float64 inside selection).
 
 The ops are for inference and have no backward: with grad mode on, an input
-that requires grad is refused (run them under ``torch.no_grad()`` or
+that requires grad is refused by every op with a floating-point output
+(``select_tokens`` returns int64 indices, which carry no gradient; run them
+under ``torch.no_grad()`` or
 ``torch.inference_mode()``, as the engine does), rather than giving outputs
 whose gradients would silently never reach it.
 """
