@@ -1,8 +1,27 @@
-"""Input factories shared by the op tests."""
+"""Input factories and output poisoning shared by the op tests."""
+
+import math
 
 import torch
 
-import sparse_wam_rt as swr
+
+def poison_allocator(nbytes, device="cuda"):
+    """Leave a freed block of 0xFF bytes in the CUDA caching allocator, so that
+    the next outputs of about that size in all are likely carved from it: an
+    element a kernel forgets to write then reads as NaN (float) or -1 (int).
+    On the CPU it does nothing: the ops' outputs come from malloc, which no
+    test can poison from Python (the CUDA runs of the same tests do).
+    """
+    if torch.device(device).type != "cuda":
+        return
+    t = torch.full((max(int(nbytes), 512),), -1, dtype=torch.int8, device=device)
+    del t
+
+
+def poison_for_outputs(device, *numels_bytes):
+    """:func:`poison_allocator` for several outputs, each rounded up to the
+    allocator's 512-byte blocks (one freed block they can all be carved from)."""
+    poison_allocator(sum(512 * math.ceil(max(n, 1) / 512) for n in numels_bytes), device)
 
 
 def scoring_inputs(gen, *, B=2, Nh=4, Nkv=2, H=8, d=72, F=4, Ns=97, obs=13, dtype=torch.float32,
@@ -25,7 +44,11 @@ def scoring_inputs(gen, *, B=2, Nh=4, Nkv=2, H=8, d=72, F=4, Ns=97, obs=13, dtyp
                           k_all.double().repeat_interleave(Nh // Nkv, dim=1)) * d ** -0.5
     logits = logits.masked_fill(~vis_all, float("-inf"))
     lse = torch.logsumexp(logits, dim=-1).float()
-    alpha = swr.query_weights(H // F).expand(F, -1).contiguous()
+    # A different weight for every (frame, query): a kernel that read alpha[g]
+    # or alpha[0, g] instead of alpha[f, g] must fail. Rows sum to 1 as the
+    # engine's do (query_weights' values are tested on their own).
+    w = torch.rand(F, H // F, generator=gen) + 0.25
+    alpha = w / w.sum(dim=1, keepdim=True)
     return dict(q_act=q, k_fut=k_fut, lse=lse, alpha=alpha, visible=visible, logits=logits, obs=obs,
                 F=F, Ns=Ns)
 

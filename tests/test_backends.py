@@ -529,7 +529,7 @@ def test_settings_that_shape_the_engine_cannot_change_after_enable():
     assert policy.sample(inputs, noise=noise).chunk.scores is None
     with pytest.raises(AttributeError, match="the sampler cannot change after enable"):
         engine.sampler = engine.sampler
-    with pytest.raises(AttributeError):
+    with pytest.raises(AttributeError, match="property 'sampler' of 'SparseWAMPolicy' object has no setter"):
         policy.sampler = engine.sampler
     with pytest.raises(TypeError, match="config must be a SparseConfig, got dict"):
         engine.config = {}

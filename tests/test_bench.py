@@ -92,7 +92,7 @@ def test_e2e_reads_the_scoring_piece_as_the_reference_backend_runs_it():
     assert o["parts_ms"]["scoring"] == 1.0 and o["total_pct_vs_sparse_eager"] == pytest.approx(1.0)
 
 
-def test_e2e_switches_the_clean_kv_cache_both_ways(tmp_path):
+def test_e2e_switches_the_clean_kv_cache_both_ways(tmp_path, capsys):
     e2e = _load(ROOT / "bench" / "e2e.py", "bench_e2e_cache")
     rows = {}
     for flag in ("--clean-kv-cache", "--no-clean-kv-cache"):
@@ -103,8 +103,9 @@ def test_e2e_switches_the_clean_kv_cache_both_ways(tmp_path):
     on, off = rows["--clean-kv-cache"], rows["--no-clean-kv-cache"]
     assert on["cache_clean_kv"] is True and off["cache_clean_kv"] is False
     assert on["flops_pct"] < off["flops_pct"]  # the cache takes per-step work away from both policies, dense's more
-    with pytest.raises(SystemExit):
+    with pytest.raises(SystemExit) as exc:
         e2e.main(["--device", "cpu", "--presets", "tiny", "--clean-kv-cache", "--no-clean-kv-cache"])
+    assert exc.value.code == 2 and "not allowed with argument" in capsys.readouterr().err
 
 
 def test_e2e_memory_windows_see_no_earlier_variants_chunk(monkeypatch):

@@ -20,7 +20,7 @@ import torch
 import sparse_wam_rt as swr
 from sparse_wam_rt import reference as ref
 
-from helpers import materialised_scores64, scoring_inputs
+from helpers import materialised_scores64, poison_allocator, poison_for_outputs, scoring_inputs
 
 pytestmark = pytest.mark.skipif(
     not (torch.cuda.is_available() and swr.cuda_kernels_built()),
@@ -33,14 +33,6 @@ FLOATS = [torch.float32, torch.float16, torch.bfloat16]
 @pytest.fixture
 def g(request):
     return torch.Generator().manual_seed(zlib.crc32(request.node.nodeid.encode()))
-
-
-def poison_allocator(nbytes):
-    """Leave a freed block of 0xFF bytes in the caching allocator, so that the
-    next output of about that size is likely carved from it: an element a
-    kernel forgets to write then reads as NaN (float) or -1 (int)."""
-    t = torch.full((max(int(nbytes), 512),), -1, dtype=torch.int8, device=CUDA)
-    del t
 
 
 def scores_cuda(inp, **kw):
@@ -125,6 +117,8 @@ def test_scores_strided_views_and_fallbacks(g, dtype):
     for name, (qv, kv) in variants.items():
         if name == "misaligned":
             assert qv.data_ptr() % 16 != 0
+        # Else the output would reuse the last variant's freed (correct) block.
+        poison_allocator(4 * B * F * Ns)
         got = swr.action_future_scores(qv, kv, lse, alpha, visible=vis, scale=0.07).cpu()
         torch.testing.assert_close(got, expected, rtol=2e-5, atol=1e-8, msg=name)
     # lse and alpha in 16-bit, lse non-contiguous: converted by the launcher.
@@ -160,7 +154,8 @@ def test_scores_large_shape(g, dtype):
     k = torch.randn(B, Nkv, F * Ns, d, device=CUDA, generator=gen).to(dtype)
     logits = torch.einsum("bhqd,bhkd->bhqk", q.float(), k.float().repeat_interleave(Nh // Nkv, 1)) * d ** -0.5
     lse = torch.logsumexp(logits, -1) + 0.5  # as if other keys held some mass
-    alpha = swr.query_weights(H // F).expand(F, -1).contiguous().to(CUDA)
+    alpha = torch.rand(F, H // F, device=CUDA, generator=gen) + 0.25  # distinct per frame and query
+    alpha /= alpha.sum(1, keepdim=True)
     vis = torch.rand(H, F * Ns, device=CUDA, generator=gen) > 0.1
     got = swr.action_future_scores(q, k, lse, alpha, visible=vis)
     expected = ref.action_future_scores(q, k, lse, alpha, visible=vis)
@@ -201,15 +196,30 @@ def test_scores_grid_of_two_to_three_blocks_per_sm(g, dtype, d):
         assert torch.equal(alone, got[b:b + 1])
 
 
+def on_a_busy_side_stream(fn, *tensors):
+    """``fn(*copies)`` run on a new stream whose copies of ``tensors`` land
+    only after a long sleep on that stream, in buffers that hold NaN (or -1)
+    until then. A kernel launched on the current stream reads the copies; one
+    launched on another stream (the default one, idle) would run during the
+    sleep and read the poison. Returns fn's result, synchronised."""
+    # On the device first: a copy from pageable host memory would wait for the sleep.
+    on_device = [t.to(CUDA) for t in tensors]
+    bufs = [torch.full_like(t, float("nan") if t.is_floating_point() else -1) for t in on_device]
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())  # the inputs and the poison are written first
+    with torch.cuda.stream(side):
+        torch.cuda._sleep(100_000_000)  # about 60 ms of cycles: far longer than the launches take
+        for b, t in zip(bufs, on_device):
+            b.copy_(t)  # device to device: queued behind the sleep, the host does not wait
+        out = fn(*bufs)
+    side.synchronize()
+    return out
+
+
 def test_scores_on_a_side_stream(g):
     inp = scoring_inputs(g, B=2, Nh=8, Nkv=2, H=8, d=128, F=4, Ns=200, dtype=torch.bfloat16)
     expected = scores_cuda(inp)
-    dev = {k: v.to(CUDA) for k, v in inp.items() if isinstance(v, torch.Tensor)}
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        got = swr.action_future_scores(dev["q_act"], dev["k_fut"], dev["lse"], dev["alpha"])
-    s.synchronize()
+    got = on_a_busy_side_stream(swr.action_future_scores, inp["q_act"], inp["k_fut"], inp["lse"], inp["alpha"])
     assert torch.equal(got.cpu(), expected)
 
 
@@ -227,7 +237,7 @@ def test_layer_quality_vs_reference(g, dtype, shape):
         s[-1, 1, 0, 0] = float("inf")
         s[0, 1, -1, -1] = -3.0
     on_device = s.to(CUDA)
-    poison_allocator(4 * shape[0] * shape[1])  # after the input's copy: left for the outputs
+    poison_for_outputs(CUDA, *[4 * shape[0] * shape[1]] * 3)  # after the input's copy: left for R, E and Q
     got = swr.layer_quality(on_device)
     for a, e in zip(got, ref.layer_quality(s)):
         assert a.dtype == torch.float32 and a.shape == shape[:2]
@@ -431,21 +441,17 @@ def test_select_at_every_range_limit_vs_cpu_kernel(g):
 def test_layer_quality_more_frames_than_warps(g, shape):
     s = torch.rand(*shape, generator=g) ** 4
     on_device = s.to(CUDA)
-    poison_allocator(4 * shape[0] * shape[1])  # after the input's copy: left for the outputs
+    poison_for_outputs(CUDA, *[4 * shape[0] * shape[1]] * 3)  # after the input's copy: left for R, E and Q
     for a, e in zip(swr.layer_quality(on_device), ref.layer_quality(s)):
         torch.testing.assert_close(a.cpu(), e, rtol=1e-6, atol=1e-7)
 
 
-def test_select_on_a_side_stream(g):
+def test_select_and_quality_on_a_side_stream(g):
     s = torch.rand(2, 28, 8, 340, generator=g) ** 2
-    expected = ref.select_tokens(s, core=80, anchors=104)
-    side = torch.cuda.Stream()
-    x = s.to(CUDA)
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):
-        got = swr.select_tokens(x, core=80, anchors=104)
-    side.synchronize()
-    assert torch.equal(got.cpu(), expected)
+    got = on_a_busy_side_stream(lambda x: swr.select_tokens(x, core=80, anchors=104), s)
+    assert torch.equal(got.cpu(), ref.select_tokens(s, core=80, anchors=104))
+    for a, e in zip(on_a_busy_side_stream(swr.layer_quality, s), ref.layer_quality(s)):
+        torch.testing.assert_close(a.cpu(), e, rtol=1e-6, atol=1e-7)
 
 
 # --------------------------------------------------------------------------
@@ -628,6 +634,7 @@ def test_out_of_range_indices_are_skipped_not_touched(g):
     # read or write out of bounds (compute-sanitizer checks this in gpu_check.sh).
     x = torch.randn(2, 10, 16, generator=g).to(CUDA)
     idx = torch.tensor([[0, 12, -1, 3], [9, 10, 2, -7]], device=CUDA)
+    poison_allocator(2 * 4 * 16 * 4)  # the zero rows must be written, not found
     packed = torch.ops.sparse_wam_rt.pack_tokens(x, idx)
     ok = (idx >= 0) & (idx < 10)
     assert torch.equal(packed[ok], x[torch.arange(2, device=CUDA)[:, None].expand_as(idx)[ok], idx[ok]])
@@ -648,15 +655,17 @@ def test_merge_repeated_index_is_deterministic(g):
     x = torch.randn(1, 8, 32, generator=g).to(CUDA)
     fresh = torch.randn(1, 3, 32, generator=g).to(CUDA)
     idx = torch.tensor([[5, 5, 1]], device=CUDA)
+    keep = [n for n in range(8) if n not in (1, 5)]
     for _ in range(3):
+        poison_allocator(8 * 32 * 4)
         merged = torch.ops.sparse_wam_rt.scatter_merge(fresh, x, idx)
         assert torch.equal(merged[0, 5], fresh[0, 1]) and torch.equal(merged[0, 1], fresh[0, 2])
+        assert torch.equal(merged[0, keep], x[0, keep])  # every other row: cached
     # In place, the repeated target's row is unspecified (the writes race);
     # every other row is still right.
     in_place = x.clone()
     torch.ops.sparse_wam_rt.scatter_merge_(fresh, in_place, idx)
     assert torch.equal(in_place[0, 1], fresh[0, 2])
-    keep = [n for n in range(8) if n not in (1, 5)]
     assert torch.equal(in_place[0, keep], x[0, keep])
 
 
@@ -684,7 +693,7 @@ def test_cuda_graph_capture_and_replay(g):
         packed = swr.pack_tokens(t["lat"], flat, check_index=False)
         merged = swr.scatter_merge(t["vel"], t["lat"], flat, check_index=False)
         in_place = swr.scatter_merge_(t["vel"], t["lat"].clone(), flat, check_index=False)
-        return scores, sel, packed, merged, in_place
+        return (scores, sel, packed, merged, in_place, *swr.layer_quality(scores))
 
     static = make_inputs()
     s = torch.cuda.Stream()
@@ -705,5 +714,7 @@ def test_cuda_graph_capture_and_replay(g):
         graph.replay()
         torch.cuda.synchronize()
         eager = step(fresh)
-        for name, a, e in zip(("scores", "select", "pack", "merge", "merge in place"), outs, eager):
+        names = ("scores", "select", "pack", "merge", "merge in place", "quality R", "quality E", "quality Q")
+        assert len(outs) == len(names)
+        for name, a, e in zip(names, outs, eager):
             assert torch.equal(a, e), f"{name} differs after replay {trial}"

@@ -82,10 +82,11 @@ def test_demo_rejects_a_zero_count_instead_of_taking_the_default(capsys, flag):
     assert f"{flag} must be >= 1, got 0" in capsys.readouterr().err
 
 
-def test_unknown_preset_is_rejected():
+def test_unknown_preset_is_rejected(capsys):
     with pytest.raises(SystemExit) as err:
         cli.main(["demo", "--preset", "nope"])
     assert err.value.code == 2
+    assert "argument --preset: invalid choice: 'nope'" in capsys.readouterr().err
 
 
 def test_progress_bar():

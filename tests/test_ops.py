@@ -9,7 +9,7 @@ import torch
 import sparse_wam_rt as swr
 from sparse_wam_rt import reference as ref
 
-from helpers import materialised_scores64, scoring_inputs, to
+from helpers import materialised_scores64, poison_allocator, poison_for_outputs, scoring_inputs, to
 
 FLOAT_DTYPES = [torch.float32, torch.float16, torch.bfloat16]
 
@@ -110,9 +110,10 @@ def test_scores_fully_masked_rows_give_zero(device, gen):
     inp = scoring_inputs(gen, B=1, Nh=2, Nkv=1, H=4, d=8, F=2, Ns=6)
     visible = torch.ones(4, 12, dtype=torch.bool)
     visible[:, 6:] = False  # nobody sees frame 1
-    got = swr.action_future_scores(inp["q_act"].to(device), inp["k_fut"].to(device),
-                                   inp["lse"].to(device), inp["alpha"].to(device),
-                                   visible=visible.to(device)).cpu()
+    dev = to(dict(inp, visible=visible), device)
+    poison_allocator(4 * 1 * 2 * 6, device)  # the zeros must be written, not found
+    got = swr.action_future_scores(dev["q_act"], dev["k_fut"], dev["lse"], dev["alpha"],
+                                   visible=dev["visible"]).cpu()
     assert (got[:, 1] == 0).all() and (got[:, 0] > 0).all()
 
 
@@ -142,7 +143,9 @@ def test_scores_keys_with_padded_rows_or_a_strided_head_dim(device, gen, dtype):
     expected = ref.action_future_scores(inp["q_act"], k, inp["lse"], inp["alpha"])
     dev = to(inp, device)
     for view in (padded[..., :20], stepped[..., ::2]):
-        got = swr.action_future_scores(dev["q_act"], view.to(device), dev["lse"], dev["alpha"])
+        view = view.to(device)
+        poison_allocator(4 * 2 * 2 * 37, device)  # not the last view's freed, correct output
+        got = swr.action_future_scores(dev["q_act"], view, dev["lse"], dev["alpha"])
         torch.testing.assert_close(got.cpu(), expected, rtol=2e-5, atol=1e-7)
 
 
@@ -166,8 +169,9 @@ def test_scores_propagate_nan_and_keep_overflow_and_underflow(device, gen):
     lse[1] -= 200.0  # exp(logit - lse) past float32's range: +inf
     lse[2] += 300.0  # below float32's range: exactly 0
     expected = ref.action_future_scores(q, inp["k_fut"], lse, inp["alpha"])
-    got = swr.action_future_scores(q.to(device), inp["k_fut"].to(device), lse.to(device),
-                                   inp["alpha"].to(device)).cpu()
+    dev = to(dict(inp, q_act=q, lse=lse), device)
+    poison_allocator(4 * 3 * 2 * 21, device)  # the underflow's zeros must be written, not found
+    got = swr.action_future_scores(dev["q_act"], dev["k_fut"], dev["lse"], dev["alpha"]).cpu()
     assert got[0, 0].isnan().all() and got[0, 1].isfinite().all()
     assert (got[1] == float("inf")).all() and (got[2] == 0).all()
     torch.testing.assert_close(got, expected, rtol=2e-5, atol=1e-7, equal_nan=True)
@@ -178,10 +182,22 @@ def test_scores_propagate_nan_and_keep_overflow_and_underflow(device, gen):
 # --------------------------------------------------------------------------
 
 @pytest.mark.parametrize("dtype", FLOAT_DTYPES)
-def test_layer_quality_matches_reference(device, gen, dtype):
+@pytest.mark.parametrize("corrupt", [False, True])
+def test_layer_quality_matches_reference(device, gen, dtype, corrupt):
     scores = (torch.rand(3, 7, 4, 97, generator=gen) ** 4).to(dtype)
     scores[0, 2, 1] = 0  # a frame without mass
-    for got, exp in zip(swr.layer_quality(scores.to(device)), ref.layer_quality(scores)):
+    if corrupt:  # NaN, inf and negative entries count as 0 (ALGORITHM.md via the reference)
+        scores[1, 3, :, :5] = float("nan")
+        scores[2, 0, 2, 7] = float("inf")
+        scores[2, 6, 0, 11] = float("-inf")
+        scores[0, 5, 3, 40:44] = -2.5
+        scores[1, 1, 1] = float("nan")  # a whole frame of NaN
+    on_device = scores.to(device)
+    poison_for_outputs(device, *[4 * 3 * 7] * 3)  # R, E and Q
+    got_all = swr.layer_quality(on_device)
+    if corrupt:
+        assert all(torch.isfinite(t).all() for t in got_all)
+    for got, exp in zip(got_all, ref.layer_quality(scores)):
         assert got.dtype == torch.float32 and got.shape == (3, 7)
         torch.testing.assert_close(got.cpu(), exp, rtol=1e-6, atol=1e-7)
 
@@ -390,8 +406,13 @@ def test_pack_then_merge_round_trip_restores_cached(device, gen):
     x = torch.randn(2, 30, 8, generator=gen).to(device)
     index = distinct_rows(gen, 2, 30, 11).to(device)
     assert torch.equal(swr.scatter_merge(swr.pack_tokens(x, index), x, index), x)
-    target = x.clone()
-    assert torch.equal(swr.scatter_merge_(swr.pack_tokens(x, index), target, index), x)
+    # Into other rows: a merge that wrote nothing (or copied cached) would pass the above.
+    other = torch.randn(2, 30, 8, generator=gen).to(device)
+    want = ref.scatter_merge(ref.pack_tokens(x.cpu(), index.cpu()), other.cpu(), index.cpu())
+    assert not torch.equal(want, other.cpu())
+    assert torch.equal(swr.scatter_merge(swr.pack_tokens(x, index), other, index).cpu(), want)
+    target = other.clone()
+    assert torch.equal(swr.scatter_merge_(swr.pack_tokens(x, index), target, index).cpu(), want)
 
 
 def test_empty_index(device, gen):
