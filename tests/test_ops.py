@@ -149,6 +149,22 @@ def test_scores_keys_with_padded_rows_or_a_strided_head_dim(device, gen, dtype):
         torch.testing.assert_close(got.cpu(), expected, rtol=2e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("dtype", FLOAT_DTYPES)
+def test_a_visible_infinite_key_scores_zero_as_in_the_reference(device, gen, dtype):
+    # Every query of kv head 0 gives the key a -inf logit: its probability is 0,
+    # and no 0 * -inf (a padding row, a zero weight) may turn it into NaN.
+    inp = scoring_inputs(gen, B=1, Nh=2, Nkv=2, H=8, d=64, F=2, Ns=33, obs=5, dtype=dtype)
+    q, k = inp["q_act"].clone(), inp["k_fut"].clone()
+    q[:, 0, :, 0] = q[:, 0, :, 0].abs() + 0.25
+    k[0, 0, 7, 0] = float("-inf")
+    expected = ref.action_future_scores(q, k, inp["lse"], inp["alpha"])
+    assert torch.isfinite(expected).all()
+    dev = to(dict(inp, q_act=q, k_fut=k), device)
+    poison_allocator(4 * 1 * 2 * 33, device)
+    got = swr.action_future_scores(dev["q_act"], dev["k_fut"], dev["lse"], dev["alpha"]).cpu()
+    torch.testing.assert_close(got, expected, rtol=2e-5, atol=1e-7)
+
+
 def test_hidden_keys_contribute_zero_even_where_their_term_overflows(device, gen):
     inp = scoring_inputs(gen, B=1, Nh=2, Nkv=1, H=4, d=8, F=2, Ns=7, with_visible=True)
     k = inp["k_fut"].clone()
