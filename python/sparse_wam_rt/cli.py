@@ -13,6 +13,7 @@ frame's scores with its kept tokens framed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -222,22 +223,19 @@ _FLAG_OF = (("SparseConfig: core + anchors", "--core + --anchors"), ("SparseConf
             ("SparseConfig.backend", "--backend"), ("SamplerConfig.num_steps", "--steps"))
 
 
-class _SettingsNamedByFlags:
+@contextlib.contextmanager
+def _settings_named_by_flags():
     """Re-raises a settings error (ValueError / TypeError) with the fields it
     names spelled as the demo's flags."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, kind, err, tb):
-        if kind is None or not issubclass(kind, (ValueError, TypeError)):
-            return False
+    try:
+        yield
+    except (ValueError, TypeError) as err:
         text = str(err)
         for field, flag in _FLAG_OF:
             text = text.replace(field, flag)
         if text == str(err):
-            return False
-        raise kind(text) from err
+            raise
+        raise type(err)(text) from err
 
 
 def _sparse_config(args, cfg, base_name):
@@ -292,7 +290,7 @@ def run_demo(args) -> dict:
         cfg = scaled_down(cfg)
     if device.type == "cpu":
         check_fits_in_host_memory(cfg, "--preset")
-    with _SettingsNamedByFlags():
+    with _settings_named_by_flags():
         sampler = SamplerConfig(num_steps=cfg.num_steps if args.steps is None else args.steps, shift=cfg.shift,
                                 guidance_scale=cfg.guidance_scale)
         sparse = _sparse_config(args, cfg, args.preset)
@@ -303,7 +301,7 @@ def run_demo(args) -> dict:
               "(tens of GFLOP/s) that can take hours. --scaled runs the same layout at a CPU's size; "
               "--chunks 1 --warmup 0 runs the fewest chunks.", file=sys.stderr)
     model = build_model(cfg, seed=args.seed, device=device, dtype=dtype)
-    with _SettingsNamedByFlags():
+    with _settings_named_by_flags():
         policy = enable(model, sparse, sampler=sampler)  # validates the settings before any compute
 
     chunks = []
@@ -335,7 +333,6 @@ def run_demo(args) -> dict:
 
     k_layers = sparse.informative_layers
     kept, ns = sparse.kept_per_frame, cfg.tokens_per_frame
-    flops_dense = dense_flops
     flops_sparse = chunk_flops(cfg, kept_per_frame=kept, full_steps=sparse.full_steps,
                                num_steps=sampler.num_steps, batch=args.batch)["total"]
     med_dense, med_sparse = statistics.median(dense_ms), statistics.median(sparse_ms)
@@ -353,7 +350,7 @@ def run_demo(args) -> dict:
         "layout_dense": policy.layout.describe(), "layout_sparse": policy.packed_layout.describe(),
         "dense_ms": med_dense, "sparse_ms": med_sparse, "speedup": med_dense / med_sparse,
         "dense_ms_all": dense_ms, "sparse_ms_all": sparse_ms,
-        "flops_dense": flops_dense, "flops_sparse": flops_sparse, "flops_pct": 100.0 * flops_sparse / flops_dense,
+        "flops_dense": dense_flops, "flops_sparse": flops_sparse, "flops_pct": 100.0 * flops_sparse / dense_flops,
         "action_rel_err": statistics.mean(act_err), "latent_rel_err": statistics.mean(lat_err),
         "cross_step_overlap": cross_step_overlap(diagnostic.step_scores, k_layers),
         "cross_frame_overlap": cross_frame_overlap(diagnostic.step_scores, k_layers),

@@ -204,16 +204,19 @@ class LayoutAttention:
                              f"kv heads {k.shape[1]}")
         if attn_mask is not None:
             self._check_model_mask(layer, attn_mask)
-        if scale is not None and self.spec is not None and self.spec.scale is not None \
-                and not math.isclose(float(scale), self.spec.softmax_scale, rel_tol=1e-6):
-            raise ValueError(f"attention site {layer}: the call's softmax scale {float(scale):.6g} differs from "
-                             f"the adapter's AttentionSpec.scale = {self.spec.softmax_scale:.6g}; the call's "
-                             "is the one the model computes with: make the spec say the same, or leave it None")
+        if scale is None:
+            scale = self.scale
+        else:
+            scale = float(scale)
+            if self.spec is not None and self.spec.scale is not None \
+                    and not math.isclose(scale, self.spec.softmax_scale, rel_tol=1e-6):
+                raise ValueError(f"attention site {layer}: the call's softmax scale {scale:.6g} differs from "
+                                 f"the adapter's AttentionSpec.scale = {self.spec.softmax_scale:.6g}; the call's "
+                                 "is the one the model computes with: make the spec say the same, or leave it None")
         if self.profiler is not None and q.dtype not in ops.FLOAT_DTYPES:  # fail here, naming the site
             raise TypeError(f"attention site {layer}: q is {ops.dtype_name(q.dtype)}, and Pilot's "
                             "scoring and packing kernels take float32, float16 or bfloat16: run the model in "
                             "one of those (say, model.float()) for sparse inference; dense inference takes any")
-        scale = self.scale if scale is None else float(scale)
         gqa = k.shape[1] != q.shape[1]
         outs = []
         for block in self.blocks:

@@ -73,6 +73,12 @@ def _checked_query_weights(w: torch.Tensor) -> torch.Tensor:
     return w
 
 
+def setting_value(v):
+    """A SparseConfig field's value as a comparable, hashable plain value: a
+    tensor (``query_weights``) by shape and values, anything else as it is."""
+    return ("tensor", tuple(v.shape), tuple(v.flatten().tolist())) if isinstance(v, torch.Tensor) else v
+
+
 @dataclass(frozen=True, eq=False)
 class SparseConfig:
     """How Pilot selects and reuses tokens (ALGORITHM.md sections 1-4).
@@ -187,9 +193,7 @@ class SparseConfig:
 
     def _key(self) -> tuple:
         """The settings as a tuple of plain values (a tensor by shape and values)."""
-        def plain(v):
-            return ("tensor", tuple(v.shape), tuple(v.flatten().tolist())) if isinstance(v, torch.Tensor) else v
-        return tuple(plain(getattr(self, f.name)) for f in fields(self))
+        return tuple(setting_value(getattr(self, f.name)) for f in fields(self))
 
     def __eq__(self, other) -> bool:
         if other.__class__ is not self.__class__:

@@ -40,7 +40,7 @@ import torch
 from .. import ops
 from ..adapters.base import TokenContext, WAMAdapter
 from .attention import LayoutAttention
-from .config import SparseConfig
+from .config import SparseConfig, setting_value
 from .graphs import StaticBuffers, StaticStep, TensorTree, WeightAddresses, compile_step, resolve_backend
 from .packing import PackPlan, check_context, pack_context
 from .profiling import ScoreProfiler
@@ -412,13 +412,6 @@ class ContextStep:
         return self._contexts[self._key].rebuild(tensors)
 
 
-def _same_setting(a, b) -> bool:
-    """Whether two values of a SparseConfig field are the same setting (tensors by value)."""
-    if isinstance(a, torch.Tensor) or isinstance(b, torch.Tensor):
-        return isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor) and torch.equal(a, b)
-    return a == b
-
-
 class StepRunner:
     """Runs steps with an execution backend, recording each step shape once.
 
@@ -609,7 +602,7 @@ class PilotEngine:
             raise TypeError(f"config must be a SparseConfig, got {type(new).__name__}")
         for f in dataclasses.fields(SparseConfig):
             a, b = getattr(self._config, f.name), getattr(new, f.name)
-            if f.name not in self.MUTABLE_CONFIG_FIELDS and not _same_setting(a, b):
+            if f.name not in self.MUTABLE_CONFIG_FIELDS and setting_value(a) != setting_value(b):
                 raise ValueError(f"SparseConfig.{f.name} cannot change after enable() ({a!r} -> {b!r}): the "
                                  "engine's schedule, layouts and recorded steps are built from it; call enable() "
                                  f"again with the new config (only {', '.join(self.MUTABLE_CONFIG_FIELDS)} may change)")
