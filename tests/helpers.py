@@ -1,6 +1,8 @@
-"""Input factories and output poisoning shared by the op tests."""
+"""Input factories, output poisoning and a PNG reader shared by the tests."""
 
 import math
+import struct
+import zlib
 
 import torch
 
@@ -67,3 +69,26 @@ def materialised_scores64(inp):
 
 def to(inp, device):
     return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in inp.items()}
+
+
+def read_png(path):
+    """uint8 (H, W, 3) pixels of an 8-bit RGB, unfiltered PNG (what
+    ``heatmap.write_png`` writes), after checking its signature, every
+    chunk's CRC, the header and the image data's size."""
+    data = open(path, "rb").read()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    pos, chunks = 8, {}
+    while pos < len(data):
+        (n,) = struct.unpack(">I", data[pos:pos + 4])
+        kind, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + n]
+        (crc,) = struct.unpack(">I", data[pos + 8 + n:pos + 12 + n])
+        assert crc == zlib.crc32(kind + body) & 0xFFFFFFFF, kind
+        chunks[kind] = chunks.get(kind, b"") + body
+        pos += 12 + n
+    w, h, depth, colour, compression, filtering, interlace = struct.unpack(">IIBBBBB", chunks[b"IHDR"])
+    assert (depth, colour, compression, filtering, interlace) == (8, 2, 0, 0, 0) and chunks[b"IEND"] == b""
+    raw = torch.frombuffer(bytearray(zlib.decompress(chunks[b"IDAT"])), dtype=torch.uint8)
+    assert raw.numel() == h * (1 + 3 * w)
+    rows = raw.view(h, 1 + 3 * w)
+    assert bool((rows[:, 0] == 0).all()), "every row unfiltered"
+    return rows[:, 1:].reshape(h, w, 3).clone()

@@ -2,13 +2,12 @@
 
 import io
 import json
-import struct
 import subprocess
 import sys
-import zlib
 
 import pytest
 
+from helpers import read_png
 from sparse_wam_rt import cli
 
 KEYS = {"preset", "device", "dtype", "batch", "chunks", "num_steps", "guidance_scale", "full_steps", "core",
@@ -16,25 +15,6 @@ KEYS = {"preset", "device", "dtype", "batch", "chunks", "num_steps", "guidance_s
         "sequence_length_sparse", "queries_per_step_dense", "queries_per_step_sparse", "dense_ms", "sparse_ms",
         "speedup", "flops_dense", "flops_sparse", "flops_pct",
         "action_rel_err", "latent_rel_err", "cross_step_overlap", "cross_frame_overlap"}
-
-
-def read_png(path):
-    """(width, height, rows) after checking signature, chunk CRCs and the IDAT size."""
-    data = open(path, "rb").read()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, chunks = 8, {}
-    while pos < len(data):
-        (n,) = struct.unpack(">I", data[pos:pos + 4])
-        kind, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + n]
-        (crc,) = struct.unpack(">I", data[pos + 8 + n:pos + 12 + n])
-        assert crc == zlib.crc32(kind + body) & 0xFFFFFFFF
-        chunks[kind] = chunks.get(kind, b"") + body
-        pos += 12 + n
-    w, h, depth, colour = struct.unpack(">IIBB", chunks[b"IHDR"][:10])
-    assert (depth, colour) == (8, 2) and b"IEND" in chunks
-    raw = zlib.decompress(chunks[b"IDAT"])
-    assert len(raw) == h * (1 + 3 * w)
-    return w, h, raw
 
 
 def test_demo_on_tiny_writes_json_and_heatmap(tmp_path, capsys):
@@ -53,7 +33,7 @@ def test_demo_on_tiny_writes_json_and_heatmap(tmp_path, capsys):
     assert r["queries_per_step_sparse"] == r["sequence_length_sparse"]  # tiny caches no clean keys
     assert 0 < r["flops_pct"] < 100 and r["speedup"] > 0 and 0 < r["action_rel_err"] < 1
     assert 0 < r["cross_step_overlap"] <= 1 and 0 < r["cross_frame_overlap"] <= 1
-    w, h, _ = read_png(out_png)
+    w, h = read_png(out_png).shape[1::-1]
     cell, gap = 12, 6  # two views of 6x8 tokens side by side, two frames stacked
     assert (w, h) == (16 * cell + gap, 2 * 6 * cell + gap)
 

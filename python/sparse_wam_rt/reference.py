@@ -38,6 +38,7 @@ __all__ = [
     "scatter_merge",
     "scatter_merge_",
     "topk_indices",
+    "sanitised_scores",
 ]
 
 
@@ -131,7 +132,10 @@ def action_future_scores(
     return weighted.sum(dim=(1, 3)) / Nh
 
 
-def _sanitise(scores: torch.Tensor) -> torch.Tensor:
+def sanitised_scores(scores: torch.Tensor) -> torch.Tensor:
+    """float64 copy of ``scores`` (any shape) with every negative or non-finite
+    entry set to 0: the scores that selection, its measures and the heatmaps
+    work on (see "Conventions" above)."""
     s = scores.double()
     return torch.where(torch.isfinite(s) & (s > 0), s, torch.zeros_like(s))
 
@@ -148,7 +152,7 @@ def _ordered_sum(x: torch.Tensor, dim: int) -> torch.Tensor:
 
 def _layer_quality64(scores: torch.Tensor):
     """(R, E, Q) in float64 from sanitised scores (..., L, F, Ns)."""
-    s = _sanitise(scores)
+    s = sanitised_scores(scores)
     F, Ns = s.shape[-2], s.shape[-1]
     mass = _ordered_sum(s, -1)  # (..., F)
     R = _ordered_sum(mass, -1) / F
@@ -216,7 +220,7 @@ def select_tokens(
             f"got core={core}, anchors={anchors}, informative_layers={informative_layers}")
     device, scores = scores.device, scores.detach().cpu()  # a plain per-sample loop: CPU
     _, _, Q_all = _layer_quality64(scores)
-    s_all = _sanitise(scores)
+    s_all = sanitised_scores(scores)
     out = torch.empty(B, F, core + anchors, dtype=torch.int64)
     for b in range(B):
         s, q = s_all[b], Q_all[b]

@@ -29,8 +29,7 @@ def core_score_maps(scores: torch.Tensor, informative_layers: int) -> torch.Tens
     layers of largest quality (ties: lower layer); the plain mean over them
     if their qualities sum to 0. Negative or non-finite scores count as 0.
     """
-    s = scores.double()
-    s = torch.where(torch.isfinite(s) & (s > 0), s, torch.zeros_like(s))
+    s = reference.sanitised_scores(scores)
     _, _, q = ops.layer_quality(scores)
     q = q.double()
     maps = []
