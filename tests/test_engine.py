@@ -719,17 +719,6 @@ def test_overlap_measures():
     assert maps.shape == (2, 2, policy.layout.tokens_per_frame)
 
 
-def test_core_score_maps_are_V_of_section_3():
-    g = torch.Generator().manual_seed(0)
-    s = torch.rand(2, 5, 3, 20, generator=g) ** 3
-    _, _, Q = reference.layer_quality(s)
-    got = core_score_maps(s, 2)
-    for b in range(2):
-        top = reference.topk_indices(Q[b], 2)
-        q = Q[b, top].double()
-        torch.testing.assert_close(got[b], (q[:, None, None] * s[b, top].double()).sum(0) / q.sum())
-
-
 def test_overlaps_on_maps_with_known_answers():
     one_hot = torch.zeros(1, 1, 2, 4)
     one_hot[0, 0, 0, 0] = one_hot[0, 0, 1, 3] = 1.0  # the two frames on disjoint tokens

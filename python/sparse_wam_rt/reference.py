@@ -26,6 +26,7 @@ Conventions shared by all implementations
 from __future__ import annotations
 
 import math
+import numbers
 
 import torch
 
@@ -39,6 +40,7 @@ __all__ = [
     "scatter_merge_",
     "topk_indices",
     "sanitised_scores",
+    "core_score_maps",
 ]
 
 
@@ -193,6 +195,37 @@ def _weighted_layer_mean(s: torch.Tensor, q: torch.Tensor, layers: torch.Tensor)
     return _ordered_sum(s_sel, 0) / len(layers)
 
 
+def _core_map(s: torch.Tensor, q: torch.Tensor, informative_layers: int) -> torch.Tensor:
+    """V (F, Ns) of one sample from its sanitised scores s (L, F, Ns) and float64 Q (L,)."""
+    return _weighted_layer_mean(s, q, topk_indices(q, min(informative_layers, s.shape[0])))
+
+
+def _check_informative_layers(informative_layers) -> None:
+    if not isinstance(informative_layers, numbers.Integral) or isinstance(informative_layers, bool):
+        raise TypeError(f"informative_layers must be an integer, got {type(informative_layers).__name__}")
+
+
+def core_score_maps(scores: torch.Tensor, informative_layers: int = 6) -> torch.Tensor:
+    """V (section 3), the map that each frame's core tokens are ranked by.
+
+    Args:
+        scores: (B, L, F, Ns) per-layer scores, any floating dtype and device.
+        informative_layers: K_layer >= 1 (all layers where it is >= L).
+    Returns:
+        float64 (B, F, Ns) on the scores' device: per sample, the Q-weighted
+        mean of the sanitised scores over its K_layer layers of largest
+        quality (float64 Q, ties to the lower layer; the plain mean where
+        their Qs sum to 0), exactly as ``select_tokens`` computes it.
+    """
+    _check_informative_layers(informative_layers)
+    _expect(scores.dim() == 4, f"scores must have shape (B, L, F, Ns), got {tuple(scores.shape)}")
+    _expect(informative_layers >= 1, f"informative_layers must be >= 1, got {informative_layers}")
+    device, scores = scores.device, scores.detach().cpu()
+    _, _, Q = _layer_quality64(scores)
+    s = sanitised_scores(scores)
+    return torch.stack([_core_map(s[b], Q[b], informative_layers) for b in range(s.shape[0])]).to(device)
+
+
 def select_tokens(
     scores: torch.Tensor,
     *,
@@ -213,6 +246,7 @@ def select_tokens(
     Returns:
         int64 (B, F, core + anchors): each frame's kept positions, ascending.
     """
+    _check_informative_layers(informative_layers)
     _expect(scores.dim() == 4, f"scores must have shape (B, L, F, Ns), got {tuple(scores.shape)}")
     B, L, F, Ns = scores.shape
     _expect(min(core, anchors) >= 0 and informative_layers >= 1 and core + anchors <= Ns,
@@ -224,8 +258,7 @@ def select_tokens(
     out = torch.empty(B, F, core + anchors, dtype=torch.int64)
     for b in range(B):
         s, q = s_all[b], Q_all[b]
-        core_layers = topk_indices(q, min(informative_layers, L))
-        V = _weighted_layer_mean(s, q, core_layers)  # (F, Ns)
+        V = _core_map(s, q, informative_layers)  # (F, Ns)
         V_all = _weighted_layer_mean(s, q, torch.arange(L))  # (F, Ns)
 
         # Common candidate pool, then each frame's core tokens inside it.
