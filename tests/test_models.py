@@ -8,7 +8,7 @@ from sparse_wam_rt.adapters import JointWAMAdapter
 from sparse_wam_rt.models import (JointWAM, WAMConfig, WAMInputs, build_model, chunk_flops, example_inputs,
                                   forward_flops, get_preset, prepare_flops, scaled_down)
 from sparse_wam_rt.models.flops import attention_pairs, scoring_flops
-from sparse_wam_rt.models.rope import apply_rope, rope_angles_1d, rope_factors, rope_table, rotate
+from sparse_wam_rt.models.rope import apply_rope, rope_angles_1d, rope_angles_3d, rope_factors, rope_table, rotate
 from sparse_wam_rt.models.wam import Modulation
 from sparse_wam_rt.pilot import SparseConfig, enable
 from sparse_wam_rt.pilot.attention import attention_pairs as layout_pairs
@@ -269,6 +269,77 @@ def test_invalid_model_configs_raise_clear_errors():
         model.prepare(WAMInputs(torch.randn(1, 96, 16), torch.ones(1, 8, 32, dtype=torch.bool)))
 
 
+
+@pytest.mark.parametrize("field,value,match", [
+    ("mixture_of_transformers", "no", "mixture_of_transformers must be a bool"),
+    ("text_tokens", 8.5, "text_tokens must be a non-negative int, got 8.5"),
+    ("text_tokens", True, "text_tokens must be a non-negative int, got True"),
+    ("text_dim", 32.5, "text_dim must be a non-negative int"),
+    ("frame_grid", ((6.9, 8),), r"frame_grid must be \(\(rows, cols\), ...\) with positive int sizes"),
+    ("frame_grid", (6, 8), "frame_grid must be"),
+    ("frame_grid", ((6, 8, 2),), "frame_grid must be"),
+    ("frame_grid", (), "frame_grid must be"),
+    ("rope_theta", 0.0, "rope_theta must be a finite number > 0, got 0.0"),
+    ("rope_theta", -1.0, "rope_theta must be a finite number > 0"),
+    ("guidance_scale", "x", "guidance_scale must be a finite number, got 'x'"),
+    ("guidance_scale", float("nan"), "guidance_scale must be a finite number"),
+    ("shift", float("inf"), "shift must be a finite number > 0"),
+])
+def test_config_fields_of_the_wrong_kind_are_refused(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        get_preset("tiny").replace(**{field: value})
+
+
+def test_model_helpers_check_their_arguments():
+    with pytest.raises(TypeError, match="a preset name or a WAMConfig, got int"):
+        build_model(123)
+    with pytest.raises(TypeError, match="a preset name must be a str, got list"):
+        get_preset(["tiny"])
+    with pytest.raises(ValueError, match="seed must be an int >= 0, got 1.7"):
+        build_model("tiny", seed=1.7)
+    with pytest.raises(ValueError, match="grid_factor must be an int >= 1, got 0"):
+        scaled_down("tiny", grid_factor=0)
+    with pytest.raises(ValueError, match="batch must be an int >= 0, got -1"):
+        example_inputs(get_preset("tiny"), -1)
+    by_name = example_inputs("tiny", 2, generator=torch.Generator().manual_seed(0))
+    by_config = example_inputs(get_preset("tiny"), 2, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(by_name.observation, by_config.observation) and torch.equal(by_name.text, by_config.text)
+
+
+def test_step_inputs_of_the_wrong_shape_are_named():
+    model = build_model("tiny")
+    cfg = model.config
+    n, C, H, A = cfg.future_frames * cfg.tokens_per_frame, cfg.latent_channels, cfg.action_horizon, cfg.action_dim
+    inputs = example_inputs(cfg, 2)
+    cases = [
+        ((torch.randn(1, n, C), torch.randn(1, H, A), 0.5), r"x_future must be \(2, F\*Ns', 16\)"),
+        ((torch.randn(2, n - 1, C), torch.randn(2, H, A), 0.5), "Ns' >= 1 tokens a frame, got \\(2, 191, 16\\)"),
+        ((torch.randn(2, n, C + 1), torch.randn(2, H, A), 0.5), "x_future must be"),
+        ((torch.randn(2, n, C), torch.randn(2, H + 1, A), 0.5), r"x_action must be \(2, 16, 4\), got \(2, 17, 4\)"),
+        ((torch.randn(2, n, C), torch.randn(2, H, A), torch.rand(3)), r"sigma must be a scalar or \(2,\)"),
+    ]
+    with torch.no_grad():
+        for args, match in cases:
+            with pytest.raises(ValueError, match=match):
+                model(inputs, *args)
+        v_future, v_action = model(inputs, torch.randn(2, n, C), torch.randn(2, H, A), torch.rand(2))
+    assert v_future.shape == (2, n, C) and v_action.shape == (2, H, A)
+
+
+def test_rope_keeps_the_input_dtype_and_checks_shapes():
+    x = torch.randn(1, 4, 2, 6, dtype=torch.bfloat16)
+    table = rope_table(rope_angles_1d(torch.arange(4), 6))[None]  # float32
+    out = apply_rope(x, table)
+    assert out.dtype == torch.bfloat16
+    torch.testing.assert_close(out, apply_rope(x.float(), table).to(torch.bfloat16), rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"positions must be \(N,\)"):
+        rope_angles_1d(torch.arange(4)[:, None], 12)
+    with pytest.raises(ValueError, match=r"positions must be \(N, 3\)"):
+        rope_angles_3d(torch.zeros(5, 2), 12)
+    with pytest.raises(ValueError, match="head_dim must be an even int >= 6, got 7"):
+        rope_angles_3d(torch.zeros(5, 3), 7)
+
+
 # -- FLOP counter ----------------------------------------------------------------
 
 @pytest.mark.parametrize("name", ["tiny", "fastwam-joint", "cosmos3-edge"])
@@ -296,6 +367,39 @@ def test_attention_counts_only_visible_pairs(name):
     packed = layout.with_tokens_per_frame(3)
     assert attention_pairs(cfg, 3) == int(packed.visibility_mask().sum())
     assert forward_flops(cfg).parts["attention"] == 4 * cfg.num_layers * attention_pairs(cfg) * cfg.num_heads * cfg.head_dim
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(kept_per_frame=24, full_steps=(0, 1, 2, 3, -1)), "full_steps must be non-negative ints including step 0"),
+    (dict(kept_per_frame=24, full_steps=(1,)), "including step 0"),
+    (dict(kept_per_frame=24, full_steps=(0.5,)), "full_steps must be"),
+    (dict(kept_per_frame=24, full_steps=0), "full_steps must be a sequence"),
+    (dict(kept_per_frame=0), "kept_per_frame must be an int >= 1, got 0"),
+    (dict(kept_per_frame=97), "kept_per_frame must be <= Ns = 96, got 97"),
+    (dict(batch=-1), "batch must be an int >= 0, got -1"),
+    (dict(num_steps=2.5), "num_steps must be an int >= 1, got 2.5"),
+    (dict(guidance_scale="x"), "guidance_scale must be a finite number"),
+])
+def test_chunk_flops_refuse_what_no_chunk_runs(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        chunk_flops(get_preset("tiny"), **kwargs)
+
+
+def test_flop_helpers_check_their_counts():
+    cfg = get_preset("tiny")
+    with pytest.raises(ValueError, match="tokens_per_frame must be an int >= 1, got -10"):
+        forward_flops(cfg, tokens_per_frame=-10)
+    with pytest.raises(ValueError, match="batch must be an int >= 0, got 1.5"):
+        forward_flops(cfg, batch=1.5)
+    with pytest.raises(ValueError, match="factor must be an int >= 0, got 0.5"):
+        forward_flops(cfg).scaled(0.5)
+    with pytest.raises(ValueError, match="guidance_scale=3.0 needs text conditioning"):
+        chunk_flops(cfg.replace(text_mode="none", text_tokens=0, text_dim=0, guidance_scale=1.0), guidance_scale=3.0)
+    for queries in (("bogus",), "obs"):
+        with pytest.raises(ValueError, match="queries must be a tuple of segment names"):
+            attention_pairs(cfg, queries=queries)
+    # Full steps past the last step are ignored, as the engine's schedule ignores them.
+    assert chunk_flops(cfg, kept_per_frame=24, full_steps=(0, 99)) == chunk_flops(cfg, kept_per_frame=24)
 
 
 def test_chunk_flops_dense_and_sparse():

@@ -17,11 +17,29 @@ is not counted: on CUDA the flash kernel returns it for free.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field
 
 from .wam import WAMConfig
 
 __all__ = ["FlopCount", "forward_flops", "prepare_flops", "scoring_flops", "chunk_flops", "attention_pairs"]
+
+
+def _count(name: str, v, minimum: int) -> int:
+    """``v`` as an int >= ``minimum``, else a ValueError naming the argument."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {v!r}")
+    return int(v)
+
+
+def _tokens_per_frame(cfg: WAMConfig, tokens_per_frame, name: str = "tokens_per_frame") -> int:
+    """Ns by default, else a packed count in [1, Ns]."""
+    if tokens_per_frame is None:
+        return cfg.tokens_per_frame
+    ns = _count(name, tokens_per_frame, 1)
+    if ns > cfg.tokens_per_frame:
+        raise ValueError(f"{name} must be <= Ns = {cfg.tokens_per_frame}, got {ns}")
+    return ns
 
 
 @dataclass
@@ -40,7 +58,8 @@ class FlopCount:
         self.parts[part] = self.parts.get(part, 0) + int(flops)
 
     def scaled(self, factor: int) -> "FlopCount":
-        """Every part times ``factor`` (e.g. batch rows)."""
+        """Every part times ``factor`` (an int >= 0, e.g. batch rows)."""
+        factor = _count("factor", factor, 0)
         return FlopCount({k: v * factor for k, v in self.parts.items()})
 
 
@@ -48,9 +67,11 @@ def attention_pairs(cfg: WAMConfig, tokens_per_frame: int | None = None, *,
                     queries: tuple[str, ...] | None = None) -> int:
     """Query-key pairs per head of one joint attention of a step (the cached
     segments run no queries), or of the query segments ``queries``."""
-    lengths = dict(cfg.segments(tokens_per_frame))
+    lengths = dict(cfg.segments(_tokens_per_frame(cfg, tokens_per_frame)))
     if queries is None:
         queries = tuple(n for n in lengths if n not in cfg.cached_segments)
+    elif isinstance(queries, str) or not all(isinstance(q, str) and q in lengths for q in queries):
+        raise ValueError(f"queries must be a tuple of segment names among {tuple(lengths)}, got {queries!r}")
     vis = cfg.visibility()
     return sum(lengths[q] * sum(lengths[k] for k in vis[q]) for q in queries)
 
@@ -83,7 +104,8 @@ def forward_flops(cfg: WAMConfig, *, tokens_per_frame: int | None = None, batch:
     Args:
         tokens_per_frame: Ns (dense, default) or Kc + Ks (packed).
     """
-    ns = cfg.tokens_per_frame if tokens_per_frame is None else tokens_per_frame
+    ns = _tokens_per_frame(cfg, tokens_per_frame)
+    batch = _count("batch", batch, 0)
     n_fut, H = cfg.future_frames * ns, cfg.action_horizon
     nh, d = cfg.num_heads, cfg.head_dim
     dv, da = cfg.video_hidden, cfg.action_hidden
@@ -102,6 +124,7 @@ def forward_flops(cfg: WAMConfig, *, tokens_per_frame: int | None = None, batch:
 
 def prepare_flops(cfg: WAMConfig, *, batch: int = 1) -> FlopCount:
     """``JointWAM.prepare`` over ``batch`` rows (all guidance branches)."""
+    batch = _count("batch", batch, 0)
     c = FlopCount()
     c.add("embed", 2 * cfg.tokens_per_frame * cfg.latent_channels * cfg.video_hidden)
     if cfg.text_mode == "prefix":
@@ -125,6 +148,7 @@ def prepare_flops(cfg: WAMConfig, *, batch: int = 1) -> FlopCount:
 
 def scoring_flops(cfg: WAMConfig, *, batch: int = 1) -> int:
     """Profiler matmuls of one full step: every layer, conditional branch."""
+    batch = _count("batch", batch, 0)
     return (cfg.num_layers * 2 * cfg.num_heads * cfg.action_horizon * cfg.tokens_per_frame * cfg.head_dim
             * batch)
 
@@ -134,16 +158,32 @@ def chunk_flops(cfg: WAMConfig, *, kept_per_frame: int | None = None, full_steps
     """FLOPs of one action chunk.
 
     Args:
-        kept_per_frame: Kc + Ks for Sparse-WAM; ``None`` for the dense chunk.
-        full_steps: steps that run dense (sparse chunk only).
-        num_steps, guidance_scale: default to the config's sampler settings.
+        kept_per_frame: Kc + Ks (1..Ns) for Sparse-WAM; ``None`` for the dense chunk.
+        full_steps: steps that run dense (sparse chunk only): non-negative
+            ints including 0, as ``SparseConfig.full_steps``; those past the
+            last step are ignored, as the engine ignores them.
+        num_steps, guidance_scale: default to the config's sampler settings
+            (a guidance scale other than 1 runs two rows per sample).
         batch: B samples.
 
     Returns:
         ``{"prepare", "forward", "scoring", "total"}`` in FLOPs.
     """
-    steps = cfg.num_steps if num_steps is None else num_steps
+    steps = cfg.num_steps if num_steps is None else _count("num_steps", num_steps, 1)
+    batch = _count("batch", batch, 0)
     w = cfg.guidance_scale if guidance_scale is None else guidance_scale
+    if isinstance(w, bool) or not isinstance(w, numbers.Real) or w != w or abs(w) == float("inf"):
+        raise ValueError(f"guidance_scale must be a finite number, got {guidance_scale!r}")
+    if w != 1.0 and cfg.text_mode == "none":
+        raise ValueError(f"guidance_scale={w} needs text conditioning to drop; {cfg.name} has none")
+    if kept_per_frame is not None:
+        kept_per_frame = _tokens_per_frame(cfg, kept_per_frame, "kept_per_frame")
+        if isinstance(full_steps, (str, bytes)) or not hasattr(full_steps, "__iter__"):
+            raise ValueError(f"full_steps must be a sequence of step indices, e.g. (0,), got {full_steps!r}")
+        full_steps = tuple(full_steps)
+        if any(isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0 for k in full_steps) \
+                or 0 not in full_steps:
+            raise ValueError(f"full_steps must be non-negative ints including step 0, got {full_steps!r}")
     rows = batch * (1 if w == 1.0 else 2)
     prep = prepare_flops(cfg, batch=rows).total
     dense = forward_flops(cfg, batch=rows).total

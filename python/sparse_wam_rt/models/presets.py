@@ -8,6 +8,8 @@ ratio, mask, text mode, guidance, F, H and G, number of camera views).
 
 from __future__ import annotations
 
+import numbers
+
 import torch
 
 from .wam import JointWAM, WAMConfig, WAMInputs
@@ -74,9 +76,26 @@ def preset_names() -> tuple[str, ...]:
 
 def get_preset(name: str) -> WAMConfig:
     """The :class:`WAMConfig` of a preset; a clear error for an unknown name."""
+    if not isinstance(name, str):
+        raise TypeError(f"a preset name must be a str, got {type(name).__name__} {name!r}")
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; expected one of {list(PRESETS)}")
     return PRESETS[name]
+
+
+def _config_of(preset) -> WAMConfig:
+    """A preset name's config, or the config itself."""
+    if isinstance(preset, WAMConfig):
+        return preset
+    if isinstance(preset, str):
+        return get_preset(preset)
+    raise TypeError(f"expected a preset name or a WAMConfig, got {type(preset).__name__}")
+
+
+def _int_arg(name: str, v, minimum: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {v!r}")
+    return int(v)
 
 
 def build_model(preset: str | WAMConfig, *, seed: int = 0, device=None, dtype=None) -> JointWAM:
@@ -88,7 +107,8 @@ def build_model(preset: str | WAMConfig, *, seed: int = 0, device=None, dtype=No
     then moved into one allocation per dtype (:func:`_compact`), as a
     checkpoint loaded in ``dtype`` would lie.
     """
-    config = get_preset(preset) if isinstance(preset, str) else preset
+    config = _config_of(preset)
+    seed = _int_arg("seed", seed, 0)
     device = torch.device(device) if device is not None else torch.device("cpu")
     devices = [device.index or 0] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices, device_type=device.type if devices else "cuda"):
@@ -141,11 +161,13 @@ def scaled_down(preset: str | WAMConfig, *, num_layers: int = 2, hidden: int = 6
 
     Kept: MoT or not, GQA ratio Nh/Nkv, attention mask, clean K/V caching,
     text mode, guidance, F, H (hence G), camera views, FFN activation, sampler. Reduced: layers,
-    hidden sizes (the action expert keeps its ratio to the video expert),
-    head dim, tokens per view (each side divided by ``grid_factor``, at
-    least 2), text length and width.
+    hidden sizes (with MoT the action expert keeps its ratio to the video
+    expert, but is at least 16 wide), head dim, tokens per view (each side
+    divided by ``grid_factor`` >= 1, rounded up, at least 2), text length and
+    width (16). Set: latent channels 8, action dim 4, FFNs twice the hidden size.
     """
-    cfg = get_preset(preset) if isinstance(preset, str) else preset
+    cfg = _config_of(preset)
+    grid_factor = _int_arg("grid_factor", grid_factor, 1)
     ratio = cfg.num_heads // cfg.num_kv_heads
     kv_heads = max(1, 4 // ratio)
     action_hidden = hidden if not cfg.mixture_of_transformers else max(16, hidden * cfg.action_hidden // cfg.video_hidden)
@@ -160,14 +182,17 @@ def scaled_down(preset: str | WAMConfig, *, num_layers: int = 2, hidden: int = 6
         notes=f"scaled-down copy of {cfg.name} for CPU tests")
 
 
-def example_inputs(config: WAMConfig, batch: int = 1, *, generator: torch.Generator | None = None,
+def example_inputs(config: str | WAMConfig, batch: int = 1, *, generator: torch.Generator | None = None,
                    device=None) -> WAMInputs:
-    """Random conditions: observation (B, Ns, C) and, if used, text (B, T, text_dim).
+    """Random conditions: observation (B, Ns, C) and, if used, text (B, T, text_dim),
+    for a preset's name or a config, batch B >= 0.
 
     Drawn on the CPU from ``generator`` (torch's global generator when None,
     so pass a seeded one for repeatable inputs), then moved to ``device``
     (float32).
     """
+    config = _config_of(config)
+    batch = _int_arg("batch", batch, 0)
     obs = torch.randn(batch, config.tokens_per_frame, config.latent_channels, generator=generator)
     text = None
     if config.text_mode != "none":

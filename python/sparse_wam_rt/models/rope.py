@@ -25,6 +25,11 @@ def _ladder(pairs: int, theta: float) -> torch.Tensor:
     return theta ** (-torch.arange(pairs, dtype=torch.float64) / pairs)
 
 
+def _check_head_dim(head_dim, least: int) -> None:
+    if isinstance(head_dim, bool) or not isinstance(head_dim, int) or head_dim < least or head_dim % 2:
+        raise ValueError(f"head_dim must be an even int >= {least}, got {head_dim!r}")
+
+
 def video_positions(frame_grid, frames: int, first_frame: int = 0) -> torch.Tensor:
     """(t, row, col) positions of ``frames`` latent frames, frame-major.
 
@@ -43,7 +48,10 @@ def video_positions(frame_grid, frames: int, first_frame: int = 0) -> torch.Tens
 
 
 def rope_angles_3d(positions: torch.Tensor, head_dim: int, theta: float = 10000.0) -> torch.Tensor:
-    """Angles (N, d/2) float64 for (t, row, col) positions (N, 3)."""
+    """Angles (N, d/2) float64 for (t, row, col) positions (N, 3); d even, >= 6."""
+    if positions.dim() != 2 or positions.shape[1] != 3:
+        raise ValueError(f"rope_angles_3d: positions must be (N, 3), got {tuple(positions.shape)}")
+    _check_head_dim(head_dim, 6)
     pairs = head_dim // 2
     spatial = pairs // 3
     sections = (pairs - 2 * spatial, spatial, spatial)
@@ -52,7 +60,10 @@ def rope_angles_3d(positions: torch.Tensor, head_dim: int, theta: float = 10000.
 
 
 def rope_angles_1d(positions: torch.Tensor, head_dim: int, theta: float = 10000.0) -> torch.Tensor:
-    """Angles (N, d/2) float64 for 1D positions (N,)."""
+    """Angles (N, d/2) float64 for 1D positions (N,); d even, >= 2."""
+    if positions.dim() != 1:
+        raise ValueError(f"rope_angles_1d: positions must be (N,), got {tuple(positions.shape)}")
+    _check_head_dim(head_dim, 2)
     return positions.double()[:, None] * _ladder(head_dim // 2, theta)[None]
 
 
@@ -82,7 +93,8 @@ def rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tenso
                          f"got {tuple(cos.shape)}")
     half = x.shape[-1] // 2
     rotated = torch.cat([x[..., half:], x[..., :half]], dim=-1)
-    return torch.addcmul(x * cos, rotated, sin)
+    # A table in another dtype would promote the result; the contract is x's dtype.
+    return torch.addcmul(x * cos, rotated, sin).to(x.dtype)
 
 
 def apply_rope(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:

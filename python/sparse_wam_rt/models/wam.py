@@ -52,6 +52,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+import numbers
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
@@ -129,10 +130,25 @@ class WAMConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"WAMConfig.{name} must be a positive int, got {v!r}")
-        grid = tuple((int(r), int(c)) for r, c in self.frame_grid)
-        if not grid or any(r < 1 or c < 1 for r, c in grid):
-            raise ValueError(f"WAMConfig.frame_grid must be ((rows, cols), ...) with positive sizes, got {self.frame_grid}")
-        object.__setattr__(self, "frame_grid", grid)
+        for name in ("text_tokens", "text_dim"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"WAMConfig.{name} must be a non-negative int, got {v!r}")
+        try:
+            grid = tuple((r, c) for r, c in self.frame_grid)
+        except (TypeError, ValueError):
+            grid = None
+        if not grid or any(isinstance(x, bool) or not isinstance(x, numbers.Integral) or x < 1
+                           for view in grid for x in view):
+            raise ValueError(f"WAMConfig.frame_grid must be ((rows, cols), ...) with positive int sizes, "
+                             f"got {self.frame_grid!r}")
+        object.__setattr__(self, "frame_grid", tuple((int(r), int(c)) for r, c in grid))
+        for name, positive in (("rope_theta", True), ("shift", True), ("guidance_scale", False)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v) or (positive and v <= 0):
+                raise ValueError(f"WAMConfig.{name} must be a finite number{' > 0' if positive else ''}, got {v!r}")
+        if not isinstance(self.mixture_of_transformers, bool):
+            raise ValueError(f"WAMConfig.mixture_of_transformers must be a bool, got {self.mixture_of_transformers!r}")
         if self.num_heads % self.num_kv_heads:
             raise ValueError(f"WAMConfig: num_heads={self.num_heads} must be a multiple of "
                              f"num_kv_heads={self.num_kv_heads}")
@@ -160,8 +176,6 @@ class WAMConfig:
         if self.guidance_scale != 1.0 and self.text_mode == "none":
             raise ValueError(f"WAMConfig: guidance_scale={self.guidance_scale} needs text conditioning to drop "
                              "(text_mode 'cross' or 'prefix')")
-        if not self.shift > 0:
-            raise ValueError(f"WAMConfig.shift must be > 0, got {self.shift}")
 
     @property
     def tokens_per_frame(self) -> int:
@@ -637,6 +651,7 @@ class JointWAM(nn.Module):
         if ctx.observation is None and ctx.clean_kv is None:
             raise ValueError("WAMContext.observation is None but the context caches no keys and values "
                              "(clean_kv is None): build the context with this model's prepare()")
+        self._check_step_inputs(B, x_future, x_action, sigma)
         clean = [t for t in (ctx.text_prefix, ctx.observation) if t is not None]
         n_clean = sum(t.shape[1] for t in clean)
         future = self.patch_embed(x_future.to(dtype))
@@ -673,6 +688,26 @@ class JointWAM(nn.Module):
             video_out, action_out = outs[0][:, :n_video], outs[0][:, n_video:]
         v_future = self.video_head(video_out[:, n_video - n_future:])
         return v_future, self.action_head(action_out)
+
+    def _check_step_inputs(self, B: int, x_future, x_action, sigma) -> None:
+        """Shapes of a step's noisy inputs against the context's B' rows and the
+        config (host-side shape reads only: free under graphs and compile)."""
+        cfg = self.config
+        F_, C, H, A = cfg.future_frames, cfg.latent_channels, cfg.action_horizon, cfg.action_dim
+        for name, x, want in (("x_future", x_future, f"({B}, F*Ns', {C}) with F = {F_}"),
+                              ("x_action", x_action, f"({B}, {H}, {A})")):
+            if not isinstance(x, torch.Tensor):
+                raise TypeError(f"JointWAM: {name} must be a tensor, got {type(x).__name__}")
+            if x.dim() != 3 or x.shape[0] != B:
+                raise ValueError(f"JointWAM: {name} must be {want} (B' = the context's rows), got {tuple(x.shape)}")
+        n_fut = x_future.shape[1]
+        if x_future.shape[2] != C or n_fut < F_ or n_fut % F_:
+            raise ValueError(f"JointWAM: x_future must be ({B}, F*Ns', {C}) with F = {F_} and Ns' >= 1 tokens a "
+                             f"frame, got {tuple(x_future.shape)}")
+        if tuple(x_action.shape[1:]) != (H, A):
+            raise ValueError(f"JointWAM: x_action must be ({B}, {H}, {A}), got {tuple(x_action.shape)}")
+        if isinstance(sigma, torch.Tensor) and sigma.numel() not in (1, B):
+            raise ValueError(f"JointWAM: sigma must be a scalar or ({B},), got shape {tuple(sigma.shape)}")
 
     def forward(self, inputs: WAMInputs, x_future, x_action, sigma):
         """Dense forward (conditional branch) with the model's own attention."""
