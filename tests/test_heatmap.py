@@ -143,9 +143,9 @@ def test_write_png_refuses_bad_images(tmp_path, rgb, error, match):
     (dict(frame_grid=((2.5, 6),)), ValueError, "positive integers"),
     (dict(frame_grid=(3, 4)), TypeError, r"\(\(rows, cols\), ...\)"),
     (dict(frame_grid=()), ValueError, "positive integers"),
-    (dict(cell=0), ValueError, "cell must be an integer >= 1, got 0"),
-    (dict(cell=2.0), ValueError, "cell must be an integer >= 1"),
-    (dict(gap=-1), ValueError, "gap must be an integer >= 0, got -1"),
+    (dict(cell=0), ValueError, "cell must be >= 1, got 0"),
+    (dict(cell=2.0), TypeError, "cell must be an int, got float 2.0"),
+    (dict(gap=-1), ValueError, "gap must be >= 0, got -1"),
 ])
 def test_heatmap_refuses_bad_arguments(kwargs, error, match):
     args = dict(score_maps=torch.rand(2, 12), selection=torch.tensor([[0, 5], [11, 3]]), frame_grid=((3, 4),))

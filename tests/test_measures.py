@@ -68,8 +68,8 @@ def test_core_score_maps_against_a_hand_formula():
 @pytest.mark.parametrize("k,error,match", [
     (0, ValueError, "informative_layers( must be >= 1, got |=)0"),
     (-1, ValueError, "informative_layers( must be >= 1, got |=)-1"),
-    (2.5, TypeError, "informative_layers must be an integer, got float"),
-    (True, TypeError, "informative_layers must be an integer, got bool"),
+    (2.5, TypeError, "informative_layers must be an int, got float 2.5"),
+    (True, TypeError, "informative_layers must be an int, got bool True"),
 ])
 def test_informative_layers_is_checked(k, error, match):
     s = torch.rand(2, 4, 3, 8)
@@ -135,10 +135,10 @@ def test_timing_arguments_are_checked():
     assert out == 7 and ms >= 0 and calls == [1]
     median, samples = timing.median_ms(lambda: calls.append(1), "cpu", warmup=2, runs=3)
     assert len(samples) == 3 and median == sorted(samples)[1] and len(calls) == 1 + 5
-    for kwargs, match in ((dict(warmup=0, runs=0), "runs must be an integer >= 1, got 0"),
-                          (dict(warmup=-1, runs=2), "warmup must be an integer >= 0, got -1"),
-                          (dict(warmup=0, runs=2.0), "runs must be an integer >= 1, got 2.0")):
-        with pytest.raises(ValueError, match=match):
+    for kwargs, error, match in ((dict(warmup=0, runs=0), ValueError, "runs must be >= 1, got 0"),
+                                 (dict(warmup=-1, runs=2), ValueError, "warmup must be >= 0, got -1"),
+                                 (dict(warmup=0, runs=2.0), TypeError, "runs must be an int, got float 2.0")):
+        with pytest.raises(error, match=match):
             timing.median_ms(lambda: None, "cpu", **kwargs)
     with pytest.raises(ValueError, match="'cpu' or 'cuda\\[:N\\]', got meta"):
         timing.timed(lambda: None, "meta")

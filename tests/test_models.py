@@ -295,11 +295,11 @@ def test_model_helpers_check_their_arguments():
         build_model(123)
     with pytest.raises(TypeError, match="a preset name must be a str, got list"):
         get_preset(["tiny"])
-    with pytest.raises(ValueError, match="seed must be an int >= 0, got 1.7"):
+    with pytest.raises(TypeError, match="seed must be an int, got float 1.7"):
         build_model("tiny", seed=1.7)
-    with pytest.raises(ValueError, match="grid_factor must be an int >= 1, got 0"):
+    with pytest.raises(ValueError, match="grid_factor must be >= 1, got 0"):
         scaled_down("tiny", grid_factor=0)
-    with pytest.raises(ValueError, match="batch must be an int >= 0, got -1"):
+    with pytest.raises(ValueError, match="batch must be >= 0, got -1"):
         example_inputs(get_preset("tiny"), -1)
     by_name = example_inputs("tiny", 2, generator=torch.Generator().manual_seed(0))
     by_config = example_inputs(get_preset("tiny"), 2, generator=torch.Generator().manual_seed(0))
@@ -369,29 +369,30 @@ def test_attention_counts_only_visible_pairs(name):
     assert forward_flops(cfg).parts["attention"] == 4 * cfg.num_layers * attention_pairs(cfg) * cfg.num_heads * cfg.head_dim
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(kept_per_frame=24, full_steps=(0, 1, 2, 3, -1)), "full_steps must be non-negative ints including step 0"),
-    (dict(kept_per_frame=24, full_steps=(1,)), "including step 0"),
-    (dict(kept_per_frame=24, full_steps=(0.5,)), "full_steps must be"),
-    (dict(kept_per_frame=24, full_steps=0), "full_steps must be a sequence"),
-    (dict(kept_per_frame=0), "kept_per_frame must be an int >= 1, got 0"),
-    (dict(kept_per_frame=97), "kept_per_frame must be <= Ns = 96, got 97"),
-    (dict(batch=-1), "batch must be an int >= 0, got -1"),
-    (dict(num_steps=2.5), "num_steps must be an int >= 1, got 2.5"),
-    (dict(guidance_scale="x"), "guidance_scale must be a finite number"),
+@pytest.mark.parametrize("kwargs,error,match", [
+    (dict(kept_per_frame=24, full_steps=(0, 1, 2, 3, -1)), ValueError,
+     "full_steps must be non-negative ints including step 0"),
+    (dict(kept_per_frame=24, full_steps=(1,)), ValueError, "including step 0"),
+    (dict(kept_per_frame=24, full_steps=(0.5,)), ValueError, "full_steps must be"),
+    (dict(kept_per_frame=24, full_steps=0), ValueError, "full_steps must be a sequence"),
+    (dict(kept_per_frame=0), ValueError, "kept_per_frame must be >= 1, got 0"),
+    (dict(kept_per_frame=97), ValueError, "kept_per_frame must be <= Ns = 96, got 97"),
+    (dict(batch=-1), ValueError, "batch must be >= 0, got -1"),
+    (dict(num_steps=2.5), TypeError, "num_steps must be an int, got float 2.5"),
+    (dict(guidance_scale="x"), ValueError, "guidance_scale must be a finite number"),
 ])
-def test_chunk_flops_refuse_what_no_chunk_runs(kwargs, match):
-    with pytest.raises(ValueError, match=match):
+def test_chunk_flops_refuse_what_no_chunk_runs(kwargs, error, match):
+    with pytest.raises(error, match=match):
         chunk_flops(get_preset("tiny"), **kwargs)
 
 
 def test_flop_helpers_check_their_counts():
     cfg = get_preset("tiny")
-    with pytest.raises(ValueError, match="tokens_per_frame must be an int >= 1, got -10"):
+    with pytest.raises(ValueError, match="tokens_per_frame must be >= 1, got -10"):
         forward_flops(cfg, tokens_per_frame=-10)
-    with pytest.raises(ValueError, match="batch must be an int >= 0, got 1.5"):
+    with pytest.raises(TypeError, match="batch must be an int, got float 1.5"):
         forward_flops(cfg, batch=1.5)
-    with pytest.raises(ValueError, match="factor must be an int >= 0, got 0.5"):
+    with pytest.raises(TypeError, match="factor must be an int, got float 0.5"):
         forward_flops(cfg).scaled(0.5)
     with pytest.raises(ValueError, match="guidance_scale=3.0 needs text conditioning"):
         chunk_flops(cfg.replace(text_mode="none", text_tokens=0, text_dim=0, guidance_scale=1.0), guidance_scale=3.0)

@@ -17,6 +17,7 @@ import zlib
 
 import torch
 
+from .fields import int_arg
 from .reference import sanitised_scores
 
 __all__ = ["write_png", "render_selection_heatmap", "colormap"]
@@ -96,12 +97,6 @@ def _check_grid(frame_grid, ns: int) -> tuple[tuple[int, int], ...]:
     return grid
 
 
-def _check_pixels(name: str, value, least: int) -> int:
-    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < least:
-        raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
-    return int(value)
-
-
 def render_selection_heatmap(score_maps: torch.Tensor, selection: torch.Tensor | None, frame_grid=None,
                              cell: int = 12, gap: int = 6) -> torch.Tensor:
     """Image of one sample's per-frame scores with its kept tokens framed.
@@ -135,8 +130,8 @@ def render_selection_heatmap(score_maps: torch.Tensor, selection: torch.Tensor |
         cols = math.ceil(math.sqrt(ns))
         frame_grid = ((math.ceil(ns / cols), cols),)
     grid = _check_grid(frame_grid, ns)
-    cell = _check_pixels("cell", cell, 1)
-    gap = _check_pixels("gap", gap, 0)
+    cell = int_arg("cell", cell, 1)
+    gap = int_arg("gap", gap, 0)
     kept = torch.zeros(frames, ns, dtype=torch.bool)
     if selection is not None:
         if not isinstance(selection, torch.Tensor) or selection.dtype.is_floating_point or \

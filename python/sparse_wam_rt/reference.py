@@ -26,9 +26,10 @@ Conventions shared by all implementations
 from __future__ import annotations
 
 import math
-import numbers
 
 import torch
+
+from .fields import int_arg
 
 __all__ = [
     "query_weights",
@@ -200,11 +201,6 @@ def _core_map(s: torch.Tensor, q: torch.Tensor, informative_layers: int) -> torc
     return _weighted_layer_mean(s, q, topk_indices(q, min(informative_layers, s.shape[0])))
 
 
-def _check_informative_layers(informative_layers) -> None:
-    if not isinstance(informative_layers, numbers.Integral) or isinstance(informative_layers, bool):
-        raise TypeError(f"informative_layers must be an integer, got {type(informative_layers).__name__}")
-
-
 def core_score_maps(scores: torch.Tensor, informative_layers: int = 6) -> torch.Tensor:
     """V (section 3), the map that each frame's core tokens are ranked by.
 
@@ -217,9 +213,8 @@ def core_score_maps(scores: torch.Tensor, informative_layers: int = 6) -> torch.
         quality (float64 Q, ties to the lower layer; the plain mean where
         their Qs sum to 0), exactly as ``select_tokens`` computes it.
     """
-    _check_informative_layers(informative_layers)
     _expect(scores.dim() == 4, f"scores must have shape (B, L, F, Ns), got {tuple(scores.shape)}")
-    _expect(informative_layers >= 1, f"informative_layers must be >= 1, got {informative_layers}")
+    informative_layers = int_arg("informative_layers", informative_layers, 1)
     device, scores = scores.device, scores.detach().cpu()
     _, _, Q = _layer_quality64(scores)
     s = sanitised_scores(scores)
@@ -246,7 +241,7 @@ def select_tokens(
     Returns:
         int64 (B, F, core + anchors): each frame's kept positions, ascending.
     """
-    _check_informative_layers(informative_layers)
+    int_arg("informative_layers", informative_layers, 1)
     _expect(scores.dim() == 4, f"scores must have shape (B, L, F, Ns), got {tuple(scores.shape)}")
     B, L, F, Ns = scores.shape
     _expect(min(core, anchors) >= 0 and informative_layers >= 1 and core + anchors <= Ns,

@@ -6,12 +6,13 @@ both ends (ALGORITHM.md section 5); on the CPU it is ``time.perf_counter``.
 
 from __future__ import annotations
 
-import numbers
 import statistics
 import time
 from typing import Callable
 
 import torch
+
+from .fields import int_arg
 
 __all__ = ["timed", "median_ms"]
 
@@ -50,12 +51,6 @@ def timed(fn: Callable, device: torch.device):
     return out, (time.perf_counter() - t0) * 1e3
 
 
-def _count(name: str, value, least: int) -> int:
-    if not isinstance(value, numbers.Integral) or isinstance(value, bool) or value < least:
-        raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
-    return int(value)
-
-
 def median_ms(fn: Callable, device: torch.device, *, warmup: int, runs: int, progress=None) -> tuple[float, list]:
     """Median milliseconds of ``runs`` (>= 1) timed calls after ``warmup`` (>= 0) untimed ones.
 
@@ -63,7 +58,7 @@ def median_ms(fn: Callable, device: torch.device, *, warmup: int, runs: int, pro
     Returns ``(median, all timed samples)``; for an even ``runs`` the median
     is the mean of the two middle samples.
     """
-    warmup, runs = _count("warmup", warmup, 0), _count("runs", runs, 1)
+    warmup, runs = int_arg("warmup", warmup, 0), int_arg("runs", runs, 1)
     device = _timing_device(device)
     for _ in range(warmup):
         fn()

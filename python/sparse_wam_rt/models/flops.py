@@ -20,16 +20,10 @@ from __future__ import annotations
 import numbers
 from dataclasses import dataclass, field
 
+from ..fields import int_arg as _count
 from .wam import WAMConfig
 
 __all__ = ["FlopCount", "forward_flops", "prepare_flops", "scoring_flops", "chunk_flops", "attention_pairs"]
-
-
-def _count(name: str, v, minimum: int) -> int:
-    """``v`` as an int >= ``minimum``, else a ValueError naming the argument."""
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {v!r}")
-    return int(v)
 
 
 def _tokens_per_frame(cfg: WAMConfig, tokens_per_frame, name: str = "tokens_per_frame") -> int:

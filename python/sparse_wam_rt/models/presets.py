@@ -8,10 +8,9 @@ ratio, mask, text mode, guidance, F, H and G, number of camera views).
 
 from __future__ import annotations
 
-import numbers
-
 import torch
 
+from ..fields import int_arg
 from .wam import JointWAM, WAMConfig, WAMInputs
 
 __all__ = ["PRESETS", "preset_names", "get_preset", "build_model", "scaled_down", "example_inputs"]
@@ -92,12 +91,6 @@ def _config_of(preset) -> WAMConfig:
     raise TypeError(f"expected a preset name or a WAMConfig, got {type(preset).__name__}")
 
 
-def _int_arg(name: str, v, minimum: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {v!r}")
-    return int(v)
-
-
 def build_model(preset: str | WAMConfig, *, seed: int = 0, device=None, dtype=None) -> JointWAM:
     """A :class:`JointWAM` with seeded random weights, in eval mode.
 
@@ -108,7 +101,7 @@ def build_model(preset: str | WAMConfig, *, seed: int = 0, device=None, dtype=No
     checkpoint loaded in ``dtype`` would lie.
     """
     config = _config_of(preset)
-    seed = _int_arg("seed", seed, 0)
+    seed = int_arg("seed", seed, 0)
     device = torch.device(device) if device is not None else torch.device("cpu")
     devices = [device.index or 0] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices, device_type=device.type if devices else "cuda"):
@@ -167,7 +160,7 @@ def scaled_down(preset: str | WAMConfig, *, num_layers: int = 2, hidden: int = 6
     width (16). Set: latent channels 8, action dim 4, FFNs twice the hidden size.
     """
     cfg = _config_of(preset)
-    grid_factor = _int_arg("grid_factor", grid_factor, 1)
+    grid_factor = int_arg("grid_factor", grid_factor, 1)
     ratio = cfg.num_heads // cfg.num_kv_heads
     kv_heads = max(1, 4 // ratio)
     action_hidden = hidden if not cfg.mixture_of_transformers else max(16, hidden * cfg.action_hidden // cfg.video_hidden)
@@ -192,7 +185,7 @@ def example_inputs(config: str | WAMConfig, batch: int = 1, *, generator: torch.
     (float32).
     """
     config = _config_of(config)
-    batch = _int_arg("batch", batch, 0)
+    batch = int_arg("batch", batch, 0)
     obs = torch.randn(batch, config.tokens_per_frame, config.latent_channels, generator=generator)
     text = None
     if config.text_mode != "none":

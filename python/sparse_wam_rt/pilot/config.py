@@ -9,7 +9,7 @@ import torch
 
 from .. import ops
 from ..adapters.layout import TokenLayout
-from .fields import int_field, real_field
+from ..fields import int_field, real_field
 from .graphs import BACKENDS
 
 __all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_SCORING_GROUP_LAYER_BYTES",

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .fields import int_field, real_field
+from ..fields import int_field, real_field
 
 __all__ = ["SamplerConfig", "flow_matching_sigmas", "euler_update", "StepSchedule"]
 

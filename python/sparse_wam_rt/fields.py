@@ -1,6 +1,8 @@
-"""Checks of the settings dataclasses' fields (SparseConfig, SamplerConfig).
+"""Checks of numeric settings and arguments, shared by the package.
 
-Each takes the owner's name for its message and returns the value as a plain
+``int_field`` / ``real_field`` check the settings dataclasses' fields
+(SparseConfig, SamplerConfig) and name ``owner.name``; ``int_arg`` checks a
+function's count argument and names it. Each returns the value as a plain
 Python number, so that a setting given as a NumPy scalar (``np.int64(80)``)
 is stored, compared and hashed like the int it stands for. ``bool`` is
 refused wherever a number is expected: ``True`` would pass for 1.
@@ -11,18 +13,23 @@ from __future__ import annotations
 import math
 import numbers
 
-__all__ = ["int_field", "real_field"]
+__all__ = ["int_arg", "int_field", "real_field"]
+
+
+def int_arg(name: str, v, minimum: int = 0) -> int:
+    """``v`` as an int >= ``minimum``: TypeError for a non-integer (or bool),
+    ValueError below ``minimum``, each naming ``name``."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+        raise TypeError(f"{name} must be an int, got {type(v).__name__} {v!r}")
+    v = int(v)
+    if v < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {v}")
+    return v
 
 
 def int_field(owner: str, name: str, v, minimum: int = 1) -> int:
-    """``v`` as an int >= ``minimum``: TypeError for a non-integer (or bool),
-    ValueError below ``minimum``, each naming ``owner.name``."""
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
-        raise TypeError(f"{owner}.{name} must be an int, got {type(v).__name__} {v!r}")
-    v = int(v)
-    if v < minimum:
-        raise ValueError(f"{owner}.{name} must be >= {minimum}, got {v}")
-    return v
+    """:func:`int_arg` for the field ``owner.name``."""
+    return int_arg(f"{owner}.{name}", v, minimum)
 
 
 def real_field(owner: str, name: str, v, minimum: float, *, strict: bool = False) -> float:
