@@ -3,6 +3,7 @@
 import math
 import weakref
 
+import numpy as np
 import pytest
 import torch
 
@@ -702,6 +703,34 @@ def test_guidance_branches_are_batched_and_combined():
         assert torch.allclose(got, u + w * (c - u), atol=1e-5)
 
 
+def test_initial_noise_ignores_torch_defaults_and_needs_a_cpu_generator():
+    policy = make_policy("tiny")
+    want = policy.engine.initial_noise(2, torch.Generator().manual_seed(5))
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        got = policy.engine.initial_noise(2, torch.Generator().manual_seed(5))
+    finally:
+        torch.set_default_dtype(old)
+    assert all(g.dtype == torch.float32 and torch.equal(g, w) for g, w in zip(got, want))
+    if torch.cuda.is_available():
+        with pytest.raises(ValueError, match="must be a CPU torch.Generator"):
+            policy.engine.initial_noise(1, torch.Generator(device="cuda"))
+
+
+def test_flow_matching_sigmas_check_their_arguments():
+    for T, s in ((4, 5.0), (1, 5.0), (7, 0.5)):
+        t = 1.0 - torch.arange(T + 1, dtype=torch.float64) / T
+        torch.testing.assert_close(flow_matching_sigmas(T, s), (s * t / (1 + (s - 1) * t)).float(), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="num_steps must be >= 1, got 0"):
+        flow_matching_sigmas(0, 5.0)
+    with pytest.raises(TypeError, match="num_steps must be an int, got float"):
+        flow_matching_sigmas(2.0, 5.0)
+    for shift in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="shift must be finite and > 0"):
+            flow_matching_sigmas(4, shift)
+
+
 # -- measures ------------------------------------------------------------------------------
 
 def test_overlap_measures():
@@ -821,9 +850,16 @@ def test_engine_level_bad_inputs_name_what_is_wrong():
         policy.engine.run_chunk(inputs, (x_f, x_a), mode="fast")
     with pytest.raises(TypeError, match="generator must be a torch.Generator, got int"):
         policy.sample(inputs, generator=3)
-    for batch, exc in ((0, ValueError), (-1, ValueError), (True, ValueError), (1.0, ValueError)):
-        with pytest.raises(exc, match=f"initial_noise: batch must be an int >= 1, got {batch!r}"):
+    for batch, exc, match in ((0, ValueError, "must be >= 1, got 0"), (-1, ValueError, "must be >= 1, got -1"),
+                              (True, TypeError, "must be an int, got bool True"),
+                              (1.0, TypeError, "must be an int, got float 1.0")):
+        with pytest.raises(exc, match=f"initial_noise: batch {match}"):
             policy.engine.initial_noise(batch)
+    assert policy.engine.initial_noise(np.int64(2))[0].shape[0] == 2
+    with pytest.raises(ValueError, match=r"noise\[0\] is a meta tensor"):
+        policy.sample(inputs, noise=(x_f.to("meta"), x_a))
+    with pytest.raises(TypeError, match="sample: sparse must be a bool, got str"):
+        policy.sample(inputs, noise=(x_f, x_a), sparse="no")
     with pytest.raises(TypeError, match="initial_noise: generator must be a torch.Generator, got int"):
         policy.engine.initial_noise(1, 0)
     empty = WAMInputs(*(t[:0] if isinstance(t, torch.Tensor) else t for t in vars(inputs).values()))

@@ -502,7 +502,8 @@ def test_the_reference_refuses_bad_shapes_and_budgets_too():
         ref.action_future_scores(a["q_act"], a["k_fut"], a["lse"], a["alpha"], visible=torch.ones(8, 19, dtype=torch.bool))
     scores = torch.rand(1, 2, 3, 10)
     for kwargs in (dict(core=5, anchors=6), dict(core=1, anchors=2, informative_layers=0), dict(core=-1, anchors=2)):
-        with pytest.raises(ValueError, match="core >= 0, anchors >= 0, informative_layers >= 1"):
+        with pytest.raises(ValueError, match="core >= 0, anchors >= 0, informative_layers >= 1|"
+                                             "informative_layers must be >= 1, got 0"):
             ref.select_tokens(scores, **kwargs)
     with pytest.raises(ValueError, match=r"scores must have shape \(B, L, F, Ns\), got \(2, 3, 10\)"):
         ref.select_tokens(scores[0], core=1, anchors=1)

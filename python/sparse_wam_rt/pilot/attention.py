@@ -216,7 +216,8 @@ class LayoutAttention:
         if self.profiler is not None and q.dtype not in ops.FLOAT_DTYPES:  # fail here, naming the site
             raise TypeError(f"attention site {layer}: q is {ops.dtype_name(q.dtype)}, and Pilot's "
                             "scoring and packing kernels take float32, float16 or bfloat16: run the model in "
-                            "one of those (say, model.float()) for sparse inference; dense inference takes any")
+                            "one of those (say, model.float()) for sparse inference and profiling; dense "
+                            "inference takes any")
         gqa = k.shape[1] != q.shape[1]
         outs = []
         for block in self.blocks:

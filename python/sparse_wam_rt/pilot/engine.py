@@ -38,6 +38,7 @@ from typing import Any, Callable
 import torch
 
 from .. import ops
+from ..fields import int_arg
 from ..adapters.base import TokenContext, WAMAdapter
 from .attention import LayoutAttention
 from .config import SparseConfig, setting_value
@@ -659,12 +660,16 @@ class PilotEngine:
         every device. ``batch``: B >= 1; ``generator``: a CPU
         ``torch.Generator`` or ``None`` (torch's global one).
         """
-        if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
-            raise ValueError(f"initial_noise: batch must be an int >= 1, got {batch!r}")
+        batch = int_arg("initial_noise: batch", batch, 1)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"initial_noise: generator must be a torch.Generator, got {type(generator).__name__}")
-        x_f = torch.randn(batch, self.layout.future.length, self.channels, generator=generator)
-        x_a = torch.randn(batch, self.layout.action_horizon, self.action_dim, generator=generator)
+        if generator is not None and generator.device.type != "cpu":
+            raise ValueError(f"initial_noise: generator must be a CPU torch.Generator (the noise is drawn on the "
+                             f"CPU, so that a seed gives the same noise on every device), got one on {generator.device}")
+        # dtype and device spelled out: torch's global defaults (set_default_dtype/device) must not change the noise.
+        draw = dict(generator=generator, dtype=torch.float32, device="cpu")
+        x_f = torch.randn(batch, self.layout.future.length, self.channels, **draw)
+        x_a = torch.randn(batch, self.layout.action_horizon, self.action_dim, **draw)
         return x_f.to(self.adapter.device), x_a.to(self.adapter.device)
 
     def _check_noise(self, noise, batch):
@@ -682,6 +687,8 @@ class PilotEngine:
         for i, t in enumerate(noise):  # integer noise would be cast to float and run, meaningless
             if not t.is_floating_point():
                 raise TypeError(f"noise[{i}] must be a floating-point tensor, got {ops.dtype_name(t.dtype)}")
+            if t.is_meta:
+                raise ValueError(f"noise[{i}] is a meta tensor (shape only, no values): pass noise with values")
         device = self.adapter.device
         return x_f.to(device, torch.float32), x_a.to(device, torch.float32)
 

@@ -23,8 +23,13 @@ class PolicyOutput:
         actions: (B, H, A) float32.
         future_latents: (B, F*Ns, C) float32 predicted future latent tokens
             (frame-major).
-        selection: (B, F, Kc+Ks) int64 kept positions per frame (sparse), else ``None``.
+        selection: (B, F, Kc+Ks) int64 kept positions per frame (sparse), else
+            ``None``; with refresh steps (``full_steps`` past 0), the last full
+            step's selection.
         chunk: the engine's full :class:`ChunkResult` (scores, records).
+
+    The tensors are made under ``torch.inference_mode()``: read them freely,
+    but clone one before updating it in place or using it in autograd.
     """
 
     actions: torch.Tensor
@@ -78,6 +83,8 @@ class SparseWAMPolicy:
             sparse: ``False`` runs the dense baseline on the same inputs.
             trace: keep per-step records in ``output.chunk.records``.
         """
+        if not isinstance(sparse, bool):
+            raise TypeError(f"sample: sparse must be a bool, got {type(sparse).__name__} {sparse!r}")
         with torch.inference_mode():
             chunk = self.engine.run_chunk(conditions, noise, mode="sparse" if sparse else "dense",
                                           generator=generator, trace=trace)
@@ -91,7 +98,8 @@ class SparseWAMPolicy:
         """Diagnostics: a dense chunk that profiles *every* step.
 
         ``result.step_scores[k]`` is step k's (B, L, F, Ns) scores (for the
-        cross-step and cross-frame overlaps). Not Pilot's timed path.
+        cross-step and cross-frame overlaps). Not Pilot's timed path. Scoring
+        takes float32, float16 or bfloat16 models, as sparse chunks do.
         """
         with torch.inference_mode():
             return self.engine.run_chunk(conditions, noise, mode="profile", generator=generator)

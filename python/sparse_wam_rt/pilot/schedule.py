@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..fields import int_field, real_field
+from ..fields import int_arg, int_field, real_field
 
 __all__ = ["SamplerConfig", "flow_matching_sigmas", "euler_update", "StepSchedule"]
 
@@ -47,7 +47,13 @@ class SamplerConfig:
 
 
 def flow_matching_sigmas(num_steps: int, shift: float, device=None) -> torch.Tensor:
-    """sigma_0 = 1 > ... > sigma_T = 0, float32 (T+1,), computed in float64."""
+    """sigma_0 = 1 > ... > sigma_T = 0, float32 (T+1,), computed in float64.
+
+    ``num_steps`` T >= 1; ``shift`` s > 0 (finite): ``sigma = s t / (1 + (s - 1) t)``
+    at ``t = 1 - k / T``.
+    """
+    num_steps = int_arg("num_steps", num_steps, 1)
+    shift = real_field("flow_matching_sigmas", "shift", shift, 0.0, strict=True)
     t = 1.0 - torch.arange(num_steps + 1, dtype=torch.float64) / num_steps
     sigma = shift * t / (1.0 + (shift - 1.0) * t)
     return sigma.float().to(device)
