@@ -38,8 +38,8 @@ from typing import Any, Callable
 import torch
 
 from .. import ops
-from ..fields import int_arg
 from ..adapters.base import TokenContext, WAMAdapter
+from ..fields import int_arg
 from .attention import LayoutAttention
 from .config import SparseConfig, setting_value
 from .graphs import StaticBuffers, StaticStep, TensorTree, WeightAddresses, compile_step, resolve_backend
@@ -664,8 +664,9 @@ class PilotEngine:
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"initial_noise: generator must be a torch.Generator, got {type(generator).__name__}")
         if generator is not None and generator.device.type != "cpu":
-            raise ValueError(f"initial_noise: generator must be a CPU torch.Generator (the noise is drawn on the "
-                             f"CPU, so that a seed gives the same noise on every device), got one on {generator.device}")
+            raise ValueError("initial_noise: generator must be a CPU torch.Generator (the noise is drawn on the "
+                             "CPU, so that a seed gives the same noise on every device), got one on "
+                             f"{generator.device}")
         # dtype and device spelled out: torch's global defaults (set_default_dtype/device) must not change the noise.
         draw = dict(generator=generator, dtype=torch.float32, device="cpu")
         x_f = torch.randn(batch, self.layout.future.length, self.channels, **draw)
