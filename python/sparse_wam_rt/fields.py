@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import numbers
 
-__all__ = ["int_arg", "int_field", "real_field"]
+__all__ = ["int_arg", "int_field", "real_arg", "real_field"]
 
 
 def int_arg(name: str, v, minimum: int = 0) -> int:
@@ -32,12 +32,17 @@ def int_field(owner: str, name: str, v, minimum: int = 1) -> int:
     return int_arg(f"{owner}.{name}", v, minimum)
 
 
-def real_field(owner: str, name: str, v, minimum: float, *, strict: bool = False) -> float:
+def real_arg(name: str, v, minimum: float, *, strict: bool = False) -> float:
     """``v`` as a finite float >= ``minimum`` (> with ``strict``): TypeError for
-    a non-number (or bool), ValueError out of range, each naming ``owner.name``."""
+    a non-number (or bool), ValueError out of range, each naming ``name``."""
     if isinstance(v, bool) or not isinstance(v, numbers.Real):
-        raise TypeError(f"{owner}.{name} must be a float, got {type(v).__name__} {v!r}")
+        raise TypeError(f"{name} must be a float, got {type(v).__name__} {v!r}")
     v = float(v)
     if not (math.isfinite(v) and (v > minimum if strict else v >= minimum)):
-        raise ValueError(f"{owner}.{name} must be finite and {'>' if strict else '>='} {minimum:g}, got {v!r}")
+        raise ValueError(f"{name} must be finite and {'>' if strict else '>='} {minimum:g}, got {v!r}")
     return v
+
+
+def real_field(owner: str, name: str, v, minimum: float, *, strict: bool = False) -> float:
+    """:func:`real_arg` for the field ``owner.name``."""
+    return real_arg(f"{owner}.{name}", v, minimum, strict=strict)

@@ -93,8 +93,10 @@ def rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tenso
                          f"got {tuple(cos.shape)}")
     half = x.shape[-1] // 2
     rotated = torch.cat([x[..., half:], x[..., :half]], dim=-1)
-    # A table in another dtype would promote the result; the contract is x's dtype.
-    return torch.addcmul(x * cos, rotated, sin).to(x.dtype)
+    out = torch.addcmul(x * cos, rotated, sin)
+    # A table in another dtype promotes the result; the contract is x's dtype. The model's
+    # own table is in its dtype, so its steps skip the cast (and its dispatch).
+    return out if out.dtype == x.dtype else out.to(x.dtype)
 
 
 def apply_rope(x: torch.Tensor, table: torch.Tensor) -> torch.Tensor:

@@ -126,14 +126,11 @@ class WAMConfig:
         ints = ("num_layers", "video_hidden", "action_hidden", "num_heads", "num_kv_heads", "head_dim",
                 "video_ffn", "action_ffn", "future_frames", "action_horizon", "action_dim",
                 "latent_channels", "num_steps")
-        for name in ints:
+        for name, least in [(n, 1) for n in ints] + [("text_tokens", 0), ("text_dim", 0)]:
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"WAMConfig.{name} must be a positive int, got {v!r}")
-        for name in ("text_tokens", "text_dim"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"WAMConfig.{name} must be a non-negative int, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, int) or v < least:
+                kind = "positive" if least else "non-negative"
+                raise ValueError(f"WAMConfig.{name} must be a {kind} int, got {v!r}")
         try:
             grid = tuple((r, c) for r, c in self.frame_grid)
         except (TypeError, ValueError):

@@ -23,21 +23,9 @@ import math
 
 import torch
 
-from .. import reference
+from ..reference import core_score_maps  # V (B, F, Ns) float64: the map the selection ranks
 
 __all__ = ["core_score_maps", "normalise", "overlap", "cross_step_overlap", "cross_frame_overlap"]
-
-
-def core_score_maps(scores: torch.Tensor, informative_layers: int) -> torch.Tensor:
-    """V (B, F, Ns) float64 from scores (B, L, F, Ns), on the scores' device.
-
-    ``V = sum_{l in L_core} Q_l S_l / sum Q_l`` over the ``informative_layers``
-    (>= 1) layers of largest quality (ties: lower layer); the plain mean over
-    them if their qualities sum to 0. Negative or non-finite scores count as 0.
-    The same float64 arithmetic as the selection, so the map is the one the
-    core tokens were ranked by.
-    """
-    return reference.core_score_maps(scores, informative_layers)
 
 
 def normalise(maps: torch.Tensor) -> torch.Tensor:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..fields import int_arg, int_field, real_field
+from ..fields import int_arg, int_field, real_arg, real_field
 
 __all__ = ["SamplerConfig", "flow_matching_sigmas", "euler_update", "StepSchedule"]
 
@@ -53,7 +53,7 @@ def flow_matching_sigmas(num_steps: int, shift: float, device=None) -> torch.Ten
     at ``t = 1 - k / T``.
     """
     num_steps = int_arg("num_steps", num_steps, 1)
-    shift = real_field("flow_matching_sigmas", "shift", shift, 0.0, strict=True)
+    shift = real_arg("shift", shift, 0.0, strict=True)
     t = 1.0 - torch.arange(num_steps + 1, dtype=torch.float64) / num_steps
     sigma = shift * t / (1.0 + (shift - 1.0) * t)
     return sigma.float().to(device)
