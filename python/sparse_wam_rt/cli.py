@@ -102,15 +102,23 @@ def _seed(text: str) -> int:
 
 
 def parse_device(text: str, flag: str = "--device") -> torch.device:
-    """A CPU or CUDA device from a command-line value; ``ValueError`` naming ``flag`` otherwise."""
+    """A CPU or CUDA device from a command-line value, a CUDA one always with
+    its index (``cuda`` is the current device); ``ValueError`` naming ``flag``
+    otherwise."""
     try:
         device = torch.device(text)
     except RuntimeError:
         device = None
     if device is None or device.type not in ("cpu", "cuda"):
         raise ValueError(f"{flag}: expected cpu, cuda or cuda:N, got {text!r}")
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"{flag} {text}: no CUDA device is available")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{flag} {text}: no CUDA device is available")
+        # Always with an index: torch.cuda.set_device and per-device timing refuse a bare "cuda".
+        index = torch.cuda.current_device() if device.index is None else device.index
+        if index >= torch.cuda.device_count():
+            raise ValueError(f"{flag} {text}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+        device = torch.device("cuda", index)
     return device
 
 
