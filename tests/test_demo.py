@@ -186,6 +186,23 @@ def test_demo_rejects_a_bad_device_or_output_path_before_running(argv, message, 
     assert message in capsys.readouterr().err
 
 
+def test_parse_device_resolves_cuda_to_an_indexed_device(monkeypatch):
+    # A pretend two-GPU machine whose current device is 1: a bare "cuda" is
+    # that device (torch.cuda.set_device refuses a device without an index).
+    import torch
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 1)
+    assert cli.parse_device("cuda") == torch.device("cuda", 1)
+    assert cli.parse_device("cuda:0") == torch.device("cuda", 0)
+    assert cli.parse_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match=r"--device cuda:2: this machine has 2 CUDA device\(s\)"):
+        cli.parse_device("cuda:2")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="--gpu cuda: no CUDA device is available"):
+        cli.parse_device("cuda", flag="--gpu")
+
+
 def test_demo_refuses_a_preset_that_cannot_fit_in_host_memory(capsys, monkeypatch):
     monkeypatch.setattr(cli, "_physical_memory", lambda: 4 << 30)
     monkeypatch.setattr("sparse_wam_rt.models.presets.build_model",
