@@ -1,7 +1,9 @@
 """Runs every CUDA kernel of sparse_wam_rt once on small inputs, including the
 fallback paths and out-of-range indices, for compute-sanitizer (memcheck,
-racecheck): `compute-sanitizer --tool memcheck python scripts/sanitize_kernels.py`.
-Prints "sanitize: ok" at the end."""
+racecheck): `PYTORCH_NO_CUDA_MEMORY_CACHING=1 compute-sanitizer --tool memcheck
+python scripts/sanitize_kernels.py` (without the variable, torch's caching
+allocator puts the small tensors inside 2 MiB segments, whose edges are all that
+memcheck sees). Prints "sanitize: ok" at the end."""
 
 import argparse
 import sys
@@ -58,7 +60,10 @@ for D, dtype in ((24, torch.bfloat16), (7, torch.float16), (16, torch.float32)):
         swr.scatter_merge(p, x, idx)
         swr.scatter_merge_(p, x.clone(), idx)
         bad = idx.clone()
-        bad[0, 0], bad[1, 3] = 57, -2                 # out of range: must be skipped
+        # Out of range, and outside the tensors' memory if not skipped: past the
+        # last sample's rows and before the first's (an index past one sample's
+        # rows would land in the next sample, where memcheck cannot see it).
+        bad[-1, 0], bad[0, 3] = 57, -2
         p = torch.ops.sparse_wam_rt.pack_tokens(x, bad)
         torch.ops.sparse_wam_rt.scatter_merge(p, x, bad)
         torch.ops.sparse_wam_rt.scatter_merge_(p, x.clone(), bad)
@@ -72,7 +77,7 @@ for B, N, M, D, dtype in ((2, 300, 180, 3072, torch.bfloat16), (1, 64, 33, 4104,
     swr.scatter_merge(p, x, idx)
     swr.scatter_merge_(p, x.clone(), idx)
     bad = idx.clone()
-    bad[0, 0], bad[0, -1] = N + 5, -1
+    bad[-1, 0], bad[0, -1] = N + 5, -1  # past the last sample's rows, before the first's
     p = torch.ops.sparse_wam_rt.pack_tokens(x, bad)
     torch.ops.sparse_wam_rt.scatter_merge(p, x, bad)
     torch.ops.sparse_wam_rt.scatter_merge_(p, x.clone(), bad)
