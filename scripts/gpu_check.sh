@@ -118,12 +118,14 @@ if [ -n "${SWR_AB_PATCH:-}" ] && wanted ab; then
     done
     n=${#AB_PATCHES[@]}
     dir="$ABROOT/$n"
+    rm -rf "$dir"  # a patch that failed to apply leaves its folder (and any files it created) behind
     copy_tree "$dir/src"
     label=$(basename "${file##*+}" .patch | sed -e 's/^untested_//' -e 's/_[0-9-]*$//')
     if apply_patches "$dir/src" "$file" >"$dir/apply.log" 2>&1; then
       echo "ab: $file (times: $what) applied to $dir/src; building it in the background"
       ( "$PY" -m pip install --no-build-isolation --no-deps --no-index --no-compile -q \
-          --target "$dir/target" "$dir/src" >"$dir/build.log" 2>&1; echo $? >"$dir/build.rc" ) &
+          --target "$dir/target" "$dir/src" >"$dir/build.log" 2>&1; echo $? >"$dir/build.rc" ) \
+          </dev/null >/dev/null 2>&1 &  # off the log's pipe: tee (and the script) would wait for it
       AB_PATCHES+=("$file"); AB_TIMING+=("$what"); AB_LABEL+=("$label")
     else
       echo "ab: $file does not apply to this tree:"; cat "$dir/apply.log"
@@ -193,12 +195,14 @@ KERNEL_TESTS=(-m pytest tests/test_cuda_kernels.py tests/test_ops.py tests/test_
 step cuda-tests 200 "$PYW" "${KERNEL_TESTS[@]}"
 # compute-sanitizer over every kernel (scripts/sanitize_kernels.py), before any timing.
 SAN=$(command -v compute-sanitizer || echo /usr/local/cuda/bin/compute-sanitizer)
-SANITIZE=("$SAN" --error-exitcode 3 --report-api-errors no --print-limit 20)
+# torch's caching allocator would put every small tensor inside a 2 MiB segment,
+# whose edges are all memcheck sees: allocate each tensor on its own instead.
+SANITIZE=(env PYTORCH_NO_CUDA_MEMORY_CACHING=1 "$SAN" --error-exitcode 3 --report-api-errors no --print-limit 20)
 if [ -x "$SAN" ]; then
   for tool in memcheck racecheck; do
     step "$tool" 120 "${SANITIZE[@]}" --tool "$tool" "$PYW" scripts/sanitize_kernels.py
   done
-else
+elif wanted memcheck || wanted racecheck; then
   echo "compute-sanitizer not found"
   record sanitizer MISSING
 fi
