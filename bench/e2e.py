@@ -220,8 +220,9 @@ def bench_preset(name: str, args, device, dtype, on_update=lambda row: None) -> 
             run()
             progress.step("chunks")
             ms, samples = median_ms(run, device, warmup=0, runs=args.runs, progress=lambda: progress.step("chunks"))
+            held = memory()  # before the chunk below, whose outputs would count as held between chunks
             out = run()
-            results[label] = dict(median_ms=ms, min_ms=min(samples), max_ms=max(samples), **memory(),
+            results[label] = dict(median_ms=ms, min_ms=min(samples), max_ms=max(samples), **held,
                                   actions=out.actions.float().cpu())
             # Not kept past this variant: alive through the next variant's window, its
             # chunk (future latents and actions) would count in that variant's peak.
@@ -274,12 +275,12 @@ def _memory_window(device):
     """
     if device.type != "cuda":
         return lambda: dict(peak_gib=None, peak_reserved_gib=None)
-    torch.cuda.synchronize()
+    torch.cuda.synchronize(device)
     _release(device)
-    torch.cuda.reset_peak_memory_stats()
-    return lambda: dict(peak_gib=torch.cuda.max_memory_allocated() / 2**30,
-                        peak_reserved_gib=torch.cuda.max_memory_reserved() / 2**30,
-                        live_between_chunks_gib=torch.cuda.memory_allocated() / 2**30)
+    torch.cuda.reset_peak_memory_stats(device)
+    return lambda: dict(peak_gib=torch.cuda.max_memory_allocated(device) / 2**30,
+                        peak_reserved_gib=torch.cuda.max_memory_reserved(device) / 2**30,
+                        live_between_chunks_gib=torch.cuda.memory_allocated(device) / 2**30)
 
 
 def _fmt(x, width: int, spec: str, suffix: str = "") -> str:
@@ -361,6 +362,8 @@ def main(argv=None) -> int:
         device = parse_device(args.device)
     except ValueError as err:
         parser.error(f"{err}; use --device cpu for a smoke run")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)  # streams, graph capture and library handles on the device asked for
     if device.type == "cpu":
         for name in args.preset_list:  # before any run: a preset too big for this host would fail late
             cfg = get_preset(name)
@@ -377,7 +380,7 @@ def main(argv=None) -> int:
         if not args.backends:
             parser.error(f"--backends {','.join(dropped)}: every one needs CUDA graphs, which need a GPU")
     meta = dict(date=time.strftime("%Y-%m-%d"), torch=torch.__version__, sparse_wam_rt=swr.__version__,
-                device=torch.cuda.get_device_name() if device.type == "cuda" else platform.processor() or "cpu",
+                device=torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu",
                 dtype=args.dtype, warmup=args.warmup, runs=args.runs, command=" ".join(sys.argv),
                 cuda_kernels=ops.cuda_kernels_built())
     rows = []

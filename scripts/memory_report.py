@@ -147,6 +147,7 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int, wind
     gc.collect()
     torch.cuda.synchronize()
     whole_peak = torch.cuda.max_memory_allocated()
+    whole_reserved = torch.cuda.max_memory_reserved()  # both peaks over the whole run, as peak_allocated
     if release:
         torch.cuda.empty_cache()
     chunk_live, chunk_trace = allocator_state()
@@ -162,7 +163,7 @@ def measure(model, inputs, config: SparseConfig, sparse: bool, chunks: int, wind
     truncated = len(events) >= TRACE_ENTRIES
     result = dict(sites=by_site(live), allocated=torch.cuda.memory_allocated(),
                   peak_allocated=max(whole_peak, chunk_peak), chunk_peak_allocated=chunk_peak,
-                  peak_reserved=torch.cuda.max_memory_reserved(), pools=pools,
+                  peak_reserved=max(whole_reserved, torch.cuda.max_memory_reserved()), pools=pools,
                   at_peak=None if truncated else peak_from_trace(start_live, events[len(start_trace):]),
                   at_chunk_peak=None if truncated or chunks < 2
                   else peak_from_trace(chunk_live, events[len(chunk_trace):]))
