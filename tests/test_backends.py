@@ -250,16 +250,21 @@ def test_compiled_sparse_chunk_matches_eager_on_cpu(scoring_group_bytes):
     assert compiled.engine.runners["sparse"].recorded == 1
 
 
-@pytest.mark.parametrize("fallback", [True, False])
-def test_a_step_that_fails_to_compile_falls_back_only_under_auto(monkeypatch, fallback):
+@pytest.mark.parametrize("fallback, error", [(True, "unsupported"), (False, "unsupported"), (True, "capture device")])
+def test_a_step_that_fails_to_compile_falls_back_only_under_auto(monkeypatch, fallback, error):
     """backend="auto" on a GPU means compile+graphs with graphs alone for a step
-    that does not compile; an explicitly chosen compile backend raises."""
+    that does not compile; an explicitly chosen compile backend raises, and so
+    does a graph that cannot be captured on this device under any backend."""
     from sparse_wam_rt.pilot import engine as engine_module
     from sparse_wam_rt.pilot.engine import StepRunner
+    from sparse_wam_rt.pilot.graphs import CaptureDeviceError
+
+    failure = (torch._dynamo.exc.Unsupported("stand-in for a graph break") if error == "unsupported"
+               else CaptureDeviceError("stand-in for a capture on the wrong device"))
 
     def broken_compile(fn):
         def run(*args):
-            raise torch._dynamo.exc.Unsupported("stand-in for a graph break")
+            raise failure
         return run
 
     monkeypatch.setattr(engine_module, "compile_step", broken_compile)
@@ -274,9 +279,10 @@ def test_a_step_that_fails_to_compile_falls_back_only_under_auto(monkeypatch, fa
         inputs = step.inputs(noise[0], noise[1], engine.sigmas("cpu")[1], cached)
         want = step.fn(*step.inputs(noise[0], noise[1], engine.sigmas("cpu")[1], cached.clone()))
         runner = StepRunner("compile", fallback=fallback)
-        if not fallback:
-            with pytest.raises(torch._dynamo.exc.Unsupported, match="stand-in"):
+        if not fallback or error != "unsupported":
+            with pytest.raises(type(failure), match="stand-in"):
                 runner(step, inputs)
+            assert not runner.fell_back
             return
         with pytest.warns(RuntimeWarning, match="torch.compile failed for the SparseStep .*running it with eager"):
             got = runner(step, inputs)

@@ -177,6 +177,15 @@ def test_static_step_capture_needs_cuda_tensors():
         StaticStep(affine, [torch.randn(2, 3, 1), torch.zeros(2, 3, dtype=torch.long)], capture=True)
 
 
+def test_capture_device_problem_names_the_device_to_set():
+    from sparse_wam_rt.pilot.graphs import capture_device_problem
+    assert capture_device_problem(0, 0, None) is None and capture_device_problem(1, 1, 1) is None
+    assert "call torch.cuda.set_device(1)" in capture_device_problem(1, 0, None)
+    assert "the current device is cuda:0" in capture_device_problem(1, 0, 0)
+    problem = capture_device_problem(1, 1, 0)
+    assert "first CUDA graph on cuda:0" in problem and "tensors on cuda:1 would be empty" in problem
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
 def test_cuda_graph_replay_matches_eager():
     g = torch.Generator(device="cuda").manual_seed(5)

@@ -286,6 +286,8 @@ def run_demo(args) -> dict:
     check_writable(args.json, "--json")
     check_writable(args.heatmap, "--heatmap")
     on_gpu = device.type == "cuda"
+    if on_gpu:
+        torch.cuda.set_device(device)  # the graphs backends capture on the current device
     args.chunks = args.chunks if args.chunks is not None else (30 if on_gpu else 5)
     args.warmup = args.warmup if args.warmup is not None else (5 if on_gpu else 1)
     for name in ("chunks", "batch", "steps"):

@@ -42,7 +42,8 @@ from ..adapters.base import TokenContext, WAMAdapter
 from ..fields import int_arg
 from .attention import LayoutAttention
 from .config import SparseConfig, setting_value
-from .graphs import StaticBuffers, StaticStep, TensorTree, WeightAddresses, compile_step, resolve_backend
+from .graphs import (CaptureDeviceError, StaticBuffers, StaticStep, TensorTree, WeightAddresses, compile_step,
+                     resolve_backend)
 from .packing import PackPlan, check_context, pack_context
 from .profiling import ScoreProfiler
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
@@ -515,7 +516,7 @@ class StepRunner:
             run = self._executor(step, inputs, compiled)
             out = run(*inputs)  # a compiled step without graphs compiles here
         except Exception as err:
-            if not (compiled and self.fallback):
+            if not (compiled and self.fallback) or isinstance(err, CaptureDeviceError):
                 raise
             name = type(step).__name__
             self.fell_back[name] = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"

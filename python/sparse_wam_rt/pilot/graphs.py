@@ -37,7 +37,7 @@ import torch
 from torch.utils import _pytree as pytree
 
 __all__ = ["BACKENDS", "resolve_backend", "StaticBuffers", "StaticStep", "TensorTree", "compile_step",
-           "WeightAddresses"]
+           "WeightAddresses", "CaptureDeviceError", "capture_device_problem"]
 
 #: Execution backends a user can ask for. ``"auto"`` picks the fastest that
 #: works on the device: compile+graphs on a GPU (the engine falls back to
@@ -352,6 +352,34 @@ class StaticBuffers:
 _WARMUP_STREAMS: dict = {}
 
 
+class CaptureDeviceError(RuntimeError):
+    """A CUDA graph asked for on a device that this process cannot capture on
+    (:func:`capture_device_problem`). Not a compile failure: no fallback
+    helps, since graphs without compile would capture on the same stream."""
+
+
+def capture_device_problem(inputs_device: int, current_device: int, capture_stream_device: int | None) -> str | None:
+    """Why a CUDA graph of tensors on ``cuda:<inputs_device>`` cannot be captured
+    here, or ``None`` if it can.
+
+    ``torch.cuda.graph`` captures on one stream of the process, made on
+    whichever device was current at the first capture
+    (``capture_stream_device``, ``None`` before it); kernels on another
+    device's tensors go to that device's own stream, so the graph would be
+    recorded empty and its replays would leave stale outputs. The graphs
+    backends therefore need the model's device to be the current one, at every
+    capture of the process.
+    """
+    if inputs_device != current_device:
+        return (f"the step's tensors are on cuda:{inputs_device} but the current device is cuda:{current_device}: "
+                f"call torch.cuda.set_device({inputs_device}) before running the graphs backends")
+    if capture_stream_device is not None and capture_stream_device != inputs_device:
+        return (f"this process captured its first CUDA graph on cuda:{capture_stream_device}, and torch captures every "
+                f"later one on that device's stream; graphs of tensors on cuda:{inputs_device} would be empty "
+                "(one device per process for the graphs backends)")
+    return None
+
+
 def _warmup_stream(device: torch.device):
     """One side stream per device for every StaticStep's warm-up: libraries keep
     per-stream state (a cuBLAS workspace of tens of MB per stream on Hopper),
@@ -415,6 +443,11 @@ class StaticStep:
             return
         if any(t.device.type != "cuda" for t in inputs):
             raise ValueError("StaticStep(capture=True) needs every example input on a CUDA device")
+        capture_stream = torch.cuda.graph.default_capture_stream
+        problem = capture_device_problem(inputs[0].device.index, torch.cuda.current_device(),
+                                         None if capture_stream is None else capture_stream.device.index)
+        if problem is not None:
+            raise CaptureDeviceError(f"StaticStep(capture=True): {problem}")
         side = _warmup_stream(inputs[0].device)
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side), torch.no_grad():
