@@ -208,6 +208,18 @@ def test_a_prepare_that_cannot_be_recorded_names_capturable_prepare(monkeypatch)
     monkeypatch.setattr(StepRunner, "__call__", replay_fails)
     with pytest.raises(ValueError, match=r"^input 0 must be"):
         policy.sample(conditions, noise=noise)
+    # Nor is a device no graph can be recorded on: its own error, not prepare()'s remedy.
+    from sparse_wam_rt.pilot.graphs import CaptureDeviceError
+
+    def wrong_device(self, step, inputs):
+        if type(step).__name__ == "ContextStep":
+            raise CaptureDeviceError("StaticStep(capture=True): the step's tensors are on cuda:1")
+        return real_call(self, step, inputs)
+
+    policy.engine.reset()  # the context is recorded anew, as on a fresh device
+    monkeypatch.setattr(StepRunner, "__call__", wrong_device)
+    with pytest.raises(CaptureDeviceError, match=r"^StaticStep\(capture=True\): the step's tensors are on cuda:1$"):
+        policy.sample(conditions, noise=noise)
 
 
 def test_context_step_errors_name_the_problem():

@@ -167,8 +167,8 @@ def test_demo_on_cuda_bf16(tmp_path):
                    "--json", str(out_json), "--progress", "off"])
     assert rc == 0
     r = json.loads(out_json.read_text())
-    # "--device cuda" is reported as the device it resolved to
-    assert r["device"] == f"cuda:{__import__('torch').cuda.current_device()}" and r["speedup"] > 0 and r["action_rel_err"] < 0.2
+    resolved = f"cuda:{__import__('torch').cuda.current_device()}"  # what "--device cuda" is reported as
+    assert r["device"] == resolved and r["speedup"] > 0 and r["action_rel_err"] < 0.2
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -719,7 +719,8 @@ class PilotEngine:
         try:
             return step.context(runner(step, inputs))
         except Exception as err:
-            if replay:  # it failed replaying a recorded graph, not recording one
+            # a failed replay, or a device no graph can be recorded on: not prepare()'s doing
+            if replay or isinstance(err, CaptureDeviceError):
                 raise
             name = type(self.adapter).__name__
             raise RuntimeError(
