@@ -247,12 +247,17 @@ def test_context_step_errors_name_the_problem():
 
 @pytest.mark.parametrize("scoring_group_bytes", [0, 1 << 30])
 def test_compiled_sparse_chunk_matches_eager_on_cpu(scoring_group_bytes):
+    from torch._dynamo.utils import counters
+
     torch._dynamo.reset()
+    counters.clear()
     eager = make_policy("tiny", backend="eager", num_steps=3)
     compiled = make_policy("tiny", backend="compile", num_steps=3, scoring_group_bytes=scoring_group_bytes)
     conditions, noise = inputs_and_noise(eager, batch=1)
     want = eager.sample(conditions, noise=noise)
+    assert not counters["stats"]["unique_graphs"]
     got = compiled.sample(conditions, noise=noise)
+    assert counters["stats"]["unique_graphs"] >= 2  # the full and the sparse step were traced, not run eagerly
     assert torch.equal(got.selection, want.selection)
     assert rel_err(got.actions, want.actions) < 1e-5
     assert rel_err(got.future_latents, want.future_latents) < 1e-5
@@ -329,9 +334,12 @@ def _cuda_policy_and_inputs(name="fastwam-joint", **config):
 def test_cuda_graph_step_replay_matches_eager_step(backend, kind):
     """One step of each kind on fixed inputs: the recorded step (replayed with
     fresh per-step inputs) computes what the eager step function does."""
+    from torch._dynamo.utils import counters
+
     from sparse_wam_rt.pilot.engine import DenseStep, ProfiledStep, StepRunner
 
     torch._dynamo.reset()
+    counters.clear()
     policy, conditions, noise = _cuda_policy_and_inputs()
     engine = policy.engine
     with torch.inference_mode():
@@ -363,6 +371,10 @@ def test_cuda_graph_step_replay_matches_eager_step(backend, kind):
             for w, o in zip(want, got):
                 assert torch.equal(o, w) if w.dtype == torch.int64 else rel_err(o, w) < 1e-5
     assert runner.recorded == 1
+    (run,) = runner._executors.values()  # a recorded graph, replayed at every call
+    assert run.captured and run.pool is not None and run.replays == 3
+    if "compile" in backend:
+        assert counters["stats"]["unique_graphs"] >= 1  # traced, not run eagerly
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
@@ -458,11 +470,10 @@ def test_graph_runners_fill_shared_buffers_once_per_chunk():
         cached = torch.randn_like(x_f)
         # fn merges into the cache it is given, in place: its own copy, so that
         # the runner's merge is checked against an untouched cache.
-        want = step.fn(*step.inputs(x_f, x_a, sigmas[1], cached.clone()))
-        for k in (1, 2, 3):
+        for k in (1, 2, 3):  # each call against the step function on the same inputs (sigma changes)
+            want = step.fn(*step.inputs(x_f, x_a, sigmas[k], cached.clone()))
             got = runners["sparse"](step, step.inputs(x_f, x_a, sigmas[k], cached))
-            if k == 1:
-                assert all(torch.equal(g, w) for g, w in zip(got, want))
+            assert all(torch.equal(g, w) for g, w in zip(got, want)), k
         assert bank.copies == full.per_step_inputs + 3 * step.per_step_inputs
         # The observation embedding (an extra both contexts share) has one buffer.
         (full_exec,), (sparse_exec,) = (r._executors.values() for r in runners.values())
@@ -568,10 +579,12 @@ def test_a_chunk_after_the_model_moved_drops_the_old_devices_recordings():
 def test_run_chunk_after_sample_on_the_graphs_path(monkeypatch):
     # sample() runs in inference mode, so the runners' static buffers are
     # inference tensors: a direct run_chunk must be able to refill them.
-    take_the_graphs_path_on_the_cpu(monkeypatch)
     policy = make_policy("tiny")
     inputs, noise = inputs_and_noise(policy, batch=1)
-    want = policy.sample(inputs, noise=noise)
+    _, other = inputs_and_noise(policy, batch=1, seed=1)
+    want = policy.sample(inputs, noise=noise)  # eager: before the graphs path is taken
+    take_the_graphs_path_on_the_cpu(monkeypatch)
+    policy.sample(inputs, noise=other)  # the buffers filled in inference mode, with other values
     got = policy.engine.run_chunk(inputs, noise)
     assert torch.equal(got.actions, want.actions) and torch.equal(got.selection, want.selection)
 
