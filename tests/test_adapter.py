@@ -268,18 +268,23 @@ def test_a_dropped_twin_tower_adapter_takes_its_hooks_off_the_model():
 def test_cuda_graphs_record_the_adapters_prepare_and_match_eager():
     policy = twin(5, 3)
     policy.model.cuda()
-    obs, noise = data(policy)
-    obs, noise = obs.cuda(), tuple(n.cuda() for n in noise)
+    cases = []
+    for seed in (0, 1):  # two chunks in turn: a stale replay would give the other chunk's result
+        obs, noise = data(policy, seed=seed)
+        cases.append((obs.cuda(), tuple(n.cuda() for n in noise)))
     policy.engine.config = policy.engine.config.replace(backend="eager")
-    want = policy.sample(obs, noise=noise)
+    wants = [policy.sample(obs, noise=noise) for obs, noise in cases]
     for backend in ("graphs", "compile+graphs"):
         policy.engine.config = policy.engine.config.replace(backend=backend)
         for _ in range(2):
-            got = policy.sample(obs, noise=noise)
-            assert torch.equal(got.selection, want.selection)
-            assert rel_err(got.actions, want.actions) < 1e-4
+            for (obs, noise), want in zip(cases, wants):
+                got = policy.sample(obs, noise=noise)
+                assert torch.equal(got.selection, want.selection)
+                assert rel_err(got.actions, want.actions) < 1e-4
         assert policy.engine.runners["context"].recorded == 1
-        assert not any(r.fell_back for r in policy.engine.runners.values()), backend
+        assert all(run.captured for r in policy.engine.runners.values() for run in r._executors.values()), backend
+    obs, noise = cases[0]
+    want = wants[0]
     # Conditions of another dtype: the context is recorded again (its key holds
     # the dtype), and the steps that read it in place get recordings of their own.
     got = policy.sample(obs.double(), noise=noise)
