@@ -429,12 +429,17 @@ def test_cuda_graphs_with_a_refresh_step_match_eager_chunks():
     output the sparse graph reads in place as its cache: the later sparse
     steps must then merge with the refresh step's velocity, under its new
     selection, as eager does."""
-    policy, conditions, noise = _cuda_policy_and_inputs(full_steps=(0, 2))
+    # Step 8 of 10: at these seeds its selection differs from step 0's (at step
+    # 2 it did not, so a sparse graph left on the first selection passed).
+    first_only, conditions, noise = _cuda_policy_and_inputs()
+    first = first_only.sample(conditions, noise=noise).selection
+    policy, conditions, noise = _cuda_policy_and_inputs(full_steps=(0, 8))
     want = policy.sample(conditions, noise=noise, trace=True)
+    assert not torch.equal(want.selection, first)
     policy.engine.config = policy.engine.config.replace(backend="graphs")
     for _ in range(2):
         got = policy.sample(conditions, noise=noise, trace=True)
-        assert got.chunk.full_steps == want.chunk.full_steps == (0, 2)
+        assert got.chunk.full_steps == want.chunk.full_steps == (0, 8)
         assert torch.equal(got.selection, want.selection)
         for g, w in zip(got.chunk.records, want.chunk.records):
             assert rel_err(g.v_future, w.v_future) < 1e-4, g.step
@@ -442,6 +447,7 @@ def test_cuda_graphs_with_a_refresh_step_match_eager_chunks():
                 assert rel_err(g.cached, w.cached) < 1e-4, g.step
         assert rel_err(got.actions, want.actions) < 1e-4
     assert policy.engine.runners["full"].recorded == 1 and policy.engine.runners["sparse"].recorded == 1
+    assert all(run.captured for r in policy.engine.runners.values() for run in r._executors.values())
 
 
 def test_graph_runners_fill_shared_buffers_once_per_chunk():
