@@ -239,13 +239,18 @@ def test_the_twin_tower_steps_compile_whole_and_match_eager(masked):
     own forward traces under torch.compile(fullgraph=True): no fallback. With
     the model's own mask passed to the layers (masked), its check reads the
     mask only eagerly; traced, it is shape and dtype checks."""
+    from torch._dynamo.utils import counters
+
     policy = masking_policy(TwinTowerWAM().eval()) if masked else twin(5, 3)
     obs, noise = data(policy)
     want = policy.sample(obs, noise=noise)
-    policy.engine.config = policy.engine.config.replace(backend="compile")
+    policy.engine.config = policy.engine.config.replace(backend="compile")  # raises where it cannot compile
+    torch._dynamo.reset()
+    counters.clear()
     got = policy.sample(obs, noise=noise)
     assert torch.equal(got.selection, want.selection) and rel_err(got.actions, want.actions) < 1e-5
-    assert {k: r.fell_back for k, r in policy.engine.runners.items()} == {"full": {}, "sparse": {}}
+    assert set(policy.engine.runners) == {"full", "sparse"}
+    assert counters["stats"]["unique_graphs"] >= 2  # both steps traced, not run eagerly
 
 
 def test_a_dropped_twin_tower_adapter_takes_its_hooks_off_the_model():
