@@ -13,13 +13,18 @@ from __future__ import annotations
 import math
 import numbers
 
-__all__ = ["int_arg", "int_field", "real_arg", "real_field"]
+__all__ = ["is_int", "int_arg", "int_field", "real_arg", "real_field"]
+
+
+def is_int(v) -> bool:
+    """Whether ``v`` is an integer (any ``numbers.Integral``, NumPy's included), not a bool."""
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
 def int_arg(name: str, v, minimum: int = 0) -> int:
     """``v`` as an int >= ``minimum``: TypeError for a non-integer (or bool),
     ValueError below ``minimum``, each naming ``name``."""
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+    if not is_int(v):
         raise TypeError(f"{name} must be an int, got {type(v).__name__} {v!r}")
     v = int(v)
     if v < minimum:

@@ -10,14 +10,13 @@ a white frame.
 from __future__ import annotations
 
 import math
-import numbers
 import os
 import struct
 import zlib
 
 import torch
 
-from .fields import int_arg
+from .fields import int_arg, is_int
 from .reference import sanitised_scores
 
 __all__ = ["write_png", "render_selection_heatmap", "colormap"]
@@ -87,8 +86,7 @@ def _check_grid(frame_grid, ns: int) -> tuple[tuple[int, int], ...]:
         grid = tuple((r, c) for r, c in frame_grid)
     except (TypeError, ValueError):
         raise TypeError(f"frame_grid must be ((rows, cols), ...), got {frame_grid!r}") from None
-    if not grid or not all(isinstance(x, numbers.Integral) and not isinstance(x, bool) and x >= 1
-                           for view in grid for x in view):
+    if not grid or not all(is_int(x) and x >= 1 for view in grid for x in view):
         raise ValueError(f"frame_grid must be ((rows, cols), ...) of positive integers, got {frame_grid!r}")
     grid = tuple((int(r), int(c)) for r, c in grid)
     cells = sum(r * c for r, c in grid)

@@ -17,10 +17,11 @@ is not counted: on CUDA the flash kernel returns it for free.
 
 from __future__ import annotations
 
+import math
 import numbers
 from dataclasses import dataclass, field
 
-from ..fields import int_arg as _count
+from ..fields import int_arg as _count, is_int
 from .wam import WAMConfig
 
 __all__ = ["FlopCount", "forward_flops", "prepare_flops", "scoring_flops", "chunk_flops", "attention_pairs"]
@@ -166,7 +167,7 @@ def chunk_flops(cfg: WAMConfig, *, kept_per_frame: int | None = None, full_steps
     steps = cfg.num_steps if num_steps is None else _count("num_steps", num_steps, 1)
     batch = _count("batch", batch, 0)
     w = cfg.guidance_scale if guidance_scale is None else guidance_scale
-    if isinstance(w, bool) or not isinstance(w, numbers.Real) or w != w or abs(w) == float("inf"):
+    if isinstance(w, bool) or not isinstance(w, numbers.Real) or not math.isfinite(w):
         raise ValueError(f"guidance_scale must be a finite number, got {guidance_scale!r}")
     if w != 1.0 and cfg.text_mode == "none":
         raise ValueError(f"guidance_scale={w} needs text conditioning to drop; {cfg.name} has none")
@@ -175,7 +176,7 @@ def chunk_flops(cfg: WAMConfig, *, kept_per_frame: int | None = None, full_steps
         if isinstance(full_steps, (str, bytes)) or not hasattr(full_steps, "__iter__"):
             raise ValueError(f"full_steps must be a sequence of step indices, e.g. (0,), got {full_steps!r}")
         full_steps = tuple(full_steps)
-        if any(isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0 for k in full_steps) \
+        if any(not is_int(k) or k < 0 for k in full_steps) \
                 or 0 not in full_steps:
             raise ValueError(f"full_steps must be non-negative ints including step 0, got {full_steps!r}")
     rows = batch * (1 if w == 1.0 else 2)

@@ -60,6 +60,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..fields import is_int
 from .rope import rope_angles_1d, rope_angles_3d, rope_factors, rope_table, rotate, video_positions
 
 __all__ = ["WAMConfig", "WAMInputs", "WAMContext", "JointWAM"]
@@ -135,8 +136,7 @@ class WAMConfig:
             grid = tuple((r, c) for r, c in self.frame_grid)
         except (TypeError, ValueError):
             grid = None
-        if not grid or any(isinstance(x, bool) or not isinstance(x, numbers.Integral) or x < 1
-                           for view in grid for x in view):
+        if not grid or any(not is_int(x) or x < 1 for view in grid for x in view):
             raise ValueError(f"WAMConfig.frame_grid must be ((rows, cols), ...) with positive int sizes, "
                              f"got {self.frame_grid!r}")
         object.__setattr__(self, "frame_grid", tuple((int(r), int(c)) for r, c in grid))

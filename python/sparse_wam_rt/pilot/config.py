@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import numbers
 from dataclasses import dataclass, fields, replace
 
 import torch
 
 from .. import ops
 from ..adapters.layout import TokenLayout
-from ..fields import int_field, real_field
+from ..fields import int_field, is_int, real_field
 from .graphs import BACKENDS
 
 __all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_SCORING_GROUP_LAYER_BYTES",
@@ -177,7 +176,7 @@ class SparseConfig:
         except TypeError:
             raise TypeError(f"SparseConfig.full_steps must be a sequence of step indices, e.g. (0,), "
                             f"got {self.full_steps!r}") from None
-        if not steps or any(isinstance(s, bool) or not isinstance(s, numbers.Integral) or s < 0 for s in steps):
+        if not steps or any(not is_int(s) or s < 0 for s in steps):
             raise ValueError(f"SparseConfig.full_steps must be non-negative ints, got {self.full_steps!r}")
         steps = tuple(int(s) for s in steps)
         if 0 not in steps:
