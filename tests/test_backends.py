@@ -309,6 +309,41 @@ def test_a_step_that_fails_to_compile_falls_back_only_under_auto(monkeypatch, fa
         assert runner.recorded == 1
 
 
+@pytest.mark.parametrize("backend", ["compile", "compile+graphs", "eager", "graphs"])
+def test_compiled_runners_settle_the_flash_gqa_question_before_tracing(monkeypatch, backend):
+    """Traced code cannot try the flash op's GQA form, so a runner that
+    compiles asks profiling to settle it eagerly, on the step's device, before
+    it compiles; runners that do not compile leave it to the eager call."""
+    from sparse_wam_rt.pilot import engine as engine_module
+    from sparse_wam_rt.pilot.engine import StepRunner
+
+    probed = []
+    monkeypatch.setattr(engine_module, "probe_flash_native_gqa", lambda device: probed.append(device))
+    policy = make_policy("tiny", backend="eager")
+    conditions, noise = inputs_and_noise(policy, batch=1)
+    engine = policy.engine
+    chunk = policy.sample(conditions, noise=noise)
+    with torch.inference_mode():
+        ctx = engine.adapter.prepare(conditions, unconditional=engine.sampler.branches == 2)
+        step = engine.build_sparse_step(ctx, chunk.selection)
+        inputs = step.inputs(noise[0], noise[1], engine.sigmas("cpu")[1], torch.randn_like(noise[0]))
+        StepRunner(backend)(step, inputs)
+    assert probed == ([torch.device("cpu")] if "compile" in backend else [])
+
+
+def test_the_flash_gqa_probe_tries_nothing_off_cuda(monkeypatch):
+    from sparse_wam_rt.pilot import profiling
+
+    def no_flash(*args):
+        raise AssertionError("the flash op was tried off CUDA")
+
+    monkeypatch.setattr(profiling, "_flash_with_lse", no_flash)
+    monkeypatch.setattr(profiling, "_flash_native_gqa", None)
+    assert profiling.probe_flash_native_gqa("cpu") is None
+    assert profiling.probe_flash_native_gqa(torch.device("cpu")) is None
+    assert profiling._flash_native_gqa is None
+
+
 def test_auto_backend_asks_the_runners_for_fallback():
     policy = make_policy("tiny")  # auto
     conditions, noise = inputs_and_noise(policy, batch=1)

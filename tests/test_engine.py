@@ -1096,6 +1096,34 @@ def test_cuda_flash_lse_matches_materialised_attention(monkeypatch, name):
 
 
 @cuda
+def test_cuda_flash_gqa_probe_agrees_with_the_flash_op(monkeypatch):
+    """The probe a compiling runner makes before tracing settles the flag
+    once, and as the flash op itself answers a GQA call."""
+    from sparse_wam_rt.pilot import profiling
+
+    monkeypatch.setattr(profiling, "_flash_native_gqa", None)
+    native = profiling.probe_flash_native_gqa("cuda")
+    assert native in (True, False) and profiling._flash_native_gqa is native
+    g = torch.Generator().manual_seed(12)
+    q = torch.randn(2, 4, 24, 128, generator=g).bfloat16().cuda()
+    k, v = (torch.randn(2, 2, 40, 128, generator=g).bfloat16().cuda() for _ in range(2))
+    try:
+        out, _ = profiling._flash_with_lse(q, k, v, 128 ** -0.5, 1, 16, 24)
+    except RuntimeError:
+        assert native is False
+    else:
+        assert native is True
+        want = torch.nn.functional.scaled_dot_product_attention(q.float(), k.float(), v.float(), enable_gqa=True)
+        assert torch.allclose(out.float(), want, atol=3e-2)
+
+    def no_second_probe(*args):
+        raise AssertionError("probed twice")
+
+    monkeypatch.setattr(profiling, "_flash_with_lse", no_second_probe)
+    assert profiling.probe_flash_native_gqa(torch.device("cuda")) is native
+
+
+@cuda
 def test_cuda_keep_all_and_no_host_sync_in_the_sparse_step():
     policy = keep_all("tiny", backend="graphs")  # the same kernels on both paths: keep-all is exact
     policy.model.cuda()

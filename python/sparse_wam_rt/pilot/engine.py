@@ -45,7 +45,7 @@ from .config import SparseConfig, setting_value
 from .graphs import (CaptureDeviceError, StaticBuffers, StaticStep, TensorTree, WeightAddresses, compile_step,
                      resolve_backend)
 from .packing import PackPlan, check_context, pack_context
-from .profiling import ScoreProfiler
+from .profiling import ScoreProfiler, probe_flash_native_gqa
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
 
 __all__ = ["PilotEngine", "StepFunction", "DenseStep", "ProfiledStep", "SparseStep", "ContextStep", "StepRunner",
@@ -481,6 +481,9 @@ class StepRunner:
         return "graphs" in self.backend
 
     def _executor(self, step: StepFunction, inputs: list[torch.Tensor], compiled: bool):
+        if compiled:
+            # Traced code cannot try the flash op's GQA form: settle it eagerly first.
+            probe_flash_native_gqa(inputs[0].device)
         run = compile_step(step.executor_fn()) if compiled else step.executor_fn()
         if "graphs" in self.backend:  # the warm-up calls inside compile a compiled fn
             capture = inputs[0].is_cuda

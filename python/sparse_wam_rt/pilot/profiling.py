@@ -27,7 +27,7 @@ import torch.nn.functional as F
 
 from .. import ops
 
-__all__ = ["ScoreProfiler", "action_logsumexp", "attention_with_action_lse"]
+__all__ = ["ScoreProfiler", "action_logsumexp", "attention_with_action_lse", "probe_flash_native_gqa"]
 
 
 def action_logsumexp(q_act: torch.Tensor, keys: torch.Tensor, scale: float) -> torch.Tensor:
@@ -70,6 +70,51 @@ def _kv_for_flash(k, v, rep: int):
     return k.repeat_interleave(rep, dim=1), v.repeat_interleave(rep, dim=1)
 
 
+def _try_native_gqa(q, k, v, scale, cond_rows, a0, a1):
+    """The first GQA call of the process: does this build's flash kernel take
+    fewer kv heads than query heads? Sets ``_flash_native_gqa``; returns the
+    call's result if it did, ``None`` if the op refused (an out-of-memory
+    error is raised, not taken for a refusal)."""
+    global _flash_native_gqa
+    try:
+        out = _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
+    except RuntimeError as err:
+        if not _is_unsupported(err):
+            raise
+        _flash_native_gqa = False
+        return None
+    _flash_native_gqa = True
+    return out
+
+
+def probe_flash_native_gqa(device: torch.device | str) -> bool | None:
+    """Settles, before any tracing, whether the flash op takes GQA kv heads.
+
+    ``torch.compile`` cannot catch the flash op's refusal, so traced code
+    reads k/v heads natively only once an eager call has shown that it works
+    (``_flash_native_gqa``); a process whose every step is compiled would
+    otherwise repeat k/v per query head in every full step. The engine calls
+    this before it compiles a step: on a CUDA device it makes one tiny eager
+    GQA call (2 query heads on 1 kv head, bfloat16, head dim 64), once per
+    process. Elsewhere it does nothing.
+
+    Args:
+        device: the device the steps will run on.
+
+    Returns:
+        The flag after the probe: ``True`` / ``False``, or ``None`` where the
+        flash path does not apply (not CUDA) and nothing was tried.
+    """
+    device = torch.device(device)
+    if device.type != "cuda" or _flash_native_gqa is not None:
+        return _flash_native_gqa
+    q = torch.randn(1, 2, 8, 64, device=device, dtype=torch.bfloat16)
+    k, v = (torch.randn(1, 1, 8, 64, device=device, dtype=torch.bfloat16) for _ in range(2))
+    if _flash_capable(q):
+        _try_native_gqa(q, k, v, 0.125, 1, 0, 1)
+    return _flash_native_gqa
+
+
 def _flash_with_lse(q, k, v, scale, cond_rows, a0, a1):
     """Flash attention and the float32 LSE (B, Nh, H) of the conditional branch's action rows."""
     out, lse = torch.ops.aten._scaled_dot_product_flash_attention(
@@ -103,7 +148,6 @@ def attention_with_action_lse(q, k, v, *, scale: float, action_rows: tuple[int, 
     Returns:
         ``(out (B', Nh, n_q, d), lse float32 (B, Nh, H))``.
     """
-    global _flash_native_gqa
     a0, a1 = action_rows
     if _flash_capable(q):
         rep = q.shape[1] // k.shape[1]
@@ -111,15 +155,9 @@ def attention_with_action_lse(q, k, v, *, scale: float, action_rows: tuple[int, 
             return _flash_with_lse(q, *_kv_for_flash(k, v, rep), scale, cond_rows, a0, a1)
         try:
             if rep > 1 and _flash_native_gqa is None:
-                # First GQA call: does this build's flash kernel take fewer kv heads?
-                try:
-                    out = _flash_with_lse(q, k, v, scale, cond_rows, a0, a1)
-                    _flash_native_gqa = True
+                out = _try_native_gqa(q, k, v, scale, cond_rows, a0, a1)
+                if out is not None:
                     return out
-                except RuntimeError as err:
-                    if not _is_unsupported(err):
-                        raise
-                    _flash_native_gqa = False
             return _flash_with_lse(q, *_kv_for_flash(k, v, rep), scale, cond_rows, a0, a1)
         except RuntimeError as err:  # e.g. an unsupported head dim on this GPU
             if not _is_unsupported(err):
