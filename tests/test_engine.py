@@ -1098,12 +1098,14 @@ def test_cuda_flash_lse_matches_materialised_attention(monkeypatch, name):
 @cuda
 def test_cuda_flash_gqa_probe_agrees_with_the_flash_op(monkeypatch):
     """The probe a compiling runner makes before tracing settles the flag
-    once, and as the flash op itself answers a GQA call."""
+    once, as the flash op itself answers a GQA call, and draws no random numbers."""
     from sparse_wam_rt.pilot import profiling
 
     monkeypatch.setattr(profiling, "_flash_native_gqa", None)
+    rng = torch.cuda.get_rng_state()
     native = profiling.probe_flash_native_gqa("cuda")
     assert native in (True, False) and profiling._flash_native_gqa is native
+    assert torch.equal(torch.cuda.get_rng_state(), rng)  # the user's noise draws are not moved
     g = torch.Generator().manual_seed(12)
     q = torch.randn(2, 4, 24, 128, generator=g).bfloat16().cuda()
     k, v = (torch.randn(2, 2, 40, 128, generator=g).bfloat16().cuda() for _ in range(2))

@@ -108,8 +108,10 @@ def probe_flash_native_gqa(device: torch.device | str) -> bool | None:
     device = torch.device(device)
     if device.type != "cuda" or _flash_native_gqa is not None:
         return _flash_native_gqa
-    q = torch.randn(1, 2, 8, 64, device=device, dtype=torch.bfloat16)
-    k, v = (torch.randn(1, 1, 8, 64, device=device, dtype=torch.bfloat16) for _ in range(2))
+    # Constant tensors: the answer does not depend on the values, and a random
+    # draw would move the device's global generator under the user's noise.
+    q = torch.ones(1, 2, 8, 64, device=device, dtype=torch.bfloat16)
+    k = v = torch.ones(1, 1, 8, 64, device=device, dtype=torch.bfloat16)
     if _flash_capable(q):
         _try_native_gqa(q, k, v, 0.125, 1, 0, 1)
     return _flash_native_gqa
