@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 from helpers import read_png
 from sparse_wam_rt import cli
@@ -160,14 +161,14 @@ def test_help_lists_the_subcommands():
     assert "demo" in run.stdout and "presets" in run.stdout
 
 
-@pytest.mark.skipif(not __import__("torch").cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_demo_on_cuda_bf16(tmp_path):
     out_json = tmp_path / "cuda.json"
     rc = cli.main(["demo", "--device", "cuda", "--dtype", "bfloat16", "--chunks", "3", "--warmup", "1",
                    "--json", str(out_json), "--progress", "off"])
     assert rc == 0
     r = json.loads(out_json.read_text())
-    resolved = f"cuda:{__import__('torch').cuda.current_device()}"  # what "--device cuda" is reported as
+    resolved = f"cuda:{torch.cuda.current_device()}"  # what "--device cuda" is reported as
     assert r["device"] == resolved and r["speedup"] > 0 and r["action_rel_err"] < 0.2
 
 
@@ -189,7 +190,6 @@ def test_demo_rejects_a_bad_device_or_output_path_before_running(argv, message, 
 def test_parse_device_resolves_cuda_to_an_indexed_device(monkeypatch):
     # A pretend two-GPU machine whose current device is 1: a bare "cuda" is
     # that device (torch.cuda.set_device refuses a device without an index).
-    import torch
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
     monkeypatch.setattr(torch.cuda, "current_device", lambda: 1)
