@@ -319,6 +319,7 @@ def test_compiled_runners_settle_the_flash_gqa_question_before_tracing(monkeypat
 
     probed = []
     monkeypatch.setattr(engine_module, "probe_flash_native_gqa", lambda device: probed.append(device))
+    monkeypatch.setattr(engine_module, "compile_step", lambda fn: fn)  # what is checked is the probe call, not the trace
     policy = make_policy("tiny", backend="eager")
     conditions, noise = inputs_and_noise(policy, batch=1)
     engine = policy.engine
