@@ -45,7 +45,7 @@ from sparse_wam_rt import ops
 from sparse_wam_rt.cli import Progress, check_fits_in_host_memory, check_writable, parse_device
 from sparse_wam_rt.models import build_model, example_inputs, get_preset, preset_names
 from sparse_wam_rt.models.flops import chunk_flops
-from sparse_wam_rt.pilot import SparseConfig, enable
+from sparse_wam_rt.pilot import PackPlan, SparseConfig, enable
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 from sparse_wam_rt.timing import median_ms
 
@@ -104,9 +104,9 @@ def pilot_overhead_ms(policy, inputs, noise, device, runs: int) -> dict:
             return run
 
         def packing():
-            plan = engine.build_sparse_step(ctx, selection).plan
-            for _ in range(sparse_steps):
-                ops.pack_tokens(x_f, index, check_index=False)
+            for _ in range(sparse_steps):  # each sparse step makes its index maps and packs with them
+                plan = PackPlan(engine.layout, selection, engine.sampler.branches)
+                ops.pack_tokens(x_f, plan.future_index, check_index=False)
                 plan.pack_context(ctx)
 
         cache = x_f.clone()  # the full step's velocity stands in; merged into in place, as the engine does

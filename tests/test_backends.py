@@ -68,7 +68,7 @@ def test_executors_keep_no_chunk_tensors_alive(monkeypatch, mode, path):
 
     def recording_build(ctx, selection):
         step = build(ctx, selection)
-        chunk_tensors[-1] += [weakref.ref(t) for t in (step.plan.future_index, *step.context_tensors())]
+        chunk_tensors[-1] += [weakref.ref(t) for t in (step.plan.selection, *step.context_tensors())]
         return step
 
     monkeypatch.setattr(engine.adapter, "prepare", recording_prepare)
@@ -523,15 +523,15 @@ def test_graph_runners_fill_shared_buffers_once_per_chunk():
         slot = lambda s, tensors: next(i for i, t in enumerate(tensors) if t is obs)
         assert (full_exec.static_inputs()[slot(full, full.inputs(x_f, x_a, sigmas[0], alpha))]
                 is sparse_exec.static_inputs()[slot(step, step.inputs(x_f, x_a, sigmas[1], cached))])
-        # The next chunk: a new selection's index and packed rows are copied once,
-        # shared extras that did not change are not.
+        # Another selection on the same context (a refresh step's): the
+        # per-step inputs, the selection among them, are copied; the context,
+        # which did not change, is not.
         before = bank.copies
-        step2 = engine.build_sparse_step(ctx, chunk.selection)
-        runners["sparse"](step2, step2.inputs(x_f, x_a, sigmas[1], cached))
-        new_objects = sum(1 for a, b in zip(step2.inputs(x_f, x_a, sigmas[1], cached)[4:],
-                                            step.inputs(x_f, x_a, sigmas[1], cached)[4:]) if a is not b)
-        assert 0 < new_objects < len(step2.context_tensors()) + 1
-        assert bank.copies - before == step.per_step_inputs + new_objects
+        step2 = engine.build_sparse_step(ctx, chunk.selection.flip(-1).clone())
+        got = runners["sparse"](step2, step2.inputs(x_f, x_a, sigmas[1], cached.clone()))
+        want = step2.fn(*step2.inputs(x_f, x_a, sigmas[1], cached.clone()))
+        assert all(torch.equal(g, w) for g, w in zip(got, want))
+        assert bank.copies - before == step.per_step_inputs
 
 
 # -- what the recorded steps depend on -------------------------------------------------------

@@ -17,7 +17,8 @@ from sparse_wam_rt.pilot.engine import DenseStep, ProfiledStep
 from sparse_wam_rt.pilot.measures import core_score_maps, cross_frame_overlap, cross_step_overlap, overlap
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
 
-from pilot_helpers import PRESET_CASES, inputs_and_noise, keep_all, make_policy, rel_err, tiny_variant
+from pilot_helpers import (PRESET_CASES, inputs_and_noise, keep_all, make_policy, rel_err,
+                           take_the_graphs_path_on_the_cpu, tiny_variant)
 
 
 # -- the strongest test: keep-all reproduces dense ----------------------------------
@@ -202,6 +203,33 @@ def test_pack_plan_indices_and_context(batch):
         assert torch.equal(row, full[plan.span_index(eng.layout.names)[b]])
         assert torch.equal(row[obs:obs + F * K], full[obs + plan.row_future_index[b]])
     assert plan.kept_mask().sum(1).eq(F * K).all()
+
+
+@pytest.mark.parametrize("path", ["eager", "graphs-on-cpu"])
+def test_a_sparse_chunk_keeps_no_index_maps_beside_its_selection(monkeypatch, path):
+    """The sparse step makes the selection's index maps inside its function
+    (with CUDA graphs they are then scratch of the graph's pool): the chunk
+    hands the step its selection, and the plan it keeps has built no map."""
+    policy = make_policy("tiny", backend="eager")
+    engine = policy.engine
+    if path == "graphs-on-cpu":
+        take_the_graphs_path_on_the_cpu(monkeypatch)
+    built, build = [], engine.build_sparse_step
+    monkeypatch.setattr(engine, "build_sparse_step",
+                        lambda ctx, selection: built.append(build(ctx, selection)) or built[-1])
+    conditions, noise = inputs_and_noise(policy, batch=1)
+    chunk = policy.sample(conditions, noise=noise).chunk
+    (step,) = built
+    not_floating = [t for t in step.inputs(*[torch.empty(0)] * 4) if not t.is_floating_point()]
+    assert len(not_floating) == 1 and not_floating[0] is step.plan.selection
+    assert torch.equal(step.plan.selection, chunk.selection)
+    plan = step.plan
+    assert plan._future_index is None and plan._row_future_index is None and not plan._span_index
+    # Asked for, the maps are those of the selection (computed then, once).
+    F, ns = engine.layout.future_frames, engine.layout.tokens_per_frame
+    assert torch.equal(plan.future_index.view(chunk.selection.shape) - torch.arange(F)[:, None] * ns,
+                       chunk.selection)
+    assert plan.future_index is plan.future_index
 
 
 def test_pack_context_refuses_indices_that_do_not_match_the_context():

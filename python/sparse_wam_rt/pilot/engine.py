@@ -8,10 +8,10 @@ One action chunk, T flow-matching steps:
     full step  : dense forward of every branch; the conditional branch is
                  profiled in every layer -> scores (B, L, F, Ns)
                  -> select_tokens, in the step              [ProfiledStep]
-                 -> PackPlan (index maps, once)
                  -> cache the future velocity
-    sparse step: pack the future latents and the context's per-token
-                 tables, forward the packed sequence,
+    sparse step: the selection's index maps (PackPlan), pack the future
+                 latents and the context's per-token tables with them,
+                 forward the packed sequence,
                  merge into the cache in place: kept rows from this step,
                  the others stay the full step's
     every step : Euler update of all future latents and of the actions
@@ -301,42 +301,52 @@ class SparseStep(StepFunction):
     moves the kept rows only.
 
     ``fn(*inputs(...))`` is the same computation with every tensor it reads
-    passed explicitly (sample inputs, the future index, the context indices
-    of :meth:`PackPlan.context_indices`, the full context's tensors), with the
-    same outputs. It packs the context itself (:func:`pack_context`): a
-    recorded graph then reads the very context buffers of the full step's
-    graph, and its packed tables are scratch of the graph's pool (at
-    cosmos3-edge that is 0.93 MiB of rotary table not kept twice). The packed
-    velocity is not an output: it is the merged velocity's kept rows, and as
-    an output a recorded graph would keep a buffer for it (0.36 MiB at
-    cosmos3-edge).
+    passed explicitly: the sample inputs, the selection (B, F, K) int64 and
+    the full context's tensors, with the same outputs. The function makes the
+    selection's index maps itself (a :class:`PackPlan` of its own, at every
+    call) and packs the context with them (:func:`pack_context`). With CUDA
+    graphs the selection is the full step's graph output, read in place, and
+    the maps and the packed tables are scratch of the graph's pool: the
+    chunk keeps no index tensors and no packed copy of the context beside the
+    full one (at cosmos3-edge 0.09 MiB of maps and 0.93 MiB of rotary table).
+    The packed velocity is not an output: it is the merged velocity's kept
+    rows, and as an output a recorded graph would keep a buffer for it
+    (0.36 MiB at cosmos3-edge).
+
+    Attributes:
+        plan: the :class:`PackPlan` of the selection, for callers that want
+            its maps (diagnostics); the step itself does not use its tensors.
     """
 
-    #: Leading inputs that change from step to step (x_future, x_action, sigma,
-    #: cached); the indices and the context change once per chunk.
-    per_step_inputs = 4
-    chunk_tensors = StepFunction.chunk_tensors + ("plan", "_context_index")
+    #: Leading inputs refreshed at every step: x_future, x_action, sigma,
+    #: cached, and the selection, which a refresh step rewrites in place (the
+    #: full step's output buffer with CUDA graphs, where it is read in place
+    #: and costs no copy); the context changes once per chunk.
+    per_step_inputs = 5
+    chunk_tensors = StepFunction.chunk_tensors + ("plan",)
 
     def __init__(self, adapter: WAMAdapter, plan: PackPlan, context: TokenContext,
                  attention: LayoutAttention, sampler: SamplerConfig):
         super().__init__(adapter, context, attention, sampler)
+        if plan.rows != context.batch:
+            raise ValueError(f"SparseStep: context has {context.batch} rows, the plan expects "
+                             f"B * branches = {plan.rows}")
         self.plan = plan
+        self._layout = plan.layout
         self._future = plan.layout.future.name
-        self._context_index = plan.context_indices(context)
-        self._num_context_index = len(self._context_index)
 
     def inputs(self, x_future, x_action, sigma, cached) -> list[torch.Tensor]:
         """The flat tensor inputs of :meth:`fn`."""
-        return [x_future, x_action, sigma, cached, self.plan.future_index, *self._context_index,
-                *self.context_tensors()]
+        return [x_future, x_action, sigma, cached, self.plan.selection, *self.context_tensors()]
 
-    def fn(self, x_future, x_action, sigma, cached, future_index, *tensors):
+    def fn(self, x_future, x_action, sigma, cached, selection, *context_tensors):
         """The step (see class docstring); every tensor it reads is an argument."""
-        n = self._num_context_index
-        ctx = pack_context(self._context(tensors[n:]), self._future, tensors[:n])
-        x_packed = ops.pack_tokens(x_future, future_index, check_index=False)
+        plan = PackPlan(self._layout, selection, self.branches)
+        ctx = self._context(context_tensors)
+        ctx = pack_context(ctx, self._future, plan.context_indices(ctx))
+        x_packed = ops.pack_tokens(x_future, plan.future_index, check_index=False)
         v_packed, v_action = self._velocities(ctx, x_packed, x_action, sigma)
-        return ops.scatter_merge_(v_packed, cached, future_index, check_index=False), v_action
+        return ops.scatter_merge_(v_packed, cached, plan.future_index, check_index=False), v_action
 
     def __call__(self, x_future, x_action, sigma, cached):
         return self.fn(*self.inputs(x_future, x_action, sigma, cached))
@@ -808,7 +818,7 @@ class PilotEngine:
         # full steps build their own, profiled one.
         dense_step = DenseStep(self.adapter, ctx, self.dense_attention, self.sampler) if mode == "dense" else None
         full_steps, step, cached, profiled, cached_record = [], None, None, None, None
-        scores_are_a_buffer = False
+        scores_are_a_buffer = selection_is_a_buffer = False
         keep_scores = mode == "profile" or self.keeps_scores()
         for k in range(self.sampler.num_steps):
             sigma, sigma_next = sigmas[k], sigmas[k + 1]
@@ -834,11 +844,13 @@ class PilotEngine:
                                             scoring_groups=self.config.scoring_groups(backend))
                 runner = self._runner("full")
                 v_f, v_a, *rest = runner(profiled, profiled.inputs(x_f, x_a, sigma, self.alpha(x_f.device)))
-                # A replayed graph rewrites its outputs at every replay. The selection
-                # (small) is copied now; the scores once, at the end of the chunk (a
-                # copy made here would sit next to the graph's through every step).
+                # A replayed graph rewrites its outputs at every replay: the selection
+                # and the scores are copied once, at the end of the chunk (a copy
+                # made here would sit next to the graph's through every step). The
+                # sparse steps read the graph's selection in place.
                 if mode == "sparse":
-                    result.selection = rest.pop(0).clone() if runner.reuses_outputs else rest.pop(0)
+                    result.selection = rest.pop(0)
+                    selection_is_a_buffer = runner.reuses_outputs
                 result.scores = rest.pop(0) if keep_scores else None
                 scores_are_a_buffer = keep_scores and runner.reuses_outputs
             else:
@@ -865,5 +877,7 @@ class PilotEngine:
             x_a = euler_update(x_a, v_a, sigma, sigma_next)
         if scores_are_a_buffer:
             result.scores = result.scores.clone()
+        if selection_is_a_buffer:
+            result.selection = result.selection.clone()
         result.actions, result.future, result.full_steps = x_a, x_f, tuple(full_steps)
         return result

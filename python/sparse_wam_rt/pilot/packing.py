@@ -1,7 +1,10 @@
 """Packing: the index maps of one selection (ALGORITHM.md section 4).
 
-A :class:`PackPlan` is built once per selection (per full step, i.e. once
-per chunk by default) from ``select_tokens``' output. It holds
+A :class:`PackPlan` describes one selection (``select_tokens``' output):
+its index maps are computed from it when first asked for. A sparse step
+builds its own plan inside its function, at every call, so that with CUDA
+graphs the maps are scratch of the graph's pool, not tensors kept beside the
+dense baseline's state through the chunk. The maps are
 
 * ``future_index`` (B, F*K): which rows of the future segment are kept,
   ``f * Ns + j`` for every kept position j of frame f (frame-major, ascending
@@ -59,11 +62,17 @@ class PackPlan:
 
     Attributes:
         packed_layout: the layout of the packed sequence (K tokens per frame).
+        selection: the selection it was built from (not copied).
         future_index: int64 (B, F*K), kept rows of the future segment.
         row_future_index: int64 (B*branches, F*K), the same for every row.
+
+    Building a plan allocates nothing: each index map is computed at its
+    first use and kept by the plan from then on.
     """
 
     def __init__(self, layout: TokenLayout, selection: torch.Tensor, branches: int = 1):
+        if selection.dim() != 3:
+            raise ValueError(f"selection must be (B, F, K), got shape {tuple(selection.shape)}")
         B, F, K = selection.shape
         if F != layout.future_frames:
             raise ValueError(f"selection has {F} frames, layout has F = {layout.future_frames}")
@@ -71,29 +80,50 @@ class PackPlan:
         self.packed_layout = layout.with_tokens_per_frame(K)
         self.selection = selection
         self.branches = branches
-        ns = layout.tokens_per_frame
-        offsets = torch.arange(F, device=selection.device, dtype=torch.int64)[:, None] * ns
-        self.future_index = (selection.to(torch.int64) + offsets).reshape(B, F * K)
-        self.row_future_index = self.future_index.repeat(branches, 1)
+        self._future_index: torch.Tensor | None = None
+        self._row_future_index: torch.Tensor | None = None
         self._span_index: dict[tuple[str, ...], torch.Tensor] = {}
 
     @property
     def batch(self) -> int:
         """B, samples (not branch rows)."""
-        return self.future_index.shape[0]
+        return self.selection.shape[0]
+
+    @property
+    def rows(self) -> int:
+        """B * branches, the forward's rows."""
+        return self.selection.shape[0] * self.branches
+
+    @property
+    def future_index(self) -> torch.Tensor:
+        """int64 (B, F*K): ``f * Ns + j`` for every kept position j of frame f."""
+        if self._future_index is None:
+            B, F, K = self.selection.shape
+            offsets = torch.arange(F, device=self.selection.device, dtype=torch.int64)[:, None]
+            offsets = offsets * self.layout.tokens_per_frame
+            self._future_index = (self.selection.to(torch.int64) + offsets).reshape(B, F * K)
+        return self._future_index
+
+    @property
+    def row_future_index(self) -> torch.Tensor:
+        """int64 (B*branches, F*K): :attr:`future_index` for every forward row."""
+        if self._row_future_index is None:
+            index = self.future_index
+            self._row_future_index = index if self.branches == 1 else index.repeat(self.branches, 1)
+        return self._row_future_index
 
     def span_index(self, span: tuple[str, ...]) -> torch.Tensor:
         """int64 (B*branches, packed span length): rows of a per-token tensor covering ``span``."""
         span = tuple(span)
         if span not in self._span_index:
-            rows = self.row_future_index.shape[0]
+            rows = self.rows
             parts, offset = [], 0
             for name in span:
                 seg = self.layout.segment(name)
                 if seg.role == "future":
                     parts.append(self.row_future_index + offset)
                 else:
-                    idx = torch.arange(offset, offset + seg.length, device=self.future_index.device)
+                    idx = torch.arange(offset, offset + seg.length, device=self.selection.device)
                     parts.append(idx.expand(rows, -1))
                 offset += seg.length
             self._span_index[span] = torch.cat(parts, dim=1)
@@ -105,9 +135,8 @@ class PackPlan:
         takes): (B*branches, packed span length) each, or (1, ...) for a table
         shared by every row when there is one sample (every row then keeps
         the same positions)."""
-        rows = self.row_future_index.shape[0]
-        if ctx.batch != rows:
-            raise ValueError(f"context has {ctx.batch} rows, the plan expects B * branches = {rows}")
+        if ctx.batch != self.rows:
+            raise ValueError(f"context has {ctx.batch} rows, the plan expects B * branches = {self.rows}")
         fut = self.layout.future.name
         indices = []
         for tt in ctx.tokens.values():
