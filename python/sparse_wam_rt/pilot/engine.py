@@ -749,7 +749,8 @@ class PilotEngine:
                                  informative_layers=c.informative_layers, cv_penalty=float(c.cv_penalty))
 
     def build_sparse_step(self, ctx: TokenContext, selection: torch.Tensor) -> SparseStep:
-        """Index maps and the step function of one selection, on the chunk's context."""
+        """The sparse step of one selection, on the chunk's context (its plan
+        makes the index maps only when asked; the step makes its own)."""
         plan = PackPlan(self.layout, selection, self.sampler.branches)
         return SparseStep(self.adapter, plan, ctx, self.packed_attention, self.sampler)
 

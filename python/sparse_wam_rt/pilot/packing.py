@@ -66,8 +66,8 @@ class PackPlan:
         future_index: int64 (B, F*K), kept rows of the future segment.
         row_future_index: int64 (B*branches, F*K), the same for every row.
 
-    Building a plan allocates nothing: each index map is computed at its
-    first use and kept by the plan from then on.
+    Building a plan makes no tensor: each index map is computed at its first
+    use and kept by the plan from then on.
     """
 
     def __init__(self, layout: TokenLayout, selection: torch.Tensor, branches: int = 1):
