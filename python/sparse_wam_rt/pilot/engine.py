@@ -328,9 +328,7 @@ class SparseStep(StepFunction):
     def __init__(self, adapter: WAMAdapter, plan: PackPlan, context: TokenContext,
                  attention: LayoutAttention, sampler: SamplerConfig):
         super().__init__(adapter, context, attention, sampler)
-        if plan.rows != context.batch:
-            raise ValueError(f"SparseStep: context has {context.batch} rows, the plan expects "
-                             f"B * branches = {plan.rows}")
+        plan.check_rows(context.batch, "SparseStep: context")
         self.plan = plan
         self._layout = plan.layout
         self._future = plan.layout.future.name

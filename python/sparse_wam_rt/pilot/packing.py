@@ -77,12 +77,16 @@ class PackPlan:
         if F != layout.future_frames:
             raise ValueError(f"selection has {F} frames, layout has F = {layout.future_frames}")
         self.layout = layout
-        self.packed_layout = layout.with_tokens_per_frame(K)
         self.selection = selection
         self.branches = branches
         self._future_index: torch.Tensor | None = None
         self._row_future_index: torch.Tensor | None = None
-        self._span_index: dict[tuple[str, ...], torch.Tensor] = {}
+        self._span_index: dict[tuple[tuple[str, ...], int], torch.Tensor] = {}  # (span, rows) -> index
+
+    @property
+    def packed_layout(self) -> TokenLayout:
+        """The layout of the packed sequence (K tokens per frame)."""
+        return self.layout.with_tokens_per_frame(self.selection.shape[-1])
 
     @property
     def batch(self) -> int:
@@ -114,20 +118,28 @@ class PackPlan:
 
     def span_index(self, span: tuple[str, ...]) -> torch.Tensor:
         """int64 (B*branches, packed span length): rows of a per-token tensor covering ``span``."""
-        span = tuple(span)
-        if span not in self._span_index:
-            rows = self.rows
+        return self._span_index_for(tuple(span), self.row_future_index)
+
+    def _span_index_for(self, span: tuple[str, ...], future: torch.Tensor) -> torch.Tensor:
+        """The span index with ``future`` (R, F*K) as the future segment's rows: R rows."""
+        key = (span, future.shape[0])
+        if key not in self._span_index:
             parts, offset = [], 0
             for name in span:
                 seg = self.layout.segment(name)
                 if seg.role == "future":
-                    parts.append(self.row_future_index + offset)
+                    parts.append(future + offset)
                 else:
                     idx = torch.arange(offset, offset + seg.length, device=self.selection.device)
-                    parts.append(idx.expand(rows, -1))
+                    parts.append(idx.expand(future.shape[0], -1))
                 offset += seg.length
-            self._span_index[span] = torch.cat(parts, dim=1)
-        return self._span_index[span]
+            self._span_index[key] = torch.cat(parts, dim=1)
+        return self._span_index[key]
+
+    def check_rows(self, rows: int, what: str = "context") -> None:
+        """Raises unless ``rows`` (a context's batch) is the plan's B * branches."""
+        if rows != self.rows:
+            raise ValueError(f"{what} has {rows} rows, the plan expects B * branches = {self.rows}")
 
     def context_indices(self, ctx: TokenContext) -> list[torch.Tensor]:
         """int64 sequence indices of the context's per-token tensors that cover
@@ -135,14 +147,16 @@ class PackPlan:
         takes): (B*branches, packed span length) each, or (1, ...) for a table
         shared by every row when there is one sample (every row then keeps
         the same positions)."""
-        if ctx.batch != self.rows:
-            raise ValueError(f"context has {ctx.batch} rows, the plan expects B * branches = {self.rows}")
+        self.check_rows(ctx.batch)
         fut = self.layout.future.name
         indices = []
         for tt in ctx.tokens.values():
             if fut in tt.span:
-                index = self.span_index(tt.span)
-                indices.append(index[:1] if tt.data.shape[0] == 1 and self.batch == 1 else index)
+                # One sample: every row keeps the same positions, so a shared
+                # table needs the one row, made from future_index (no repeat).
+                shared = tt.data.shape[0] == 1 and self.batch == 1
+                indices.append(self._span_index_for(tuple(tt.span),
+                                                    self.future_index if shared else self.row_future_index))
         return indices
 
     def pack_context(self, ctx: TokenContext) -> TokenContext:
