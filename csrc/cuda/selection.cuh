@@ -11,7 +11,7 @@
 // synchronisation, no dynamic shapes; every ranking is exact and deterministic:
 // "larger key first, equal keys to the smaller index" becomes an order on
 // (order_key(x), index) pairs, and the k best of a set are found by a
-// warp-wide bitwise select of the threshold on the 64-bit keys plus an
+// warp-wide radix select (8 bits a pass) of the threshold on the 64-bit keys plus an
 // index-ordered scan for the elements equal to it (warp_top_k).
 //
 // Three launches for select_tokens (two for layer_quality). Each kernel is
@@ -228,17 +228,21 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
 // some lane. One whole warp calls it with the same arguments; no block barrier
 // inside, so the warps of a block can each run their own.
 //
-// The k-th best key is found bit by bit from the highest bit in which the
-// candidates differ: `mask` covers the bits decided so far and `prefix` holds
-// them; `match` candidates agree with the prefix on the mask and `need` of
-// them are still to be taken (those above the prefix are all taken). Each
-// step counts the matching candidates with the next bit set; it stops as soon
-// as every matching candidate is needed (typically after about log2(n) steps),
-// or, all 64 bits decided, takes the first `need` equal keys by index.
+// The k-th best key is found digit by digit from the highest bit in which
+// the candidates differ: `mask` covers the bits decided so far and `prefix`
+// holds them; `match` candidates agree with the prefix on the mask and `need`
+// of them are still to be taken (those above the prefix are all taken). Each
+// pass decides the next 8 bits: a histogram of the matching candidates' digits
+// in `hist` (256 counters of shared memory, this warp's own, zero on entry and
+// left zero), then a scan of it from the largest digit. It stops as soon as
+// every matching candidate is needed (typically after two passes), or, all 64
+// bits decided, takes the first `need` equal keys by index. A pass costs about
+// two of the one-bit counting steps it replaces (about 10 at Edge's 236 to
+// 340 candidates), whose warp reductions were each a round trip of latency.
 //
-// Every step rereads all n keys, so where they are read from sets the time:
+// Every pass rereads all n keys, so where they are read from sets the time:
 // lane-owned registers (KeysInRegisters, position lane + 32 r in slot r, for
-// n <= 32 R) make a step a few ALU operations per key and one warp reduction;
+// n <= 32 R) make a pass a few ALU operations and one increment per key;
 // KeysInMemory rereads them through cand/key (shared or global memory) for
 // larger n. Both present the same two walks to warp_select:
 //   for_each(fn):        fn(key) for each of this lane's candidates;
@@ -302,8 +306,13 @@ struct KeysInMemory {
   }
 };
 
+// Bits of the threshold decided per histogram pass of warp_select.
+constexpr int kSelectDigitBits = 8;
+constexpr int kSelectBins = 1 << kSelectDigitBits;
+static_assert(kSelectBins == 32 * 8, "each lane scans 8 bins, two 16-byte loads");
+
 template <class Keys, class Store>
-__device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store) {
+__device__ __forceinline__ void warp_select(const Keys& keys, int k, unsigned* hist, Store store) {
   const int lane = threadIdx.x & 31, n = keys.n;
   unsigned long long all_and = ~0ull, any_or = 0ull;
   unsigned int count = 0u;
@@ -330,19 +339,56 @@ __device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store
     prefix = all_and & mask;
     need = k;
     int match = cnt;
-    for (int bit = hb; bit >= 0 && match != need; --bit) {
-      const unsigned long long m = mask | (1ull << bit), trial = prefix | (1ull << bit);
-      unsigned int c = 0u;
-      keys.for_each([&](unsigned long long u) { c += (u & m) == trial ? 1u : 0u; });
-      const int with_bit = static_cast<int>(__reduce_add_sync(kFullMask, c));
-      if (with_bit >= need) {
-        prefix = trial;
-        match = with_bit;
-      } else {
-        need -= with_bit;
-        match -= with_bit;
+    // One pass decides the next (up to) 8 bits, from hb down: a histogram of
+    // the matching candidates' digits (shared-memory increments), a scan from
+    // the largest digit to the one where the count reaches `need`. The
+    // candidates above that digit are all taken; those on it still match.
+    for (int bit = hb; bit >= 0 && match != need;) {
+      const int lo = bit >= kSelectDigitBits - 1 ? bit - (kSelectDigitBits - 1) : 0;
+      const unsigned dmask = (2u << (bit - lo)) - 1u;
+      keys.for_each([&](unsigned long long u) {
+        if ((u & mask) == prefix) atomicAdd(hist + (static_cast<unsigned>(u >> lo) & dmask), 1u);
+      });
+      __syncwarp();
+      // Lane x holds digits 255 - 8x down to 248 - 8x (c[0] the largest), and
+      // sets them back to zero for the next pass.
+      uint4* mine = reinterpret_cast<uint4*>(hist + (kSelectBins - 8) - 8 * lane);
+      const uint4 lo4 = mine[0], hi4 = mine[1];
+      mine[0] = make_uint4(0u, 0u, 0u, 0u);
+      mine[1] = make_uint4(0u, 0u, 0u, 0u);
+      const unsigned c[8] = {hi4.w, hi4.z, hi4.y, hi4.x, lo4.w, lo4.z, lo4.y, lo4.x};
+      unsigned own = 0u;
+#pragma unroll
+      for (int t = 0; t < 8; ++t) own += c[t];
+      unsigned incl = own;  // inclusive scan over the lanes (larger digits first)
+#pragma unroll
+      for (int off = 1; off < 32; off <<= 1) {
+        const unsigned v = __shfl_up_sync(kFullMask, incl, off);
+        if (lane >= off) incl += v;
       }
-      mask = m;
+      const unsigned before = incl - own, un = static_cast<unsigned>(need);
+      // The one lane whose digits take the count to `need` finds the digit.
+      const unsigned crossing = __ballot_sync(kFullMask, before < un && un <= incl);
+      const int src = __ffs(crossing) - 1;
+      unsigned above = 0u, digit = 0u, on_digit = 0u, acc = before;
+#pragma unroll
+      for (int t = 0; t < 8; ++t) {  // the digit on which the running count reaches `need`
+        if (acc < un && un <= acc + c[t]) {
+          above = acc;
+          digit = static_cast<unsigned>(kSelectBins - 1 - 8 * lane - t);
+          on_digit = c[t];
+        }
+        acc += c[t];
+      }
+      above = __shfl_sync(kFullMask, above, src);
+      digit = __shfl_sync(kFullMask, digit, src);
+      on_digit = __shfl_sync(kFullMask, on_digit, src);
+      __syncwarp();  // every lane has cleared its bins before the next pass adds
+      need -= static_cast<int>(above);
+      match = static_cast<int>(on_digit);
+      prefix |= static_cast<unsigned long long>(digit) << lo;
+      mask |= static_cast<unsigned long long>(dmask) << lo;
+      bit = lo - 1;
     }
   }
   // Selected: the candidates above the prefix, and the first `need` equal to it.
@@ -358,13 +404,14 @@ __device__ __forceinline__ void warp_select(const Keys& keys, int k, Store store
 }
 
 // The k best of the candidates in [0, n) (see warp_select), keys held in R
-// registers per lane when R > 0 (n <= 32 R), else reread from memory.
+// registers per lane when R > 0 (n <= 32 R), else reread from memory; hist:
+// the calling warp's 256 zeroed counters (warp_select).
 template <int R, class Cand, class Key, class Store>
-__device__ __forceinline__ void warp_top_k(int n, int k, Cand cand, Key key, Store store) {
+__device__ __forceinline__ void warp_top_k(int n, int k, unsigned* hist, Cand cand, Key key, Store store) {
   if constexpr (R > 0)
-    warp_select(KeysInRegisters<R>(n, cand, key), k, store);
+    warp_select(KeysInRegisters<R>(n, cand, key), k, hist, store);
   else
-    warp_select(KeysInMemory<Cand, Key>{n, cand, key}, k, store);
+    warp_select(KeysInMemory<Cand, Key>{n, cand, key}, k, hist, store);
 }
 
 // ---- 3. pool, core tokens, anchors and the output rows -------------------------------------
@@ -375,9 +422,10 @@ __device__ __forceinline__ void warp_top_k(int n, int k, Cand cand, Key key, Sto
 //   warp f (one per frame, in parallel): frame f's Kc core tokens in the pool;
 //   warp 0: the anchors (top Ks of the anchor key outside every core set);
 //   warp f: frame f's kept positions, ascending, into the output.
-// The per-sample arrays live in dynamic shared memory where they fit (bits of
-// `staged`, in the order below, rank_smem_bytes), else in the global
-// workspace (RankWorkspace, one row per sample): every ranking step rereads
+// Dynamic shared memory starts with every warp's select histogram
+// (kRankHistBytes); the per-sample arrays follow where they fit (bits of
+// `staged`, in the order below, rank_smem_bytes), else live in the global
+// workspace (RankWorkspace, one row per sample): every ranking pass rereads
 // them, and from shared memory a reread is not an L2 round trip.
 constexpr int kRankThreads = 512;
 static_assert(kRankThreads >= 64 && kRankThreads % 32 == 0, "warp 0 ranks while the others work");
@@ -391,9 +439,12 @@ enum : unsigned {
   kStageAll = 31u,
 };
 
+// warp_select's counters, one set per warp (16-byte aligned at the start).
+constexpr size_t kRankHistBytes = sizeof(unsigned) * kSelectBins * (kRankThreads / 32);
+
 __host__ __device__ inline size_t rank_smem_bytes(int F, int Ns, unsigned staged) {
   const size_t fns = static_cast<size_t>(F) * Ns, ns = static_cast<size_t>(Ns);
-  return ((staged & kStageKeys) ? 8 * fns : 0) + ((staged & kStageMaxKey) ? 8 * ns : 0) +
+  return kRankHistBytes + ((staged & kStageKeys) ? 8 * fns : 0) + ((staged & kStageMaxKey) ? 8 * ns : 0) +
          ((staged & kStageStabKey) ? 8 * ns : 0) + ((staged & kStageCore) ? fns : 0) +
          ((staged & kStageFlags) ? 3 * ns : 0);
 }
@@ -422,12 +473,14 @@ __global__ void __launch_bounds__(kRankThreads, 1) rank_kernel(const unsigned lo
                                                             int Ns, int core, int anchors, int kept,
                                                             double lam, unsigned staged_arg,
                                                             RankWorkspace ws, long long* out) {
-  extern __shared__ unsigned long long rank_smem[];
+  extern __shared__ __align__(16) unsigned long long rank_smem[];
   const unsigned staged = kAllStaged ? static_cast<unsigned>(kStageAll) : staged_arg;
   const int b = blockIdx.x, tid = threadIdx.x;
   const int warp = tid >> 5, lane = tid & 31, nwarps = blockDim.x >> 5;
   const long long fns = (long long)F * Ns;
-  uint8_t* next = reinterpret_cast<uint8_t*>(rank_smem);
+  unsigned* hist_all = reinterpret_cast<unsigned*>(rank_smem);
+  unsigned* hist = hist_all + warp * kSelectBins;  // this warp's (warp_select)
+  uint8_t* next = reinterpret_cast<uint8_t*>(rank_smem) + kRankHistBytes;
   auto place = [&](unsigned bit, size_t bytes, auto* global) {
     if (!(staged & bit)) return global;
     auto* p = reinterpret_cast<decltype(global)>(next);
@@ -447,6 +500,7 @@ __global__ void __launch_bounds__(kRankThreads, 1) rank_kernel(const unsigned lo
   const bool keys_staged = kAllStaged || staged_keys != nullptr;
   const unsigned long long* vk = keys_staged ? staged_keys : gkeys;
 
+  for (int i = tid; i < kSelectBins * nwarps; i += blockDim.x) hist_all[i] = 0u;  // before the barrier below
   pdl_launch_dependents();
   pdl_wait();  // vkey / vall come from values_kernel
   // max_f V keys, staging the V keys on the way. A group of frames' loads
@@ -471,7 +525,7 @@ __global__ void __launch_bounds__(kRankThreads, 1) rank_kernel(const unsigned lo
   __syncthreads();
   if (warp == 0) {
     warp_top_k<R>(
-        Ns, Ns - anchors, [](int) { return true; }, [&](int j) { return maxk[j]; },
+        Ns, Ns - anchors, hist, [](int) { return true; }, [&](int j) { return maxk[j]; },
         [&](int j, bool sel) { in_pool[j] = sel ? 1 : 0; });
   } else {
     // mu = mean over frames; std = population std, two passes (as the reference).
@@ -493,7 +547,7 @@ __global__ void __launch_bounds__(kRankThreads, 1) rank_kernel(const unsigned lo
     const unsigned long long* row = vk + (long long)f * Ns;
     uint8_t* flag = cf + (long long)f * Ns;
     warp_top_k<R>(
-        Ns, core, [&](int j) { return in_pool[j] != 0; }, [&](int j) { return row[j]; },
+        Ns, core, hist, [&](int j) { return in_pool[j] != 0; }, [&](int j) { return row[j]; },
         [&](int j, bool sel) { flag[j] = sel ? 1 : 0; });
   }
   __syncthreads();
@@ -513,7 +567,7 @@ __global__ void __launch_bounds__(kRankThreads, 1) rank_kernel(const unsigned lo
   const bool free_are_anchors = Ns <= static_cast<int>(blockDim.x) && threads_with_free <= anchors;
   if (warp == 0 && !free_are_anchors)
     warp_top_k<R>(
-        Ns, anchors, [&](int j) { return is_free[j] != 0; }, [&](int j) { return stab[j]; },
+        Ns, anchors, hist, [&](int j) { return is_free[j] != 0; }, [&](int j) { return stab[j]; },
         [&](int j, bool sel) { is_anchor[j] = sel ? 1 : 0; });
   __syncthreads();
   const uint8_t* anchor_flags = free_are_anchors ? is_free : is_anchor;
