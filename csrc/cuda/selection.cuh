@@ -236,9 +236,10 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
 // in `hist` (256 counters of shared memory, this warp's own, zero on entry and
 // left zero), then a scan of it from the largest digit. It stops as soon as
 // every matching candidate is needed (typically after two passes), or, all 64
-// bits decided, takes the first `need` equal keys by index. A pass costs about
-// two of the one-bit counting steps it replaces (about 10 at Edge's 236 to
-// 340 candidates), whose warp reductions were each a round trip of latency.
+// bits decided, takes the first `need` equal keys by index (the same set a
+// one-bit-per-step select finds). It replaced such a select, whose 10-11 steps
+// a ranking at Edge were each a warp reduction's round trip of latency:
+// rank_kernel 11.6 -> 9.4 us there (bench/results/cuda_kernels_notes.md).
 //
 // Every pass rereads all n keys, so where they are read from sets the time:
 // lane-owned registers (KeysInRegisters, position lane + 32 r in slot r, for
@@ -439,7 +440,8 @@ enum : unsigned {
   kStageAll = 31u,
 };
 
-// warp_select's counters, one set per warp (16-byte aligned at the start).
+// warp_select's counters, one set per warp of the kRankThreads-thread block
+// (16-byte aligned at the start).
 constexpr size_t kRankHistBytes = sizeof(unsigned) * kSelectBins * (kRankThreads / 32);
 
 __host__ __device__ inline size_t rank_smem_bytes(int F, int Ns, unsigned staged) {
