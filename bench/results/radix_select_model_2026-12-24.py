@@ -2,10 +2,13 @@
 checked against a sort before the card run of 2026-12-24 (bench/results/cuda_kernels_notes.md,
 last section). Run: python3 bench/results/radix_select_model_2026-12-24.py"""
 import random
-def select(keys, cand, k):
+def select(keys, cand, k, fast_end=False):
+    """fast_end: results/select_without_tie_scan_2026-12-24.patch's end (no tie scan when every
+    matching key is taken)."""
     n = len(keys)
     cs = [keys[i] for i in range(n) if cand[i]]
     cnt = len(cs)
+    match = -1
     if k <= 0: mask, prefix, need = 0, 0, 0
     elif k >= cnt: mask, prefix, need = 0, 0, cnt
     else:
@@ -28,6 +31,8 @@ def select(keys, cand, k):
             need -= acc; match = hist[d]
             prefix |= d << lo; mask |= dmask << lo
             bit = lo - 1
+    if fast_end and k > 0 and (k >= cnt or match == need):
+        return [bool(cand[i]) and (keys[i] & mask) >= prefix for i in range(n)]
     sel = []
     run = 0
     for i in range(n):
@@ -48,7 +53,7 @@ for trial in range(30000):
         keys = [base | random.getrandbits(random.randint(0, 20)) for _ in range(n)]
     cand = [random.random() < 0.8 for _ in range(n)]
     k = random.randint(-1, n + 1)
-    sel = select(keys, cand, k)
+    sel = select(keys, cand, k, fast_end=trial % 2 == 1)
     order = sorted([i for i in range(n) if cand[i]], key=lambda i: (-keys[i], i))
     want = set(order[:max(k, 0)])
     got = {i for i in range(n) if sel[i]}
