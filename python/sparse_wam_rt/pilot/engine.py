@@ -330,6 +330,8 @@ class SparseStep(StepFunction):
         super().__init__(adapter, context, attention, sampler)
         plan.check_rows(context.batch, "SparseStep: context")
         self.plan = plan
+        # fn reads these, not self.plan: the executor's copy (executor_fn)
+        # holds no plan, since a plan keeps the chunk's selection.
         self._layout = plan.layout
         self._future = plan.layout.future.name
 
