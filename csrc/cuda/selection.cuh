@@ -11,8 +11,9 @@
 // synchronisation, no dynamic shapes; every ranking is exact and deterministic:
 // "larger key first, equal keys to the smaller index" becomes an order on
 // (order_key(x), index) pairs, and the k best of a set are found by a
-// warp-wide radix select (8 bits a pass) of the threshold on the 64-bit keys plus an
-// index-ordered scan for the elements equal to it (warp_top_k).
+// warp-wide radix select (8 bits a pass) of the threshold on the 64-bit keys plus,
+// where only some keys equal to it are taken, an index-ordered scan of those
+// (warp_top_k).
 //
 // Three launches for select_tokens (two for layer_quality). Each kernel is
 // written to run as a programmatic dependent launch (PDL) of the one before:
@@ -235,11 +236,14 @@ __global__ void __launch_bounds__(kValuesThreads) values_kernel(const T* __restr
 // pass decides the next 8 bits: a histogram of the matching candidates' digits
 // in `hist` (256 counters of shared memory, this warp's own, zero on entry and
 // left zero), then a scan of it from the largest digit. It stops as soon as
-// every matching candidate is needed (typically after two passes), or, all 64
-// bits decided, takes the first `need` equal keys by index (the same set a
-// one-bit-per-step select finds). It replaced such a select, whose 10-11 steps
-// a ranking at Edge were each a warp reduction's round trip of latency:
-// rank_kernel 11.6 -> 9.4 us there (bench/results/cuda_kernels_notes.md).
+// every matching candidate is needed (typically after two passes: then every
+// candidate at or above the prefix is taken, and each store depends only on
+// its own key), or, all 64 bits decided, takes the first `need` equal keys by
+// index with a ballot scan (the same set a one-bit-per-step select finds). It
+// replaced such a select, whose 10-11 steps a ranking at Edge were each a warp
+// reduction's round trip of latency: rank_kernel 11.6 -> 9.4 us there, and
+// skipping the ballot scan where no tie is split, 9.4 -> 8.4 us
+// (bench/results/cuda_kernels_notes.md).
 //
 // Every pass rereads all n keys, so where they are read from sets the time:
 // lane-owned registers (KeysInRegisters, position lane + 32 r in slot r, for
@@ -330,10 +334,12 @@ __device__ __forceinline__ void warp_select(const Keys& keys, int k, unsigned* h
   const int cnt = static_cast<int>(__reduce_add_sync(kFullMask, count));
   unsigned long long mask = 0ull, prefix = 0ull;
   int need;
+  bool ties_by_index = true;  // whether only some of the keys equal to the prefix are taken
   if (k <= 0) {
     need = 0;  // nothing matches "above", and no equal key is needed
   } else if (k >= cnt) {
     need = cnt;  // an empty mask: every candidate is equal, and all are needed
+    ties_by_index = false;
   } else {
     const int hb = all_and == any_or ? -1 : 63 - __clzll(static_cast<long long>(all_and ^ any_or));
     mask = hb < 0 ? ~0ull : ~((2ull << hb) - 1ull);  // the bits every candidate shares
@@ -391,6 +397,17 @@ __device__ __forceinline__ void warp_select(const Keys& keys, int k, unsigned* h
       mask |= static_cast<unsigned long long>(dmask) << lo;
       bit = lo - 1;
     }
+    ties_by_index = match != need;
+  }
+  if (!ties_by_index) {
+    // Every candidate at or above the prefix is taken (the usual end: the
+    // passes stop once the matching candidates are exactly the ones needed),
+    // so no rank among equal keys is needed, and the stores depend on no
+    // ballot chain.
+    keys.for_each_chunk([&](int i, bool c, unsigned long long key) {
+      if (i < n) store(i, c && (key & mask) >= prefix);
+    });
+    return;
   }
   // Selected: the candidates above the prefix, and the first `need` equal to it.
   int run = 0;
