@@ -4,7 +4,7 @@ last section). Run: python3 bench/results/radix_select_model_2026-12-24.py"""
 import random
 def select(keys, cand, k, fast_end=False):
     """fast_end: results/select_without_tie_scan_2026-12-24.patch's end (no tie scan when every
-    matching key is taken)."""
+    matching key is taken), main's since 8194dd6."""
     n = len(keys)
     cs = [keys[i] for i in range(n) if cand[i]]
     cnt = len(cs)
