@@ -14,8 +14,11 @@ CUDA timing: triton.testing.do_bench medians (CUDA events, L2 flushed before
 every timed call, so inputs come from HBM as in a real layer) or, without
 triton, the same scheme by hand; `graph_us` is the replay of a CUDA graph of
 the call (no host overhead), `loop_us` the per-call time of back-to-back eager
-calls (host-bound where the host is slower than the device). CPU timing:
-time.perf_counter medians.
+calls (host-bound where the host is slower than the device). select_tokens
+also gets `warm_graph_us`: per call, a CUDA graph of 50 back-to-back calls
+replayed with no flush, so that its scores come from L2 as they do in the
+engine, right after the scoring kernels wrote them (the selection target is
+read both ways). CPU timing: time.perf_counter medians.
 
 Shapes: the paper's three configurations (Cosmos3-Edge-like, Cosmos3-Nano-like,
 FastWAM-like) per layer (scores) and per chunk (selection), a large synthetic
@@ -50,6 +53,7 @@ from sparse_wam_rt import reference as ref
 from sparse_wam_rt.cli import check_writable, parse_device
 from sparse_wam_rt.pilot.config import AUTO_SCORING_GROUP_BYTES, AUTO_SCORING_GROUP_LAYER_BYTES, scoring_groups
 from sparse_wam_rt.pilot.profiling import ScoreProfiler
+from sparse_wam_rt.timing import median_ms
 
 PRESETS = {
     "edge": dict(Nh=16, Nkv=8, d=128, F=8, Ns=340, L=28, B=2, H=32, Kc=80, Ks=104, T=4, model="cosmos3-edge"),
@@ -65,6 +69,7 @@ TARGETS = {
     "scores_large_pct_copy": (">=", 70.0, "scoring at the large shape, % of copy bandwidth"),
     "scores_paper_speedup": (">=", 20.0, "scoring at each paper shape, x faster than the reference"),
     "select_edge_us": ("<=", 20.0, "selection of a whole Edge chunk (all layers), us"),
+    "select_edge_warm_us": ("<=", 20.0, "the same, warm L2 (CUDA graph of back-to-back calls), us"),
     "pack_pct_copy": (">=", 80.0, "pack_tokens, % of copy bandwidth"),
     "merge_pct_copy": (">=", 80.0, "scatter_merge, % of copy bandwidth"),
     "pilot_chunk_pct_dense": ("<", 2.0, "per-chunk Pilot work, % of one dense forward"),
@@ -153,6 +158,20 @@ class Timer:
         """Replay time of a CUDA graph of fn (None on CPU or if capture fails)."""
         g = self.capture(fn)
         return None if g is None else self.time_us(g.replay)
+
+    def warm_graph_us(self, fn, calls: int = 50) -> float | None:
+        """Per-call time of a CUDA graph of ``calls`` back-to-back calls of fn,
+        replayed with no flush: fn's inputs stay in L2, as they are where the
+        kernel before has just written them (the engine's selection reads the
+        scores that its scoring kernels have just written). Median of event-timed
+        replays; None on CPU or if capture fails."""
+        if not self.cuda:
+            return None
+        g = self.capture(lambda: [fn() for _ in range(calls)])
+        if g is None:
+            return None
+        replay_ms = median_ms(g.replay, self.device, warmup=1, runs=5 if self.quick else 11)[0]
+        return 1000.0 * replay_ms / calls
 
     def loop_us(self, fn, n=None) -> float:
         """Per-call time of back-to-back calls (host overhead included)."""
@@ -495,7 +514,7 @@ def main(argv=None):
 
     rows = []
 
-    def record(op, shape, nbytes, kernel_fn, ref_fn=None, ref_note="", graph=True, loop=True):
+    def record(op, shape, nbytes, kernel_fn, ref_fn=None, ref_note="", graph=True, loop=True, warm=False):
         kus = timer.time_us(kernel_fn)
         rus = None
         if ref_fn is not None:
@@ -509,6 +528,10 @@ def main(argv=None):
         row = dict(op=op, shape=shape, bytes=int(nbytes), ref_us=rus, kernel_us=kus, graph_us=gus,
                    loop_us=lus, speedup=(rus / kus) if rus else None, GBps=gbps,
                    pct_copy=100.0 * gbps / copy_gbps, note=ref_note)
+        if warm:
+            row["warm_graph_us"] = wus = timer.warm_graph_us(kernel_fn)
+            if wus is not None:
+                row["note"] = (ref_note + "; " if ref_note else "") + f"warm L2, graph of back-to-back calls: {wus:.1f} us"
         rows.append(row)
         print(f"  {op:22s} {shape:34s} {kus:9.1f} us", file=sys.stderr)
         return row
@@ -594,7 +617,7 @@ def main(argv=None):
             except Exception:  # noqa: BLE001  (the reference indexes CPU masks: CPU only)
                 ref_fn, note = (lambda: ref.select_tokens(s_cpu, **kw)), "reference on cpu"
         record("select_tokens", f"{shape} Kc{c['Kc']} Ks{c['Ks']}", nb, lambda: swr.select_tokens(s, **kw),
-               ref_fn, note)
+               ref_fn, note, warm=True)
 
     # ---- pack / merge ---------------------------------------------------------------
     # Context rows (not targets): a torch copy of the same bytes (pack: B*M rows,
@@ -761,8 +784,12 @@ def main(argv=None):
            for r in paper_scores]
           or [row_target("scores_paper_speedup", None, "speedup")]),
         row_target("select_edge_us", edge_sel, "kernel_us",
-                   lambda r: f"eager do_bench median; graph replay {r['graph_us']}" if device.type == "cuda"
-                   else "perf_counter median"),
+                   lambda r: "eager do_bench median, L2 flushed; graph replay "
+                   + ("-" if r["graph_us"] is None else f"{r['graph_us']:.2f}")
+                   if device.type == "cuda" else "perf_counter median"),
+        row_target("select_edge_warm_us", edge_sel, "warm_graph_us",
+                   lambda r: "the engine's case: the scoring kernels have just written the scores"
+                   if device.type == "cuda" else "no CUDA graphs on the cpu"),
         row_target("pack_pct_copy", pack_row, "pct_copy"),
         row_target("merge_pct_copy", merge_row, "pct_copy"),
         *([target("pilot_chunk_pct_dense", *engine_share(e, engine_grouping)) for e in chunk]
@@ -797,6 +824,8 @@ def main(argv=None):
                    targets=targets, profile=profile, presets=PRESETS, large=large, pack=PACK,
                    notes=["kernel_us: eager call, device time (L2 flushed per call); graph_us: CUDA graph "
                           "replay; loop_us: back-to-back eager calls incl. host overhead",
+                          "warm_graph_us (select_tokens): per call, a CUDA graph of 50 back-to-back calls replayed "
+                          "with no flush (inputs in L2, the engine's case), CUDA events median of the replays",
                           "clean_l2_us / clean_l2_pct_copy (paper-shape scoring, pack, merge, copies): the kernel "
                           "after a read-only L2 flush (a sum over 256 MiB: clean lines, nothing to write back), "
                           "CUDA events median; clean_l2_ref_us / clean_l2_speedup: the reference timed alike",

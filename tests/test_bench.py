@@ -29,6 +29,11 @@ def test_one_section_writes_only_its_rows(kernels, tmp_path, capsys):
     left_out = {t["key"]: t for t in data["targets"]}
     for key in ("scores_large_pct_copy", "pack_pct_copy", "merge_pct_copy"):
         assert left_out[key]["value"] is None and "not measured" in left_out[key]["detail"]
+    # The selection target is read with the L2 flushed and warm; the warm
+    # reading needs CUDA graphs, so on the cpu it is absent, not made up.
+    assert all(r["warm_graph_us"] is None for r in data["rows"] if r["op"] == "select_tokens")
+    for key in ("select_edge_us", "select_edge_warm_us"):
+        assert left_out[key]["value"] is None and "GPU run" in left_out[key]["detail"]
     assert "select_tokens" in capsys.readouterr().out
 
 
