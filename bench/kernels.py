@@ -514,6 +514,9 @@ def main(argv=None):
 
     rows = []
 
+    def add_note(row, text):
+        row["note"] = (row["note"] + "; " if row["note"] else "") + text
+
     def record(op, shape, nbytes, kernel_fn, ref_fn=None, ref_note="", graph=True, loop=True, warm=False):
         kus = timer.time_us(kernel_fn)
         rus = None
@@ -531,7 +534,7 @@ def main(argv=None):
         if warm:
             row["warm_graph_us"] = wus = timer.warm_graph_us(kernel_fn)
             if wus is not None:
-                row["note"] = (ref_note + "; " if ref_note else "") + f"warm L2, graph of back-to-back calls: {wus:.1f} us"
+                add_note(row, f"warm L2, graph of back-to-back calls: {wus:.1f} us")
         rows.append(row)
         print(f"  {op:22s} {shape:34s} {kus:9.1f} us", file=sys.stderr)
         return row
@@ -573,7 +576,7 @@ def main(argv=None):
                 ref_us = clean_l2_us(ref_fn)
                 row.update(clean_l2_ref_us=ref_us, clean_l2_speedup=ref_us / us)
                 note += f", reference {ref_us:.1f} us, {ref_us / us:.1f}x"
-            row["note"] = (row["note"] + "; " if row["note"] else "") + note
+            add_note(row, note)
         return row
 
     # ---- scoring: one layer at each paper shape, and the large shape ------------

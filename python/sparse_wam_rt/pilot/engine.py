@@ -44,7 +44,7 @@ from .attention import LayoutAttention
 from .config import SparseConfig, setting_value
 from .graphs import (CaptureDeviceError, StaticBuffers, StaticStep, TensorTree, WeightAddresses, compile_step,
                      resolve_backend)
-from .packing import PackPlan, check_context, pack_context
+from .packing import PackPlan, check_context
 from .profiling import ScoreProfiler, probe_flash_native_gqa
 from .schedule import SamplerConfig, StepSchedule, euler_update, flow_matching_sigmas
 
@@ -304,7 +304,7 @@ class SparseStep(StepFunction):
     passed explicitly: the sample inputs, the selection (B, F, K) int64 and
     the full context's tensors, with the same outputs. The function makes the
     selection's index maps itself (a :class:`PackPlan` of its own, at every
-    call) and packs the context with them (:func:`pack_context`). With CUDA
+    call) and packs the context with them (:meth:`PackPlan.pack_context`). With CUDA
     graphs the selection is the full step's graph output, read in place, and
     the maps and the packed tables are scratch of the graph's pool: the
     chunk keeps no index tensors and no packed copy of the context beside the
@@ -330,10 +330,9 @@ class SparseStep(StepFunction):
         super().__init__(adapter, context, attention, sampler)
         plan.check_rows(context.batch, "SparseStep: context")
         self.plan = plan
-        # fn reads these, not self.plan: the executor's copy (executor_fn)
+        # fn reads the layout, not self.plan: the executor's copy (executor_fn)
         # holds no plan, since a plan keeps the chunk's selection.
         self._layout = plan.layout
-        self._future = plan.layout.future.name
 
     def inputs(self, x_future, x_action, sigma, cached) -> list[torch.Tensor]:
         """The flat tensor inputs of :meth:`fn`."""
@@ -342,8 +341,7 @@ class SparseStep(StepFunction):
     def fn(self, x_future, x_action, sigma, cached, selection, *context_tensors):
         """The step (see class docstring); every tensor it reads is an argument."""
         plan = PackPlan(self._layout, selection, self.branches)
-        ctx = self._context(context_tensors)
-        ctx = pack_context(ctx, self._future, plan.context_indices(ctx))
+        ctx = plan.pack_context(self._context(context_tensors))
         x_packed = ops.pack_tokens(x_future, plan.future_index, check_index=False)
         v_packed, v_action = self._velocities(ctx, x_packed, x_action, sigma)
         return ops.scatter_merge_(v_packed, cached, plan.future_index, check_index=False), v_action
