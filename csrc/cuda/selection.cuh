@@ -334,7 +334,9 @@ __device__ __forceinline__ void warp_select(const Keys& keys, int k, unsigned* h
   const int cnt = static_cast<int>(__reduce_add_sync(kFullMask, count));
   unsigned long long mask = 0ull, prefix = 0ull;
   int need;
-  bool ties_by_index = true;  // whether only some of the keys equal to the prefix are taken
+  // Whether the ballot scan must pick among keys equal to the prefix: where only
+  // some are taken, and for k <= 0, whose empty mask and prefix match every key.
+  bool ties_by_index = true;
   if (k <= 0) {
     need = 0;  // nothing matches "above", and no equal key is needed
   } else if (k >= cnt) {
