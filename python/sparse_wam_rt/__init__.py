@@ -42,13 +42,7 @@ __version__ = "0.1.0"
 __all__ = [
     "ops",
     "reference",
-    "action_future_scores",
-    "layer_quality",
-    "select_tokens",
-    "query_weights",
-    "pack_tokens",
-    "scatter_merge",
-    "scatter_merge_",
+    *ops.__all__,  # the ops, also at top level
     "cuda_kernels_built",
     "enable",
     "SparseConfig",
