@@ -372,7 +372,7 @@ def forward_us(fn, timer):
     Pilot's work is read against the forward timed the same way: at FastWAM's
     few hundred tokens an eager forward is bound by the host's launch rate,
     which differs from machine to machine (13.0 against 8.1 ms for the same
-    code, bench/RESULTS.md), and a replayed graph is not. Events rather than
+    code, bench/results/RESULTS_LOG.md), and a replayed graph is not. Events rather than
     timer.time_us: a forward of 5-220 ms would get one or two do_bench samples.
     """
     runs = 5 if timer.quick else 11

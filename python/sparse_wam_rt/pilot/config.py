@@ -20,7 +20,7 @@ __all__ = ["SparseConfig", "PAPER_SETTINGS", "AUTO_SCORING_GROUP_BYTES", "AUTO_S
 #: concatenated, a copy of them, which pays only where one layer's launch
 #: leaves most of the GPU idle: fastwam-joint's 1.2 MB of keys a layer at
 #: batch 1 (14 thread blocks; seven layers a launch cut Pilot's chunk work
-#: from 263.1 to 144.8 us on an H100, bench/RESULTS.md), not Cosmos' 5.6 MB
+#: from 263.1 to 144.8 us on an H100, bench/results/RESULTS_LOG.md), not Cosmos' 5.6 MB
 #: (176 blocks at batch 1, about as long as the copy that pairing two would
 #: add). The limits count the conditional rows' keys, so they scale with B.
 AUTO_SCORING_GROUP_BYTES = 8 << 20
